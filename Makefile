@@ -1,0 +1,33 @@
+# Two commands on a fresh machine: `make verify` and `make test`.
+# Each builds .venv when it is missing or pyproject.toml changed (stamp file).
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
+export NUMBA_CACHE_DIR
+
+.PHONY: verify test bench lint venv clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+verify: $(STAMP)
+	$(PY) -m verification verify $(if $(QUICK),--quick,)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) -m verification bench
+
+lint: $(STAMP)
+	$(PY) -m ruff check sph fem_reference verification tests
+
+clean:
+	rm -rf $(VENV) .numba_cache

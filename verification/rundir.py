@@ -1,0 +1,238 @@
+"""The run directory both solvers write through, and the harness and users read.
+
+A solver is handed a `RunWriter` and calls `history`, `markers`, `snapshot`, `progress` and
+`log`; the harness calls `finish`. Every file is written atomically (temporary name, then
+rename), so a reader never sees half a file. Layout (docs/contracts.md):
+
+    history.csv  markers.csv  fields/fields.pvd  fields/snapshot_NNN.vtu
+    summary.json  resolved_case.toml  log.txt
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+HISTORY_COLUMNS = [
+    "time", "stroke", "reduction", "force", "width", "height", "area", "eqps_max",
+    "kinetic_energy", "internal_energy", "plastic_work", "external_work", "energy_error",
+]
+MARKER_COLUMNS = ["time", "reduction", "marker", "x", "y"]
+REQUIRED_POINT_DATA = ["eqps", "stress_xx", "stress_yy", "stress_xy", "stress_zz",
+                       "displacement"]
+PACKAGES = ["numpy", "numba", "scipy", "scikit-fem", "meshio", "gmsh", "pyvista", "pandas",
+            "matplotlib"]
+
+
+def atomic_write(path: Path, data: str | bytes) -> None:
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    mode = "wb" if isinstance(data, bytes) else "w"
+    with open(tmp, mode) as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def git_commit() -> str:
+    root = Path(__file__).resolve().parent.parent
+    try:
+        out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                             text=True, timeout=5)
+        commit = out.stdout.strip() or "unknown"
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--",
+                                "sph", "fem_reference", "verification"], capture_output=True,
+                               text=True, timeout=5).stdout.strip()
+        return commit + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def package_versions() -> dict:
+    versions = {"python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
+class RunWriter:
+    """Streams one run's outputs into its directory.
+
+    Parameters
+    ----------
+    directory : Path
+        The run directory itself. An existing one is emptied first, so stale files of an
+        earlier run never sit beside new ones.
+    solver : str
+        "sph" or "fem".
+    resolved_case : str
+        The resolved case as TOML text, written beside every output.
+    quiet : bool
+        No progress bar on stderr.
+    """
+
+    def __init__(self, directory: Path, solver: str, resolved_case: str, quiet: bool = False):
+        self.directory = Path(directory)
+        self.solver = solver
+        self.quiet = quiet
+        self.started = time.time()
+        self.rows: list[dict] = []
+        self.marker_rows: list[list] = []
+        self.snapshots: list[tuple[float, str]] = []
+        self.extra_columns: list[str] = []
+        self.last_flush = 0.0
+        self.finished = False
+        self._bar = None
+        self.target = None
+        if self.directory.exists():
+            shutil.rmtree(self.directory)
+        (self.directory / "fields").mkdir(parents=True)
+        atomic_write(self.directory / "resolved_case.toml", resolved_case)
+        self._summary(dict(status="running", reason=""))
+
+    # ----------------------------------------------------------------- solver-facing API
+    def history(self, row: dict) -> None:
+        """Append one output row (SI units). Must hold every column of HISTORY_COLUMNS."""
+        missing = [c for c in HISTORY_COLUMNS if c not in row]
+        if missing:
+            raise ValueError(f"history row lacks {missing}")
+        bad = [k for k, v in row.items() if not math.isfinite(float(v))]
+        if bad:
+            raise ValueError(f"history row has non-finite {bad}: the solver must stop first")
+        for key in row:
+            if key not in HISTORY_COLUMNS and key not in self.extra_columns:
+                self.extra_columns.append(key)
+        self.rows.append({k: float(v) for k, v in row.items()})
+        self.progress(row["reduction"])
+        if time.time() - self.last_flush > 2.0:
+            self.flush()
+
+    def markers(self, time_s: float, reduction: float, positions: np.ndarray) -> None:
+        """Positions (n, 2) of the case's markers at this output step."""
+        for k, (x, y) in enumerate(np.asarray(positions, dtype=float)):
+            self.marker_rows.append([time_s, reduction, k, x, y])
+
+    def snapshot(self, reduction: float, time_s: float, points: np.ndarray, point_data: dict,
+                 cells: tuple[str, np.ndarray] | None = None) -> Path:
+        """Write one VTU: particles as vertex cells (cells=None) or a mesh ("triangle6", conn).
+
+        point_data holds at least REQUIRED_POINT_DATA; 2-vectors are padded to 3 components.
+        """
+        import meshio
+
+        missing = [k for k in REQUIRED_POINT_DATA if k not in point_data]
+        if missing:
+            raise ValueError(f"snapshot lacks point data {missing}")
+        points = np.asarray(points, dtype=float)
+        xyz = np.column_stack([points, np.zeros(len(points))])
+        data = {}
+        for name, value in point_data.items():
+            value = np.asarray(value, dtype=float)
+            if value.ndim == 2 and value.shape[1] == 2:
+                value = np.column_stack([value, np.zeros(len(value))])
+            data[name] = value
+        if cells is None:
+            cells = ("vertex", np.arange(len(points)).reshape(-1, 1))
+        index = len(self.snapshots)
+        name = f"snapshot_{index:03d}.vtu"
+        path = self.directory / "fields" / name
+        mesh = meshio.Mesh(xyz, [cells], point_data=data)
+        tmp = path.with_name(f".{name}.tmp")
+        meshio.write(tmp, mesh, file_format="vtu")
+        os.replace(tmp, path)
+        self.snapshots.append((float(reduction), name, float(time_s)))
+        self._write_pvd()
+        self.flush()
+        return path
+
+    def progress(self, reduction: float, message: str = "") -> None:
+        if self.quiet or self.target is None:
+            return
+        if self._bar is None:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=round(self.target * 1000), unit="‰", file=sys.stderr,
+                             desc=f"{self.solver} reduction", dynamic_ncols=True,
+                             bar_format="{desc} {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt}"
+                             " [{elapsed}<{remaining}] {postfix}")
+        value = min(round(reduction * 1000), self._bar.total)
+        if value > self._bar.n:
+            self._bar.update(value - self._bar.n)
+        if message:
+            self._bar.set_postfix_str(message, refresh=False)
+
+    def log(self, message: str) -> None:
+        with open(self.directory / "log.txt", "a") as fh:
+            fh.write(f"[{time.time() - self.started:9.2f} s] {message}\n")
+
+    # ----------------------------------------------------------------- harness-facing API
+    def flush(self) -> None:
+        columns = HISTORY_COLUMNS + self.extra_columns
+        out = io.StringIO()
+        writer = csv.writer(out, lineterminator="\n")
+        writer.writerow(columns)
+        for row in self.rows:
+            writer.writerow([repr(row.get(c, float("nan"))) for c in columns])
+        atomic_write(self.directory / "history.csv", out.getvalue())
+        if self.marker_rows:
+            out = io.StringIO()
+            writer = csv.writer(out, lineterminator="\n")
+            writer.writerow(MARKER_COLUMNS)
+            for r in self.marker_rows:
+                writer.writerow([repr(r[0]), repr(r[1]), r[2], repr(r[3]), repr(r[4])])
+            atomic_write(self.directory / "markers.csv", out.getvalue())
+        self.last_flush = time.time()
+
+    def finish(self, status: str, reason: str = "", extra: dict | None = None) -> dict:
+        if self._bar is not None:
+            self._bar.close()
+        self.flush()
+        summary = dict(status=status, reason=reason, **(extra or {}))
+        self._summary(summary)
+        self.finished = True
+        return summary
+
+    def _write_pvd(self) -> None:
+        entries = "\n".join(f'    <DataSet timestep="{r!r}" part="0" file="{name}"/>'
+                            for r, name, _ in self.snapshots)
+        text = ('<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n'
+                f"  <Collection>\n{entries}\n  </Collection>\n</VTKFile>\n")
+        atomic_write(self.directory / "fields" / "fields.pvd", text)
+
+    def _summary(self, fields: dict) -> None:
+        summary = dict(
+            solver=self.solver,
+            wall_time_s=time.time() - self.started,
+            snapshots=[dict(reduction=r, file=f"fields/{n}", time=t)
+                       for r, n, t in self.snapshots],
+            versions=package_versions(),
+            git_commit=git_commit(),
+            threads=int(os.environ.get("NUMBA_NUM_THREADS", os.cpu_count() or 1)),
+        )
+        summary.update(fields)
+        atomic_write(self.directory / "summary.json",
+                     json.dumps(summary, indent=2, default=_json_default) + "\n")
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON serialisable: {type(value)}")
