@@ -24,7 +24,8 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
-	$(PY) -m verification bench
+	$(PY) benchmarks/bench_sph.py
+	$(PY) benchmarks/bench_fem.py
 
 lint: $(STAMP)
 	$(PY) -m ruff check sph fem_reference verification tests

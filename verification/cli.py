@@ -1,0 +1,103 @@
+"""Command line: `python -m verification {run,verify,show,schema,report,bench}`.
+
+Exit codes: 0 done, 2 invalid input (one line naming file and key), 3 the run failed
+physically (diverged, did not converge, penetrated a die).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .schema import CaseError
+
+EPILOG = "Exit codes: 0 done, 2 invalid input, 3 the run failed physically."
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m verification",
+        description="SPH / FEM verification workbench for plane-strain metal forming.",
+        epilog=EPILOG)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    run = sub.add_parser("run", help="run one case with one solver", epilog=EPILOG,
+                         description="Run CASE (a file, or the name of a shipped case) with one "
+                         "solver into its run directory.")
+    run.add_argument("case", metavar="CASE")
+    run.add_argument("--solver", required=True, choices=["sph", "fem"])
+    run.add_argument("--out", metavar="DIR", type=Path,
+                     help="the run directory itself (default runs/<case>/<solver>/)")
+    run.add_argument("--set", dest="sets", metavar="K=V", action="append", default=[],
+                     help="override a case key, e.g. --set sph.spacing=2e-3 (repeatable)")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    verify = sub.add_parser("verify", help="run both solvers and write comparison reports",
+                            epilog=EPILOG)
+    verify.add_argument("cases", metavar="CASE", nargs="*",
+                        help="cases to verify (default: every shipped case)")
+    verify.add_argument("--quick", action="store_true", help="reduced set, coarse resolution")
+    verify.add_argument("--set", dest="sets", metavar="K=V", action="append", default=[],
+                        help="override applied to every run (repeatable)")
+
+    show = sub.add_parser("show", help="draw a case's geometry to scale", epilog=EPILOG,
+                          description="Draw the workpiece outline and die profiles to scale, "
+                          "with the SPH particles and the FEM mesh where those solvers exist.")
+    show.add_argument("case", metavar="CASE")
+    show.add_argument("--out", metavar="FILE.png", type=Path,
+                      help="image file (default reports/<case>/geometry.png)")
+    show.add_argument("--set", dest="sets", metavar="K=V", action="append", default=[])
+
+    sub.add_parser("schema", help="print every case key with its default, unit and range",
+                   epilog=EPILOG)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return dispatch(args)
+    except CaseError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+def dispatch(args) -> int:
+    if args.command == "schema":
+        from .schema import schema_text
+
+        print(schema_text())
+        return 0
+    from .case import load_case
+
+    if args.command == "run":
+        from .harness import run_case
+
+        case = load_case(args.case, args.sets)
+        code, summary = run_case(case, args.solver, args.out, quiet=args.quiet)
+        out = args.out or Path("runs") / case.name / args.solver
+        if code == 0:
+            print(f"completed: {out} ({summary['wall_time_s']:.1f} s)")
+        else:
+            print(f"failed: {summary['reason']}\n  run directory: {out}", file=sys.stderr)
+        return code
+    if args.command == "show":
+        from .show import draw_case
+
+        case = load_case(args.case, args.sets)
+        out = args.out or Path("reports") / case.name / "geometry.png"
+        notes = draw_case(case, out)
+        for note in notes:
+            print(note)
+        print(f"wrote {out}")
+        return 0
+    if args.command == "verify":
+        from .verify import verify
+
+        return verify(args.cases, quick=args.quick, sets=args.sets)
+    raise AssertionError(args.command)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

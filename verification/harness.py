@@ -1,0 +1,78 @@
+"""Run one case with one solver into its run directory.
+
+The harness validates the case, asks the solver to check its own section, and only then
+creates the run directory, so bad input never leaves partial output that looks like a result.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+import traceback
+from pathlib import Path
+
+from .case import Case
+from .rundir import RunWriter
+from .schema import CaseError
+
+SOLVER_PACKAGES = {"sph": "sph", "fem": "fem_reference"}
+EXIT_OK, EXIT_INPUT, EXIT_FAILED = 0, 2, 3
+
+
+def solver_module(name: str):
+    if name not in SOLVER_PACKAGES:
+        raise CaseError("--solver", "", f"unknown solver '{name}' (one of: sph, fem)")
+    return importlib.import_module(SOLVER_PACKAGES[name])
+
+
+def default_run_dir(case: Case, solver: str) -> Path:
+    return Path("runs") / case.name / solver
+
+
+def check_problem(case: Case, solver: str) -> dict:
+    """The problem dict, after the solver has checked its own parameters (CaseError if not)."""
+    module = solver_module(solver)
+    problem = case.problem()
+    check = getattr(module, "check", None)
+    if check is None:
+        raise CaseError(case.source, solver, f"the {solver} solver is not available yet")
+    try:
+        check(problem)
+    except module.InputError as exc:
+        key = getattr(exc, "key", solver)
+        raise CaseError(case.source, key, getattr(exc, "message", str(exc)),
+                        show_value=False) from None
+    return problem
+
+
+def run_case(case: Case, solver: str, out: Path | None = None, quiet: bool = False
+             ) -> tuple[int, dict]:
+    """Run `case` with `solver` into `out`; returns (exit code, summary).
+
+    Raises CaseError (exit 2) before any output exists when the input is invalid.
+    """
+    module = solver_module(solver)
+    problem = check_problem(case, solver)
+    out = Path(out) if out is not None else default_run_dir(case, solver)
+    writer = RunWriter(out, solver, case.resolved_toml(), quiet=quiet)
+    writer.target = problem["loading"]["reduction"]
+    started = time.time()
+    try:
+        extra = module.run(problem, writer) or {}
+    except module.PhysicalFailure as exc:
+        writer.log(f"FAILED: {exc}")
+        summary = writer.finish("failed", str(exc), dict(wall_time_s=time.time() - started))
+        return EXIT_FAILED, summary
+    except KeyboardInterrupt:
+        writer.finish("failed", "interrupted by the user",
+                      dict(wall_time_s=time.time() - started))
+        raise
+    except Exception as exc:  # a solver bug: record it, never leave a "running" summary
+        writer.log(traceback.format_exc())
+        writer.finish("failed", f"internal error: {type(exc).__name__}: {exc}",
+                      dict(wall_time_s=time.time() - started))
+        raise
+    extra = dict(extra)
+    extra["wall_time_s"] = time.time() - started
+    summary = writer.finish("completed", "", extra)
+    return EXIT_OK, summary
