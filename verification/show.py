@@ -26,7 +26,12 @@ def solver_discretisation(name: str, function: str, problem: dict):
     func = getattr(module, function, None)
     if func is None:
         return None, f"{name}: no {function}() yet"
-    return func(problem), None
+    result = func(problem)
+    if name == "sph" and not isinstance(result, dict):
+        result = {"workpiece": np.asarray(result)}
+    if name == "fem" and isinstance(result, dict):
+        result = (result["points"], result["cells"])
+    return result, None
 
 
 def draw_case(case: Case, out: Path) -> list[str]:
