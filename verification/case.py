@@ -35,14 +35,19 @@ def find_case_file(name_or_path: str) -> Path:
     raise CaseError(str(name_or_path), "", f"no such case file (shipped cases: {known})")
 
 
+REMOVE = object()  # `--set key=` with nothing after '=' removes the key
+
+
 def parse_override(text: str) -> tuple[list[str], object]:
-    """`a.b.c=value` with a TOML value; a bare word is taken as a string."""
+    """`a.b.c=value` with a TOML value; a bare word is taken as a string; `a.b.c=` removes."""
     if "=" not in text:
         raise CaseError("--set", text, "must look like key.path=value", show_value=False)
     path, raw = text.split("=", 1)
     keys = [k.strip() for k in path.strip().split(".")]
     if not all(keys):
         raise CaseError("--set", path, "key path has an empty part", show_value=False)
+    if not raw.strip():
+        return keys, REMOVE
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
@@ -71,7 +76,10 @@ def apply_override(raw: dict, keys: list[str], value) -> None:
     if isinstance(node, list):
         raise CaseError("--set", ".".join(keys), "name an item of the array first, e.g. "
                         "dies.upper.velocity", show_value=False)
-    node[keys[-1]] = value
+    if value is REMOVE:
+        node.pop(keys[-1], None)
+    else:
+        node[keys[-1]] = value
 
 
 def read_toml(path: Path) -> dict:

@@ -7,6 +7,8 @@ creates the run directory, so bad input never leaves partial output that looks l
 from __future__ import annotations
 
 import importlib
+import os
+import shutil
 import time
 import traceback
 from pathlib import Path
@@ -45,6 +47,33 @@ def check_problem(case: Case, solver: str) -> dict:
     return problem
 
 
+MIN_FREE_BYTES = 64 * 2**20
+
+
+class OutputError(CaseError):
+    """The run directory cannot be written: found at start, before any solver work."""
+
+
+def preflight_output(out: Path) -> None:
+    """Fail at start, with one line, when the run directory cannot be written or the disk is
+    (nearly) full, rather than with a traceback halfway through a run."""
+    out = Path(out)
+    parent = out.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        probe = parent / f".write_probe_{os.getpid()}"
+        probe.write_bytes(b"probe")
+        probe.unlink()
+    except OSError as exc:
+        raise OutputError(str(out), "--out", f"cannot write the run directory here "
+                          f"({exc.strerror or exc})", show_value=False) from None
+    free = shutil.disk_usage(parent).free
+    if free < MIN_FREE_BYTES:
+        raise OutputError(str(out), "--out", f"only {free / 2**20:.1f} MiB free on this disk; a "
+                          f"run needs at least {MIN_FREE_BYTES / 2**20:.0f} MiB",
+                          show_value=False)
+
+
 def run_case(case: Case, solver: str, out: Path | None = None, quiet: bool = False
              ) -> tuple[int, dict]:
     """Run `case` with `solver` into `out`; returns (exit code, summary).
@@ -52,8 +81,9 @@ def run_case(case: Case, solver: str, out: Path | None = None, quiet: bool = Fal
     Raises CaseError (exit 2) before any output exists when the input is invalid.
     """
     module = solver_module(solver)
-    problem = check_problem(case, solver)
     out = Path(out) if out is not None else default_run_dir(case, solver)
+    preflight_output(out)
+    problem = check_problem(case, solver)
     writer = RunWriter(out, solver, case.resolved_toml(), quiet=quiet)
     writer.target = problem["loading"]["reduction"]
     started = time.time()
