@@ -1,0 +1,286 @@
+"""Comparison metrics, computed from run directories alone (history, markers, fields).
+
+Every metric names its norm: `max_abs` (largest absolute difference), `rel_l2` (L2 norm of the
+difference over L2 norm of the reference, on a uniform grid), `hausdorff` (symmetric Hausdorff
+distance between outlines).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from matplotlib.path import Path as MplPath
+from scipy.spatial import cKDTree
+from scipy.spatial.distance import directed_hausdorff
+
+
+@dataclass
+class Run:
+    """One finished run directory, read lazily."""
+
+    directory: Path
+
+    @cached_property
+    def summary(self) -> dict:
+        return json.loads((self.directory / "summary.json").read_text())
+
+    @cached_property
+    def case(self) -> dict:
+        return tomllib.loads((self.directory / "resolved_case.toml").read_text())
+
+    @cached_property
+    def history(self) -> pd.DataFrame:
+        return pd.read_csv(self.directory / "history.csv")
+
+    @cached_property
+    def markers(self) -> pd.DataFrame | None:
+        path = self.directory / "markers.csv"
+        return pd.read_csv(path) if path.exists() else None
+
+    @property
+    def solver(self) -> str:
+        return self.summary["solver"]
+
+    @property
+    def completed(self) -> bool:
+        return self.summary.get("status") == "completed"
+
+    @property
+    def spacing(self) -> float:
+        return self.case["sph"]["spacing"] if self.solver == "sph" else self.case["fem"][
+            "mesh_size"]
+
+    def snapshot(self, reduction: float):
+        """The snapshot nearest `reduction`: (reduction, meshio.Mesh)."""
+        import meshio
+
+        snaps = self.summary.get("snapshots", [])
+        if not snaps:
+            raise ValueError(f"{self.directory}: no snapshots")
+        best = min(snaps, key=lambda s: abs(s["reduction"] - reduction))
+        return best["reduction"], meshio.read(self.directory / best["file"])
+
+
+# --------------------------------------------------------------------------- curves
+
+
+def common_reductions(a: pd.DataFrame, b: pd.DataFrame, start: float = 0.0, n: int = 200):
+    lo = max(start, a["reduction"].min(), b["reduction"].min())
+    hi = min(a["reduction"].max(), b["reduction"].max())
+    return np.linspace(lo, hi, n) if hi > lo else np.array([])
+
+
+def curve_difference(test: pd.DataFrame, ref: pd.DataFrame, column: str, start: float = 0.0,
+                     relative: bool = False, scale: float = 1.0) -> dict:
+    """test - ref of one history column on common reductions; max_abs and rel_l2 norms."""
+    r = common_reductions(test, ref, start)
+    if not len(r):
+        return dict(max_abs=math.nan, rel_l2=math.nan, reduction=r, difference=r)
+    a = np.interp(r, test["reduction"], test[column])
+    b = np.interp(r, ref["reduction"], ref[column])
+    diff = a - b
+    if relative:
+        diff = diff / np.maximum(np.abs(b), 1e-300)
+    diff = diff / scale
+    rel_l2 = float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-300))
+    return dict(max_abs=float(np.abs(diff).max()), rel_l2=rel_l2, reduction=r, difference=diff)
+
+
+def marker_displacements(run: Run) -> pd.DataFrame | None:
+    """Per marker: reduction, ux, uy (displacement from the first row)."""
+    m = run.markers
+    if m is None or not len(m):
+        return None
+    first = m[m["time"] == m["time"].min()].set_index("marker")[["x", "y"]]
+    out = m.copy()
+    out["ux"] = out["x"] - first.loc[out["marker"], "x"].to_numpy()
+    out["uy"] = out["y"] - first.loc[out["marker"], "y"].to_numpy()
+    return out
+
+
+def bulge_difference(test: Run, ref: Run, h0: float) -> dict:
+    """Width, height and marker displacements, test - ref, as fractions of h0 (max_abs)."""
+    result = {}
+    for column in ("width", "height"):
+        result[column] = curve_difference(test.history, ref.history, column, scale=h0)
+    mt, mr = marker_displacements(test), marker_displacements(ref)
+    if mt is not None and mr is not None:
+        for marker in sorted(set(mt["marker"]) & set(mr["marker"])):
+            a, b = mt[mt["marker"] == marker], mr[mr["marker"] == marker]
+            for comp in ("ux", "uy"):
+                result[f"marker{marker}_{comp}"] = curve_difference(a, b, comp, scale=h0)
+    result["max_abs"] = max(v["max_abs"] for v in result.values() if isinstance(v, dict)
+                            and math.isfinite(v["max_abs"])) if result else math.nan
+    return result
+
+
+# --------------------------------------------------------------------------- fields
+
+
+def cubic_spline_2d(q: np.ndarray, h: float) -> np.ndarray:
+    """Cubic B-spline kernel (support 2h, 2D normalisation 10 / (7 pi h^2)), for
+    post-processing only; the solvers carry their own."""
+    w = np.zeros_like(q)
+    a = q < 1
+    w[a] = 1 - 1.5 * q[a] ** 2 + 0.75 * q[a] ** 3
+    b = (q >= 1) & (q < 2)
+    w[b] = 0.25 * (2 - q[b]) ** 3
+    return w * 10.0 / (7.0 * math.pi * h * h)
+
+
+@dataclass
+class FieldSampler:
+    """Sample a snapshot's point field at arbitrary points, and tell which points are inside
+    the body. Particles: Shepard-normalised kernel sums; mesh: linear interpolation on the
+    (sub-)triangulation."""
+
+    points: np.ndarray
+    data: dict
+    triangles: np.ndarray | None
+    spacing: float
+
+    @classmethod
+    def from_mesh(cls, mesh, spacing: float) -> FieldSampler:
+        pts = np.asarray(mesh.points)[:, :2]
+        cells = mesh.cells_dict
+        tri = None
+        if "triangle6" in cells:
+            t = cells["triangle6"]
+            # corner 0,1,2 and mid-side 3 (0-1), 4 (1-2), 5 (2-0): four linear sub-triangles
+            tri = np.vstack([t[:, [0, 3, 5]], t[:, [3, 1, 4]], t[:, [5, 4, 2]], t[:, [3, 4, 5]]])
+        elif "triangle" in cells:
+            tri = cells["triangle"]
+        return cls(pts, {k: np.asarray(v) for k, v in mesh.point_data.items()}, tri, spacing)
+
+    @cached_property
+    def smoothing(self) -> float:
+        return 1.3 * self.spacing
+
+    @cached_property
+    def volumes(self) -> np.ndarray:
+        if "volume" in self.data:
+            return np.asarray(self.data["volume"], dtype=float)
+        return np.full(len(self.points), self.spacing**2)
+
+    def _kernel_sums(self, where: np.ndarray, value: np.ndarray | None):
+        h = self.smoothing
+        tree = cKDTree(self.points)
+        grid_tree = cKDTree(where)
+        pairs = grid_tree.sparse_distance_matrix(tree, 2 * h, output_type="coo_matrix")
+        w = cubic_spline_2d(pairs.data / h, h) * self.volumes[pairs.col]
+        colour = np.bincount(pairs.row, weights=w, minlength=len(where))
+        if value is None:
+            return colour, None
+        num = np.bincount(pairs.row, weights=w * value[pairs.col], minlength=len(where))
+        return colour, num
+
+    def inside(self, where: np.ndarray) -> np.ndarray:
+        if self.triangles is None:
+            colour, _ = self._kernel_sums(where, None)
+            return colour >= 0.5
+        return MplPath(self.outline(), closed=True).contains_points(where)
+
+    def sample(self, name: str, where: np.ndarray) -> np.ndarray:
+        value = np.asarray(self.data[name], dtype=float)
+        if self.triangles is None:
+            colour, num = self._kernel_sums(where, value)
+            return num / np.maximum(colour, 1e-300)
+        import matplotlib.tri as mtri
+
+        triangulation = mtri.Triangulation(self.points[:, 0], self.points[:, 1], self.triangles)
+        out = mtri.LinearTriInterpolator(triangulation, value)(where[:, 0], where[:, 1])
+        return np.ma.filled(out, np.nan)
+
+    def outline(self) -> np.ndarray:
+        """The body's outline as a closed polygon (largest loop)."""
+        if self.triangles is not None:
+            return mesh_boundary_loop(self.points, self.triangles)
+        return particle_outline(self)
+
+
+def mesh_boundary_loop(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Edges used by one triangle only, chained into the longest closed loop."""
+    edges = np.vstack([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    key = np.sort(edges, axis=1)
+    _, index, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
+    boundary = edges[index[counts == 1]]
+    nxt = {int(a): int(b) for a, b in boundary}
+    loops, seen = [], set()
+    for start in nxt:
+        if start in seen:
+            continue
+        loop, node = [], start
+        while node not in seen and node in nxt:
+            seen.add(node)
+            loop.append(node)
+            node = nxt[node]
+        loops.append(loop)
+    best = max(loops, key=len)
+    return points[best]
+
+
+def particle_outline(sampler: FieldSampler) -> np.ndarray:
+    """The 0.5 level of the SPH colour function: half a spacing beyond the outer particles."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    step = sampler.spacing / 4
+    lo = sampler.points.min(axis=0) - 3 * sampler.smoothing
+    hi = sampler.points.max(axis=0) + 3 * sampler.smoothing
+    xs = np.arange(lo[0], hi[0] + step, step)
+    ys = np.arange(lo[1], hi[1] + step, step)
+    gx, gy = np.meshgrid(xs, ys)
+    colour, _ = sampler._kernel_sums(np.column_stack([gx.ravel(), gy.ravel()]), None)
+    fig = plt.figure()
+    contour = plt.contour(gx, gy, colour.reshape(gx.shape), levels=[0.5])
+    segments = contour.allsegs[0]
+    plt.close(fig)
+    return max(segments, key=len)
+
+
+def outline_distance(a: np.ndarray, b: np.ndarray) -> dict:
+    """Symmetric Hausdorff and mean nearest distances between two closed outlines (m)."""
+    a, b = densify(a), densify(b)
+    hausdorff = max(directed_hausdorff(a, b)[0], directed_hausdorff(b, a)[0])
+    mean = 0.5 * (cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean())
+    return dict(hausdorff=float(hausdorff), mean=float(mean))
+
+
+def densify(polygon: np.ndarray, pieces: int = 8) -> np.ndarray:
+    closed = np.vstack([polygon, polygon[:1]])
+    t = np.linspace(0, 1, pieces, endpoint=False)
+    return (closed[:-1, None, :] + t[None, :, None] * np.diff(closed, axis=0)[:, None, :]
+            ).reshape(-1, 2)
+
+
+def field_difference(test: FieldSampler, ref: FieldSampler, name: str = "eqps",
+                     step: float | None = None) -> dict:
+    """test - ref of a point field on a uniform grid over the region inside both bodies."""
+    step = step or 0.5 * min(test.spacing, ref.spacing)
+    lo = np.maximum(test.points.min(axis=0), ref.points.min(axis=0))
+    hi = np.minimum(test.points.max(axis=0), ref.points.max(axis=0))
+    xs = np.arange(lo[0], hi[0] + step / 2, step)
+    ys = np.arange(lo[1], hi[1] + step / 2, step)
+    gx, gy = np.meshgrid(xs, ys)
+    where = np.column_stack([gx.ravel(), gy.ravel()])
+    mask = test.inside(where) & ref.inside(where)
+    a = np.full(len(where), np.nan)
+    b = np.full(len(where), np.nan)
+    a[mask] = test.sample(name, where[mask])
+    b[mask] = ref.sample(name, where[mask])
+    ok = mask & np.isfinite(a) & np.isfinite(b)
+    diff = a - b
+    rel_l2 = float(np.linalg.norm(diff[ok]) / max(np.linalg.norm(b[ok]), 1e-300))
+    return dict(rel_l2=rel_l2, max_abs=float(np.abs(diff[ok]).max()) if ok.any() else math.nan,
+                ref_max=float(np.abs(b[ok]).max()) if ok.any() else math.nan,
+                grid_x=xs, grid_y=ys, test=a.reshape(gx.shape), ref=b.reshape(gx.shape),
+                points=int(ok.sum()))

@@ -1,0 +1,149 @@
+"""Run many (case, solver, overrides) combinations, cached, through dask.distributed.
+
+A run is cached under a hash of its resolved case, its solver and the code version (the
+source of that solver and of the harness that feeds it), so a second `verify` skips finished
+runs and an interrupted one starts again only what had not finished.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+HARNESS_FILES = ["case.py", "geometry.py", "schema.py", "rundir.py", "harness.py"]
+SOLVER_DIRS = {"sph": "sph", "fem": "fem_reference"}
+FINISHED = ("completed", "failed", "refused")
+
+
+def code_version(solver: str) -> str:
+    """Content hash of the solver package and the harness files a run depends on."""
+    digest = hashlib.sha256()
+    files = sorted((ROOT / SOLVER_DIRS[solver]).rglob("*.py"))
+    files += [ROOT / "verification" / name for name in HARNESS_FILES]
+    for path in files:
+        digest.update(str(path.relative_to(ROOT)).encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run: a case, a solver, overrides, and a label saying what it is for."""
+
+    case: str
+    solver: str
+    sets: tuple = ()
+    label: str = "default"
+    study: str = "default"  # "default" | "coarse" | "ladder" | "stability"
+    meta: tuple = field(default=(), compare=False)
+
+    def key(self, root: Path) -> str:
+        from .case import load_case
+
+        resolved = load_case(self.case, list(self.sets)).resolved_toml()
+        digest = hashlib.sha256(
+            f"{self.solver}\n{code_version(self.solver)}\n{resolved}".encode())
+        return digest.hexdigest()[:12]
+
+    def directory(self, root: Path) -> Path:
+        return Path(root) / self.case / self.solver / f"{self.label}-{self.key(root)}"
+
+
+def read_summary(directory: Path) -> dict | None:
+    try:
+        return json.loads((Path(directory) / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def execute(spec: RunSpec, directory: str) -> dict:
+    """Run one spec into `directory` (in a dask worker); returns its summary.
+
+    Input the harness refuses (e.g. a time step above the stability bound) is a result too:
+    the summary says "refused" with the message, and no solver output is written.
+    """
+    from .case import load_case
+    from .harness import run_case
+    from .rundir import atomic_write
+    from .schema import CaseError
+
+    directory = Path(directory)
+    try:
+        case = load_case(spec.case, list(spec.sets))
+        code, summary = run_case(case, spec.solver, directory, quiet=True)
+    except CaseError as exc:
+        directory.mkdir(parents=True, exist_ok=True)
+        summary = dict(status="refused", reason=str(exc), solver=spec.solver)
+        atomic_write(directory / "summary.json", json.dumps(summary, indent=2) + "\n")
+    summary["code_version"] = code_version(spec.solver)
+    return summary
+
+
+def run_all(specs: list[RunSpec], root: Path, scheduler: str | None = None,
+            workers: int | None = None, progress: bool = True) -> dict[RunSpec, dict]:
+    """Run every spec not already finished under `root`; returns spec -> summary."""
+    root = Path(root)
+    results, todo = {}, []
+    for spec in dict.fromkeys(specs):
+        directory = spec.directory(root)
+        summary = read_summary(directory)
+        if summary and summary.get("status") in FINISHED:
+            results[spec] = summary
+        else:
+            todo.append((spec, directory))
+    if progress:
+        print(f"verify: {len(results)} runs cached, {len(todo)} to run", file=sys.stderr)
+    if not todo:
+        return results
+    from dask.distributed import Client, LocalCluster, as_completed
+    from tqdm import tqdm
+
+    if scheduler:
+        client = Client(scheduler)
+        cluster = None
+    else:
+        n = workers or min(len(todo), os.cpu_count() or 1)
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                               dashboard_address=None, silence_logs=40)
+        client = Client(cluster)
+    try:
+        futures = {}
+        # Longest first, so the last worker does not start the biggest job at the end.
+        todo.sort(key=lambda item: -expected_cost(item[0]))
+        for spec, directory in todo:
+            future = client.submit(execute, spec, str(directory), key=f"run-{directory.name}",
+                                   pure=False)
+            futures[future] = spec
+        started = time.time()
+        bar = tqdm(total=len(futures), desc="runs", unit="run", file=sys.stderr,
+                   disable=not progress, dynamic_ncols=True)
+        for future in as_completed(futures):
+            spec = futures[future]
+            try:
+                results[spec] = future.result()
+            except Exception as exc:  # a solver crash is reported, the sweep goes on
+                results[spec] = dict(status="error", reason=f"{type(exc).__name__}: {exc}")
+            bar.set_postfix_str(f"{spec.case}/{spec.solver}/{spec.label}: "
+                                f"{results[spec].get('status')}", refresh=False)
+            bar.update(1)
+        bar.close()
+        if progress:
+            print(f"verify: ran {len(futures)} in {time.time() - started:.0f} s",
+                  file=sys.stderr)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    return results
+
+
+def expected_cost(spec: RunSpec) -> float:
+    """Relative cost guess for scheduling: finer resolution and deeper reduction cost more."""
+    scale = dict(spec.meta).get("scale", 1.0)
+    return (1.0 / scale) ** 3 if spec.solver == "sph" else (1.0 / scale) ** 2.5
