@@ -40,6 +40,17 @@ def build_parser() -> argparse.ArgumentParser:
     verify.add_argument("--quick", action="store_true", help="reduced set, coarse resolution")
     verify.add_argument("--set", dest="sets", metavar="K=V", action="append", default=[],
                         help="override applied to every run (repeatable)")
+    verify.add_argument("--scheduler", metavar="ADDRESS",
+                        help="send the runs to an existing Dask cluster instead of a local one")
+    verify.add_argument("--workers", type=int, help="local Dask workers (default: cores)")
+    verify.add_argument("--root", type=Path, default=Path("runs") / "verify",
+                        help="where runs are cached (default runs/verify)")
+
+    report = sub.add_parser("report", help="rebuild the reports from the run directories",
+                            epilog=EPILOG)
+    report.add_argument("--root", type=Path, default=Path("runs") / "verify")
+    report.add_argument("--allow-stale", action="store_true",
+                        help="compare runs made by another code version anyway")
 
     show = sub.add_parser("show", help="draw a case's geometry to scale", epilog=EPILOG,
                           description="Draw the workpiece outline and die profiles to scale, "
@@ -95,7 +106,12 @@ def dispatch(args) -> int:
     if args.command == "verify":
         from .verify import verify
 
-        return verify(args.cases, quick=args.quick, sets=args.sets)
+        return verify(args.cases, quick=args.quick, sets=args.sets, scheduler=args.scheduler,
+                      root=args.root, workers=args.workers)
+    if args.command == "report":
+        from .verify import write_reports
+
+        return write_reports(args.root, allow_stale=args.allow_stale)
     raise AssertionError(args.command)
 
 

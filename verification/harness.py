@@ -15,6 +15,7 @@ from pathlib import Path
 
 from .case import Case
 from .rundir import RunWriter
+from .runner import code_version
 from .schema import CaseError
 
 SOLVER_PACKAGES = {"sph": "sph", "fem": "fem_reference"}
@@ -91,7 +92,8 @@ def run_case(case: Case, solver: str, out: Path | None = None, quiet: bool = Fal
         extra = module.run(problem, writer) or {}
     except module.PhysicalFailure as exc:
         writer.log(f"FAILED: {exc}")
-        summary = writer.finish("failed", str(exc), dict(wall_time_s=time.time() - started))
+        summary = writer.finish("failed", str(exc), dict(wall_time_s=time.time() - started,
+                                                        code_version=code_version(solver)))
         return EXIT_FAILED, summary
     except KeyboardInterrupt:
         writer.finish("failed", "interrupted by the user",
@@ -104,5 +106,6 @@ def run_case(case: Case, solver: str, out: Path | None = None, quiet: bool = Fal
         raise
     extra = dict(extra)
     extra["wall_time_s"] = time.time() - started
+    extra["code_version"] = code_version(solver)
     summary = writer.finish("completed", "", extra)
     return EXIT_OK, summary

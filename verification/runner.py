@@ -81,7 +81,7 @@ def execute(spec: RunSpec, directory: str) -> dict:
         directory.mkdir(parents=True, exist_ok=True)
         summary = dict(status="refused", reason=str(exc), solver=spec.solver)
         atomic_write(directory / "summary.json", json.dumps(summary, indent=2) + "\n")
-    summary["code_version"] = code_version(spec.solver)
+    summary.setdefault("code_version", code_version(spec.solver))
     return summary
 
 

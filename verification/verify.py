@@ -1,11 +1,50 @@
-"""`verify`: run both solvers on each case and compare (filled in by the harness issue)."""
+"""`verify`: run both solvers on each case (cached, through dask), then write the reports."""
 
 from __future__ import annotations
 
 import sys
+from pathlib import Path
+
+from .case import CASES_DIR
+from .studies import specs_for
+
+RUN_ROOT = Path("runs") / "verify"
+REPORTS = Path("reports")
 
 
-def verify(cases, quick: bool = False, sets=()) -> int:
-    print("verify: the comparison harness is not built yet (issue 7); "
-          "use `python -m verification run CASE --solver sph|fem`", file=sys.stderr)
-    return 1
+def shipped_cases() -> list[str]:
+    return sorted(p.stem for p in CASES_DIR.glob("*.toml"))
+
+
+def verify(cases, quick: bool = False, sets=(), scheduler: str | None = None,
+           root: Path = RUN_ROOT, reports: Path = REPORTS, workers: int | None = None) -> int:
+    from . import report
+    from .runner import run_all
+
+    names = list(cases) or shipped_cases()
+    specs = [spec for name in names for spec in specs_for(name, quick, sets)]
+    results = run_all(specs, root, scheduler=scheduler, workers=workers)
+    entries = [dict(case=s.case, solver=s.solver, label=s.label, study=s.study,
+                    sets=list(s.sets), meta=[list(m) for m in s.meta],
+                    directory=str(s.directory(root)), status=results[s].get("status"))
+               for s in specs]
+    report.write_index(root, entries)
+    return write_reports(root, reports)
+
+
+def write_reports(root: Path = RUN_ROOT, reports: Path = REPORTS, allow_stale=False) -> int:
+    from . import report
+
+    try:
+        checks = report.build(root, reports, allow_stale=allow_stale)
+    except (report.StaleRunError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    failed = [c for c in checks if not c.passed]
+    width = max((len(c.name) for c in checks), default=10)
+    for c in checks:
+        print(f"{'pass' if c.passed else 'FAIL'}  {c.case:<24} {c.name:<{width}} "
+              f"{c.measured:10.4g} <= {c.tolerance:<8.4g} ({c.norm})")
+    print(f"{len(checks) - len(failed)} of {len(checks)} checks pass; report: "
+          f"{reports / 'index.html'}")
+    return 1 if failed else 0

@@ -1,0 +1,541 @@
+"""Reports rebuilt from run directories alone: `reports/<case>/index.html` and
+`reports/index.html`. A changed plot never means rerunning a solver."""
+
+from __future__ import annotations
+
+import html
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from . import metrics  # noqa: E402
+from .runner import code_version  # noqa: E402
+
+INDEX = "index.json"
+
+
+@dataclass
+class Check:
+    case: str
+    name: str
+    norm: str
+    tolerance: float
+    measured: float
+    note: str = ""
+
+    @property
+    def passed(self) -> bool:
+        return bool(math.isfinite(self.measured) and self.measured <= self.tolerance)
+
+
+@dataclass
+class CaseReport:
+    name: str
+    checks: list = field(default_factory=list)
+    sections: list = field(default_factory=list)  # (title, html)
+    tables: dict = field(default_factory=dict)
+
+
+class StaleRunError(RuntimeError):
+    pass
+
+
+def load_index(root: Path) -> list[dict]:
+    path = Path(root) / INDEX
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no run index; run `python -m verification verify` first")
+    return json.loads(path.read_text())
+
+
+def write_index(root: Path, entries: list[dict]) -> None:
+    from .rundir import atomic_write
+
+    Path(root).mkdir(parents=True, exist_ok=True)
+    atomic_write(Path(root) / INDEX, json.dumps(entries, indent=1) + "\n")
+
+
+def runs_of(entries, case, study=None, label=None, solver=None):
+    out = []
+    for e in entries:
+        if e["case"] != case or (study and e["study"] != study) or (
+                label and e["label"] != label) or (solver and e["solver"] != solver):
+            continue
+        run = metrics.Run(Path(e["directory"]))
+        if not (run.directory / "summary.json").exists():
+            continue
+        out.append((e, run))
+    return out
+
+
+def check_versions(entries, allow_stale: bool) -> None:
+    current = {s: code_version(s) for s in ("sph", "fem")}
+    stale = []
+    for e in entries:
+        run = metrics.Run(Path(e["directory"]))
+        try:
+            version = run.summary.get("code_version")
+        except (OSError, ValueError):
+            continue
+        if version and version != current[e["solver"]]:
+            stale.append(str(run.directory))
+    if stale and not allow_stale:
+        raise StaleRunError(
+            f"{len(stale)} runs were made by another code version than the current one "
+            f"(first: {stale[0]}); rerun `verify`, or pass --allow-stale to compare them anyway")
+
+
+# --------------------------------------------------------------------------- building
+
+
+def build(root: Path, reports: Path, allow_stale: bool = False) -> list[Check]:
+    root, reports = Path(root), Path(reports)
+    entries = load_index(root)
+    check_versions(entries, allow_stale)
+    cases = sorted({e["case"] for e in entries})
+    all_checks = []
+    case_reports = []
+    for case in cases:
+        out = reports / case
+        out.mkdir(parents=True, exist_ok=True)
+        report = CaseReport(case)
+        for study in ("default", "coarse"):
+            pair = pair_of(entries, case, study)
+            if pair:
+                compare_pair(report, pair, study, out)
+        ladder_section(report, entries, case, out)
+        stability_section(report, entries, case)
+        write_case_html(report, out)
+        all_checks += report.checks
+        case_reports.append(report)
+    write_summary_html(case_reports, reports)
+    return all_checks
+
+
+def pair_of(entries, case, study):
+    label = "default" if study == "default" else "coarse"
+    sph = runs_of(entries, case, label=label, solver="sph")
+    fem = runs_of(entries, case, label=label, solver="fem")
+    if not sph or not fem:
+        return None
+    return sph[0][1], fem[0][1]
+
+
+def compare_pair(report: CaseReport, pair, study: str, out: Path) -> None:
+    sph, fem = pair
+    case = sph.case
+    compare = case["compare"]
+    h0 = sph_h0(sph)
+    prefix = "" if study == "default" else "coarse_"
+    tol = (lambda key: compare[f"coarse_{key}"]) if study == "coarse" else (
+        lambda key: compare[key])
+    tag = f"[{study}]"
+    rows = []
+    status = {r.solver: r.summary.get("status") for r in pair}
+    for run in pair:
+        rows.append(dict(solver=run.solver, status=status[run.solver],
+                         reason=run.summary.get("reason", ""),
+                         resolution=run.spacing,
+                         size=run.summary.get("n_particles") or run.summary.get("n_nodes"),
+                         wall_time_s=run.summary.get("wall_time_s"),
+                         reduction_reached=float(run.history["reduction"].max())
+                         if run.completed or len(run.history) else math.nan,
+                         max_energy_error=float(np.abs(run.history["energy_error"]).max())
+                         if len(run.history) else math.nan,
+                         area_drift=area_drift(run)))
+    table = pd.DataFrame(rows)
+    report.tables[f"{prefix}runs"] = table
+    html_parts = [f"<p>Both solvers at the {study} resolution.</p>", table_html(table)]
+    if not all(r.completed for r in pair):
+        for run in pair:
+            if not run.completed:
+                report.checks.append(Check(report.name, f"{tag} {run.solver} completes", "status",
+                                           0.0, math.inf, run.summary.get("reason", "")))
+        report.sections.append((f"Comparison ({study})", "".join(html_parts)))
+        return
+    target = case["loading"]["reduction"]
+    if compare["require_target"]:
+        for run in pair:
+            short = max(0.0, target - float(run.history["reduction"].max()))
+            report.checks.append(Check(report.name, f"{tag} {run.solver} reaches {target:g}",
+                                       "target - reached", 1e-3, short))
+    bulge = metrics.bulge_difference(sph, fem, h0)
+    report.checks.append(Check(report.name, f"{tag} bulge SPH - FEM", "max_abs / h0",
+                               tol("bulge_tolerance"), bulge["max_abs"]))
+    start = compare["force_from_reduction"]
+    force = metrics.curve_difference(sph.history, fem.history, "force", start=start,
+                                     relative=True)
+    report.checks.append(Check(report.name, f"{tag} force SPH vs FEM beyond {start:g}",
+                               "max_abs relative", tol("force_tolerance"), force["max_abs"]))
+    if compare["exact"] == "homogeneous_compression":
+        for run in pair:
+            err = exact_force_error(run, start)
+            key = f"{run.solver}_exact_force_tolerance"
+            report.checks.append(Check(report.name, f"{tag} {run.solver} force vs exact",
+                                       "max_abs relative", compare[key], err))
+    figure_curves(sph, fem, h0, out / f"{prefix}curves.png", exact=compare["exact"])
+    html_parts.append(f'<img src="{prefix}curves.png" width="100%">')
+    # fields at each snapshot
+    field_rows = []
+    for snap in sph.summary.get("snapshots", []):
+        r = snap["reduction"]
+        if r <= 0:
+            continue
+        try:
+            diff, outlines = snapshot_difference(sph, fem, r)
+        except ValueError:
+            continue
+        field_rows.append(dict(reduction=r, eqps_rel_l2=diff["rel_l2"],
+                               eqps_max_abs=diff["max_abs"], fem_eqps_max=diff["ref_max"],
+                               hausdorff_spacings=outlines["hausdorff"] / sph.spacing,
+                               mean_distance_spacings=outlines["mean"] / sph.spacing))
+        name = f"{prefix}fields_{r:.2f}.png"
+        figure_fields(sph, fem, r, diff, outlines, out / name)
+        html_parts.append(f'<h4>reduction {r:.2f}</h4><img src="{name}" width="100%">')
+    if field_rows:
+        fields = pd.DataFrame(field_rows)
+        report.tables[f"{prefix}fields"] = fields
+        html_parts.insert(2, table_html(fields))
+        report.checks.append(Check(report.name, f"{tag} eqps field SPH vs FEM, worst snapshot",
+                                   "rel_l2", tol("eqps_l2_tolerance"),
+                                   float(fields["eqps_rel_l2"].max())))
+        report.checks.append(Check(report.name, f"{tag} outline, final snapshot",
+                                   "hausdorff / spacing", tol("hausdorff_tolerance"),
+                                   float(fields["hausdorff_spacings"].iloc[-1])))
+    report.sections.append((f"Comparison ({study})", "".join(html_parts)))
+
+
+def sph_h0(run) -> float:
+    return float(run.history["height"].iloc[0])
+
+
+def area_drift(run) -> float:
+    h = run.history
+    if not len(h):
+        return math.nan
+    return float(h["area"].iloc[-1] / h["area"].iloc[0] - 1.0)
+
+
+def exact_force_error(run, start: float) -> float:
+    from .case import load_case  # noqa: F401  (resolved case read from the run dir)
+    from .exact import homogeneous_compression
+
+    case = run.case
+    material = dict(case["materials"][case["workpiece"]["material"]])
+    h = run.history[run.history["reduction"] >= start]
+    h0 = case["workpiece"]["height"]
+    w0 = case["workpiece"]["width"]
+    exact = homogeneous_compression(material, h0, w0, h["reduction"].to_numpy())
+    return float(np.max(np.abs(h["force"].to_numpy() / exact["force"] - 1.0)))
+
+
+def snapshot_difference(sph, fem, reduction):
+    rs, ms = sph.snapshot(reduction)
+    rf, mf = fem.snapshot(reduction)
+    if abs(rs - rf) > 0.01:
+        raise ValueError("no matching snapshot")
+    displaced = metrics.FieldSampler.from_mesh(ms, sph.spacing)
+    ref = metrics.FieldSampler.from_mesh(mf, fem.spacing)
+    diff = metrics.field_difference(displaced, ref, "eqps")
+    outlines = metrics.outline_distance(displaced.outline(), ref.outline())
+    outlines["sph"] = displaced.outline()
+    outlines["fem"] = ref.outline()
+    return diff, outlines
+
+
+# --------------------------------------------------------------------------- figures
+
+
+def figure_curves(sph, fem, h0, path: Path, exact: str = "none") -> None:
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8))
+    ax = axes[0, 0]
+    for run, style in ((sph, "-"), (fem, "--")):
+        ax.plot(run.history["reduction"], run.history["force"] / 1e3, style, label=run.solver)
+    if exact == "homogeneous_compression":
+        from .exact import homogeneous_compression
+
+        case = sph.case
+        material = case["materials"][case["workpiece"]["material"]]
+        r = np.linspace(0, case["loading"]["reduction"], 200)
+        ex = homogeneous_compression(material, case["workpiece"]["height"],
+                                     case["workpiece"]["width"], r)
+        ax.plot(r, ex["force"] / 1e3, "k:", label="exact")
+    ax.set(xlabel="reduction", ylabel="force [kN/m]", title="press force")
+    ax.legend()
+    ax = axes[0, 1]
+    d = metrics.curve_difference(sph.history, fem.history, "force", start=0.02, relative=True)
+    ax.plot(d["reduction"], 100 * d["difference"])
+    ax.set(xlabel="reduction", ylabel="(SPH - FEM) / FEM [%]", title="force difference")
+    ax.axhline(0, color="k", lw=0.5)
+    ax = axes[1, 0]
+    for column, colour in (("width", "tab:blue"), ("height", "tab:orange")):
+        for run, style in ((sph, "-"), (fem, "--")):
+            ax.plot(run.history["reduction"], run.history[column] / h0, style, color=colour,
+                    label=f"{column} {run.solver}")
+    ms, mf = metrics.marker_displacements(sph), metrics.marker_displacements(fem)
+    ax.set(xlabel="reduction", ylabel="extent / h0", title="bulge (paper Fig. 7)")
+    ax.legend(fontsize=7)
+    ax = axes[1, 1]
+    if ms is not None and mf is not None:
+        for k in sorted(set(ms["marker"])):
+            for comp, style in (("ux", "-"), ("uy", "--")):
+                a, b = ms[ms["marker"] == k], mf[mf["marker"] == k]
+                diff = metrics.curve_difference(a, b, comp, scale=h0)
+                ax.plot(diff["reduction"], 100 * diff["difference"], style,
+                        label=f"marker {k} {comp}")
+        ax.legend(fontsize=7)
+    ax.set(xlabel="reduction", ylabel="SPH - FEM [% h0]", title="marker displacement difference")
+    ax.axhline(0, color="k", lw=0.5)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def figure_fields(sph, fem, reduction, diff, outlines, path: Path) -> None:
+    """SPH | FEM | difference, rendered off-screen with pyvista."""
+    import pyvista as pv
+
+    rs, ms = sph.snapshot(reduction)
+    rf, mf = fem.snapshot(reduction)
+    vmax = float(np.nanmax([np.nanmax(ms.point_data["eqps"]), np.nanmax(mf.point_data["eqps"])]))
+    plotter = pv.Plotter(shape=(1, 3), off_screen=True, window_size=(1500, 450))
+    cloud = pv.PolyData(np.asarray(ms.points, dtype=float))
+    cloud["eqps"] = np.asarray(ms.point_data["eqps"])
+    plotter.subplot(0, 0)
+    plotter.add_text(f"SPH, reduction {rs:.2f}", font_size=10)
+    plotter.add_mesh(cloud, scalars="eqps", clim=(0, vmax), point_size=6,
+                     render_points_as_spheres=True, cmap="viridis")
+    plotter.view_xy()
+    plotter.subplot(0, 1)
+    plotter.add_text(f"FEM, reduction {rf:.2f}", font_size=10)
+    grid = pv.from_meshio(mf)
+    plotter.add_mesh(grid, scalars="eqps", clim=(0, vmax), cmap="viridis",
+                     show_scalar_bar=False)
+    plotter.view_xy()
+    plotter.subplot(0, 2)
+    plotter.add_text(f"SPH - FEM (rel L2 {diff['rel_l2']:.3f})", font_size=10)
+    xs, ys = diff["grid_x"], diff["grid_y"]
+    image = pv.ImageData(dimensions=(len(xs), len(ys), 1), spacing=(xs[1] - xs[0],
+                                                                    ys[1] - ys[0], 1),
+                         origin=(xs[0], ys[0], 0))
+    delta = (diff["test"] - diff["ref"]).ravel()
+    image["difference"] = delta
+    span = float(np.nanmax(np.abs(delta))) if np.isfinite(delta).any() else 1.0
+    image = image.threshold(value=(-1e30, 1e30), scalars="difference")
+    plotter.add_mesh(image, scalars="difference", clim=(-span, span), cmap="coolwarm")
+    for name, colour in (("sph", "black"), ("fem", "magenta")):
+        loop = np.vstack([outlines[name], outlines[name][:1]])
+        plotter.add_lines(np.column_stack([loop, np.zeros(len(loop))]), color=colour, width=2,
+                          connected=True)
+    plotter.view_xy()
+    plotter.screenshot(str(path))
+    plotter.close()
+
+
+def figure_error_time(table: pd.DataFrame, path: Path, error_column: str, title: str) -> None:
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for solver, marker in (("sph", "o-"), ("fem", "s--")):
+        t = table[(table["solver"] == solver) & np.isfinite(table[error_column])
+                  & (table[error_column] > 0)]
+        if not len(t):
+            continue
+        axes[0].loglog(t["wall_time_s"], t[error_column], marker, label=solver)
+        axes[1].loglog(t["resolution"], t[error_column], marker,
+                       label=f"{solver} (order {fitted_order(t, error_column):.2f})")
+    axes[0].set(xlabel="wall time [s]", ylabel=error_column, title=f"{title}: error vs run time")
+    axes[1].set(xlabel="spacing / mesh size [m]", ylabel=error_column,
+                title="observed order of convergence")
+    for ax in axes:
+        ax.legend()
+        ax.grid(True, which="both", lw=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def fitted_order(t: pd.DataFrame, column: str) -> float:
+    ok = t[np.isfinite(t[column]) & (t[column] > 0)]
+    if len(ok) < 2:
+        return math.nan
+    return float(np.polyfit(np.log(ok["resolution"]), np.log(ok[column]), 1)[0])
+
+
+# --------------------------------------------------------------------------- ladder, stability
+
+
+def ladder_section(report: CaseReport, entries, case, out: Path) -> None:
+    rungs = [(e, r) for e, r in runs_of(entries, case)
+             if e["study"] in ("ladder", "default")]
+    rungs = [(e, r) for e, r in rungs if r.summary.get("status") == "completed"]
+    fem = [(e, r) for e, r in rungs if e["solver"] == "fem"]
+    if len(rungs) < 3 or not fem:
+        return
+    finest = min(fem, key=lambda er: er[1].spacing)[1]
+    compare = finest.case["compare"]
+    start = compare["force_from_reduction"]
+    rows = []
+    for e, run in rungs:
+        row = dict(solver=run.solver, resolution=run.spacing,
+                   size=run.summary.get("n_particles") or run.summary.get("n_nodes"),
+                   wall_time_s=run.summary.get("wall_time_s"))
+        if run is finest:
+            row["force_error_vs_finest_fem"] = math.nan
+            row["width_error_vs_finest_fem"] = math.nan
+        else:
+            row["force_error_vs_finest_fem"] = metrics.curve_difference(
+                run.history, finest.history, "force", start=start)["rel_l2"]
+            row["width_error_vs_finest_fem"] = metrics.curve_difference(
+                run.history, finest.history, "width", start=start)["rel_l2"]
+        if compare["exact"] == "homogeneous_compression":
+            row["force_error_vs_exact"] = exact_force_error(run, start)
+        rows.append(row)
+    table = pd.DataFrame(rows).sort_values(["solver", "resolution"])
+    report.tables["ladder"] = table
+    column = ("force_error_vs_exact" if compare["exact"] != "none"
+              else "force_error_vs_finest_fem")
+    figure_error_time(table, out / "error_time.png", column, case)
+    orders = {s: fitted_order(table[table["solver"] == s], column) for s in ("sph", "fem")}
+    verdict = sooner(table, column)
+    text = (f"<p>Error norm: <code>{column}</code> (rel_l2 of the force curve beyond "
+            f"reduction {start:g}{'; max_abs relative error against the exact path' if 'exact' in column else ''}). "
+            f"Observed order of convergence: SPH {orders['sph']:.2f}, FEM {orders['fem']:.2f}. "
+            f"{verdict}</p>")
+    report.sections.append(("Error against run time", text + table_html(table)
+                            + '<img src="error_time.png" width="100%">'))
+
+
+def sooner(table: pd.DataFrame, column: str) -> str:
+    """Which solver reaches the best error both solvers reach, sooner."""
+    ok = table[np.isfinite(table[column])]
+    best = {}
+    for solver in ("sph", "fem"):
+        t = ok[ok["solver"] == solver]
+        if len(t):
+            best[solver] = t
+    if len(best) < 2:
+        return ""
+    level = max(best["sph"][column].min(), best["fem"][column].min())
+    times = {s: t[t[column] <= level]["wall_time_s"].min() for s, t in best.items()}
+    winner = min(times, key=times.get)
+    return (f"For an error of {level:.3g} ({column}), {winner.upper()} gets there sooner: "
+            f"{times[winner]:.1f} s against {times[[s for s in times if s != winner][0]]:.1f} s.")
+
+
+def stability_section(report: CaseReport, entries, case) -> None:
+    from .case import load_case
+    from .studies import stability_variants
+
+    runs = runs_of(entries, case, study="stability")
+    if not runs:
+        return
+    variants = {v.name: v for v, _ in stability_variants(load_case(case))}
+    rows = []
+    for e, run in runs:
+        variant = variants.get(dict(map(tuple, e.get("meta", []))).get("variant"))
+        if variant is None:
+            continue
+        s = run.summary
+        history = run.history if (run.directory / "history.csv").exists() else pd.DataFrame()
+        energy = float(np.abs(history["energy_error"]).max()) if len(history) else math.nan
+        ok = stability_verdict(variant, s, energy)
+        rows.append(dict(variant=variant.name, solver=e["solver"],
+                         description=variant.description, criterion=variant.criterion,
+                         status=s.get("status"), reason=s.get("reason", "")[:160],
+                         energy_error=energy,
+                         max_penetration=s.get("max_penetration", math.nan),
+                         area_drift=area_drift(run) if len(history) else math.nan,
+                         cutbacks=s.get("cutbacks", ""), remeshes=s.get("remeshes", ""),
+                         result="green" if ok else "red"))
+        report.checks.append(Check(case, f"[stability] {variant.name} ({e['solver']})",
+                                   variant.criterion, 0.5, 0.0 if ok else 1.0))
+    table = pd.DataFrame(rows)
+    report.tables["stability"] = table
+    report.sections.append(("Stability on stiff and extreme cases", table_html(table)))
+
+
+def stability_verdict(variant, summary: dict, energy: float) -> bool:
+    status = summary.get("status")
+    if variant.expect == "refused":
+        return status == "refused" and "bound" in summary.get("reason", "")
+    if variant.expect == "flagged":
+        return status == "completed" and summary.get("quasi_static") is False
+    if variant.name == "very_coarse":
+        return status in ("completed", "failed") and "internal error" not in summary.get(
+            "reason", "")
+    return status == "completed" and (not math.isfinite(energy) or energy <= 0.05)
+
+
+# --------------------------------------------------------------------------- html
+
+
+STYLE = """<style>body{font-family:sans-serif;max-width:1200px;margin:auto;padding:1em}
+table{border-collapse:collapse;font-size:0.85em}td,th{border:1px solid #bbb;padding:3px 6px}
+.pass{background:#c8f0c8}.fail{background:#f4c0c0}code{background:#eee}</style>"""
+
+
+def table_html(table: pd.DataFrame) -> str:
+    def colour(v):
+        return {"green": "pass", "red": "fail"}.get(v, "")
+
+    html_table = table.to_html(index=False, float_format=lambda v: f"{v:.4g}", na_rep="",
+                               border=0, escape=True)
+    for word in ("green", "red"):
+        html_table = html_table.replace(f"<td>{word}</td>",
+                                        f'<td class="{colour(word)}">{word}</td>')
+    return html_table
+
+
+def checks_html(checks) -> str:
+    rows = "".join(
+        f'<tr class="{"pass" if c.passed else "fail"}"><td>{html.escape(c.case)}</td>'
+        f"<td>{html.escape(c.name)}</td><td>{html.escape(c.norm)}</td><td>{c.tolerance:.4g}</td>"
+        f"<td>{c.measured:.4g}</td><td>{'pass' if c.passed else 'FAIL'}</td>"
+        f"<td>{html.escape(c.note)}</td></tr>" for c in checks)
+    return ("<table><tr><th>case</th><th>check</th><th>norm</th><th>tolerance</th>"
+            f"<th>measured</th><th>result</th><th>note</th></tr>{rows}</table>")
+
+
+def write_case_html(report: CaseReport, out: Path) -> None:
+    from .rundir import atomic_write
+
+    for name, table in report.tables.items():
+        atomic_write(out / f"{name}.csv", table.to_csv(index=False))
+    assumptions = case_assumptions(report.name)
+    body = [f"<h1>{html.escape(report.name)}</h1>", "<h2>Checks</h2>", checks_html(report.checks)]
+    for title, content in report.sections:
+        body.append(f"<h2>{html.escape(title)}</h2>{content}")
+    body.append("<h2>Assumptions of this case</h2><pre>" + html.escape(assumptions) + "</pre>")
+    atomic_write(out / "index.html", f"<!doctype html><meta charset=utf-8>{STYLE}"
+                 f"<title>{html.escape(report.name)}</title>" + "\n".join(body))
+
+
+def case_assumptions(name: str) -> str:
+    from .case import find_case_file
+
+    try:
+        return find_case_file(name).read_text()
+    except Exception:  # a user's case file may have moved since the run
+        return "(case file not found)"
+
+
+def write_summary_html(reports_list, reports: Path) -> None:
+    from .rundir import atomic_write
+
+    checks = [c for r in reports_list for c in r.checks]
+    failed = [c for c in checks if not c.passed]
+    links = " ".join(f'<a href="{r.name}/index.html">{r.name}</a>' for r in reports_list)
+    body = (f"<h1>SPH / FEM verification</h1><p>{len(checks) - len(failed)} of {len(checks)} "
+            f"checks pass. Cases: {links}</p>{checks_html(checks)}")
+    atomic_write(reports / "index.html",
+                 f"<!doctype html><meta charset=utf-8>{STYLE}<title>verification</title>{body}")
+    atomic_write(reports / "summary.csv", pd.DataFrame(
+        [dict(case=c.case, check=c.name, norm=c.norm, tolerance=c.tolerance,
+              measured=c.measured, passed=c.passed, note=c.note) for c in checks]
+    ).to_csv(index=False))
