@@ -311,7 +311,8 @@ def figure_fields(sph, fem, reduction, diff, outlines, path: Path) -> None:
     plotter.subplot(0, 0)
     plotter.add_text(f"SPH, reduction {rs:.2f}", font_size=10)
     plotter.add_mesh(cloud, scalars="eqps", clim=(0, vmax), point_size=6,
-                     render_points_as_spheres=True, cmap="viridis")
+                     render_points_as_spheres=True, cmap="viridis",
+                     scalar_bar_args=dict(title="eqps", fmt="%.2g", n_labels=3))
     plotter.view_xy()
     plotter.subplot(0, 1)
     plotter.add_text(f"FEM, reduction {rf:.2f}", font_size=10)
@@ -329,7 +330,8 @@ def figure_fields(sph, fem, reduction, diff, outlines, path: Path) -> None:
     image["difference"] = delta
     span = float(np.nanmax(np.abs(delta))) if np.isfinite(delta).any() else 1.0
     image = image.threshold(value=(-1e30, 1e30), scalars="difference")
-    plotter.add_mesh(image, scalars="difference", clim=(-span, span), cmap="coolwarm")
+    plotter.add_mesh(image, scalars="difference", clim=(-span, span), cmap="coolwarm",
+                     scalar_bar_args=dict(title="eqps difference", fmt="%.2g", n_labels=3))
     for name, colour in (("sph", "black"), ("fem", "magenta")):
         loop = np.vstack([outlines[name], outlines[name][:1]])
         plotter.add_lines(np.column_stack([loop, np.zeros(len(loop))]), color=colour, width=2,

@@ -126,7 +126,7 @@ class RunWriter:
     def markers(self, time_s: float, reduction: float, positions: np.ndarray) -> None:
         """Positions (n, 2) of the case's markers at this output step."""
         for k, (x, y) in enumerate(np.asarray(positions, dtype=float)):
-            self.marker_rows.append([time_s, reduction, k, x, y])
+            self.marker_rows.append([float(time_s), float(reduction), k, float(x), float(y)])
 
     def snapshot(self, reduction: float, time_s: float, points: np.ndarray, point_data: dict,
                  cells: tuple[str, np.ndarray] | None = None) -> Path:
