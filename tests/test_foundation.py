@@ -118,3 +118,27 @@ def test_run_writer_contract(tmp_path):
     assert tomllib.loads((out / "resolved_case.toml").read_text())["case"]["name"] == (
         "homogeneous_compression")
     assert not list(out.rglob(".*tmp*")), "temporary files left behind"
+
+
+def test_run_writer_resumes_exactly_from_its_checkpoint(tmp_path):
+    case = load_case("homogeneous_compression")
+    out = tmp_path / "run"
+    writer = RunWriter(out, "fem", case.resolved_toml(), quiet=True, checkpoint_interval_s=0)
+    for k in range(3):
+        writer.history(row(k))
+    assert writer.checkpoint_due()
+    writer.save_checkpoint(dict(u=np.arange(4.0) / 3, step=np.int64(3)))
+    writer.history(row(3))  # written after the checkpoint: lost with the crash
+    writer.flush()
+    resumed = RunWriter(out, "fem", case.resolved_toml(), quiet=True, resume=True)
+    state = resumed.resume_state()
+    assert np.array_equal(state["u"], np.arange(4.0) / 3) and int(state["step"]) == 3
+    assert len(pd.read_csv(out / "history.csv")) == 3
+    resumed.history(row(3))
+    resumed.finish("completed")
+    assert not (out / "checkpoint.npz").exists()
+    changed = load_case("homogeneous_compression", ["contact.friction=0.1"])
+    with pytest.raises(Exception, match="case changed"):
+        w = RunWriter(out, "fem", case.resolved_toml(), quiet=True, checkpoint_interval_s=0)
+        w.save_checkpoint(dict(a=1.0))
+        RunWriter(out, "fem", changed.resolved_toml(), quiet=True, resume=True)

@@ -32,6 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--set", dest="sets", metavar="K=V", action="append", default=[],
                      help="override a case key, e.g. --set sph.spacing=2e-3 (repeatable)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--resume", action="store_true",
+                     help="continue an interrupted run from its last checkpoint")
 
     verify = sub.add_parser("verify", help="run both solvers and write comparison reports",
                             epilog=EPILOG)
@@ -86,7 +88,8 @@ def dispatch(args) -> int:
         from .harness import run_case
 
         case = load_case(args.case, args.sets)
-        code, summary = run_case(case, args.solver, args.out, quiet=args.quiet)
+        code, summary = run_case(case, args.solver, args.out, quiet=args.quiet,
+                                 resume=args.resume)
         out = args.out or Path("runs") / case.name / args.solver
         if code == 0:
             print(f"completed: {out} ({summary['wall_time_s']:.1f} s)")

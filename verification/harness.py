@@ -9,12 +9,11 @@ from __future__ import annotations
 import importlib
 import os
 import shutil
-import time
 import traceback
 from pathlib import Path
 
 from .case import Case
-from .rundir import RunWriter
+from .rundir import ResumeError, RunWriter
 from .runner import code_version
 from .schema import CaseError
 
@@ -75,37 +74,37 @@ def preflight_output(out: Path) -> None:
                           show_value=False)
 
 
-def run_case(case: Case, solver: str, out: Path | None = None, quiet: bool = False
-             ) -> tuple[int, dict]:
+def run_case(case: Case, solver: str, out: Path | None = None, quiet: bool = False,
+             resume: bool = False) -> tuple[int, dict]:
     """Run `case` with `solver` into `out`; returns (exit code, summary).
 
-    Raises CaseError (exit 2) before any output exists when the input is invalid.
+    Raises CaseError (exit 2) before any output exists when the input is invalid. With
+    `resume`, continues from the run directory's last checkpoint.
     """
     module = solver_module(solver)
     out = Path(out) if out is not None else default_run_dir(case, solver)
     preflight_output(out)
     problem = check_problem(case, solver)
-    writer = RunWriter(out, solver, case.resolved_toml(), quiet=quiet)
+    try:
+        writer = RunWriter(out, solver, case.resolved_toml(), quiet=quiet, resume=resume)
+    except ResumeError as exc:
+        raise CaseError(str(out), "--resume", str(exc).split(": ", 1)[-1],
+                        show_value=False) from None
     writer.target = problem["loading"]["reduction"]
-    started = time.time()
+    version = dict(code_version=code_version(solver))
+    if resume:
+        writer.log("resumed from checkpoint")
     try:
         extra = module.run(problem, writer) or {}
     except module.PhysicalFailure as exc:
         writer.log(f"FAILED: {exc}")
-        summary = writer.finish("failed", str(exc), dict(wall_time_s=time.time() - started,
-                                                        code_version=code_version(solver)))
-        return EXIT_FAILED, summary
+        return EXIT_FAILED, writer.finish("failed", str(exc), version)
     except KeyboardInterrupt:
-        writer.finish("failed", "interrupted by the user",
-                      dict(wall_time_s=time.time() - started))
+        writer.finish("failed", "interrupted by the user", version)
         raise
     except Exception as exc:  # a solver bug: record it, never leave a "running" summary
         writer.log(traceback.format_exc())
-        writer.finish("failed", f"internal error: {type(exc).__name__}: {exc}",
-                      dict(wall_time_s=time.time() - started))
+        writer.finish("failed", f"internal error: {type(exc).__name__}: {exc}", version)
         raise
-    extra = dict(extra)
-    extra["wall_time_s"] = time.time() - started
-    extra["code_version"] = code_version(solver)
-    summary = writer.finish("completed", "", extra)
-    return EXIT_OK, summary
+    extra = {k: v for k, v in dict(extra).items() if k != "wall_time_s"}
+    return EXIT_OK, writer.finish("completed", "", {**extra, **version})

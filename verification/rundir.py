@@ -36,6 +36,10 @@ PACKAGES = ["numpy", "numba", "scipy", "scikit-fem", "meshio", "gmsh", "pyvista"
             "matplotlib"]
 
 
+class ResumeError(RuntimeError):
+    """A run cannot be resumed (no checkpoint, or the case changed since)."""
+
+
 def atomic_write(path: Path, data: str | bytes) -> None:
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
@@ -87,24 +91,80 @@ class RunWriter:
         No progress bar on stderr.
     """
 
-    def __init__(self, directory: Path, solver: str, resolved_case: str, quiet: bool = False):
+    def __init__(self, directory: Path, solver: str, resolved_case: str, quiet: bool = False,
+                 resume: bool = False, checkpoint_interval_s: float | None = None):
         self.directory = Path(directory)
         self.solver = solver
         self.quiet = quiet
         self.started = time.time()
         self.rows: list[dict] = []
         self.marker_rows: list[list] = []
-        self.snapshots: list[tuple[float, str]] = []
+        self.snapshots: list[tuple[float, str, float]] = []
         self.extra_columns: list[str] = []
         self.last_flush = 0.0
         self.finished = False
         self._bar = None
         self.target = None
-        if self.directory.exists():
-            shutil.rmtree(self.directory)
-        (self.directory / "fields").mkdir(parents=True)
-        atomic_write(self.directory / "resolved_case.toml", resolved_case)
+        self.elapsed_before = 0.0  # wall time spent before a resume
+        self.checkpoint_interval_s = float(
+            checkpoint_interval_s if checkpoint_interval_s is not None
+            else os.environ.get("WORKBENCH_CHECKPOINT_S", 120.0))
+        self.last_checkpoint = time.time()
+        self._solver_state = None
+        if resume:
+            self._load_checkpoint(resolved_case)
+        else:
+            if self.directory.exists():
+                shutil.rmtree(self.directory)
+            (self.directory / "fields").mkdir(parents=True)
+            atomic_write(self.directory / "resolved_case.toml", resolved_case)
         self._summary(dict(status="running", reason=""))
+
+    # ----------------------------------------------------------------- checkpoints
+    def checkpoint_due(self) -> bool:
+        """True when the last checkpoint is older than the checkpoint interval."""
+        return time.time() - self.last_checkpoint >= self.checkpoint_interval_s
+
+    def save_checkpoint(self, state: dict) -> None:
+        """Store the solver's state (flat dict of arrays and scalars) with the outputs written
+        so far, atomically; `--resume` continues from here."""
+        self.flush()
+        progress = dict(rows=self.rows, marker_rows=self.marker_rows,
+                        snapshots=self.snapshots, extra_columns=self.extra_columns,
+                        elapsed=self.elapsed_before + time.time() - self.started)
+        arrays = {f"s_{k}": np.asarray(v) for k, v in state.items()}
+        arrays["writer_progress"] = np.array(json.dumps(progress))
+        path = self.directory / "checkpoint.npz"
+        tmp = self.directory / f".checkpoint.tmp{os.getpid()}.npz"
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        self.last_checkpoint = time.time()
+
+    def resume_state(self) -> dict | None:
+        """The solver state of the checkpoint this writer resumed from, or None."""
+        return self._solver_state
+
+    def _load_checkpoint(self, resolved_case: str) -> None:
+        path = self.directory / "checkpoint.npz"
+        if not path.exists():
+            raise ResumeError(f"{self.directory}: no checkpoint to resume from")
+        stored = (self.directory / "resolved_case.toml").read_text()
+        if stored != resolved_case:
+            raise ResumeError(f"{self.directory}: the case changed since the checkpoint was "
+                              "written; start a fresh run instead of --resume")
+        with np.load(path) as data:
+            progress = json.loads(str(data["writer_progress"]))
+            self._solver_state = {k[2:]: data[k] for k in data.files if k.startswith("s_")}
+        self.rows = progress["rows"]
+        self.marker_rows = progress["marker_rows"]
+        self.snapshots = [tuple(s) for s in progress["snapshots"]]
+        self.extra_columns = progress["extra_columns"]
+        self.elapsed_before = progress["elapsed"]
+        self.flush()
+        self._write_pvd()
 
     # ----------------------------------------------------------------- solver-facing API
     def history(self, row: dict) -> None:
@@ -204,13 +264,17 @@ class RunWriter:
             self._bar.close()
         self.flush()
         summary = dict(status=status, reason=reason, **(extra or {}))
-        self._summary(summary)
+        summary = self._summary(summary)
+        if status == "completed":
+            (self.directory / "checkpoint.npz").unlink(missing_ok=True)
         self.finished = True
         return summary
 
     def _write_pvd(self) -> None:
         entries = "\n".join(f'    <DataSet timestep="{r!r}" part="0" file="{name}"/>'
                             for r, name, _ in self.snapshots)
+        if not self.snapshots:
+            entries = ""
         text = ('<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n'
                 f"  <Collection>\n{entries}\n  </Collection>\n</VTKFile>\n")
         atomic_write(self.directory / "fields" / "fields.pvd", text)
@@ -218,7 +282,7 @@ class RunWriter:
     def _summary(self, fields: dict) -> None:
         summary = dict(
             solver=self.solver,
-            wall_time_s=time.time() - self.started,
+            wall_time_s=self.elapsed_before + time.time() - self.started,
             snapshots=[dict(reduction=r, file=f"fields/{n}", time=t)
                        for r, n, t in self.snapshots],
             versions=package_versions(),
@@ -228,6 +292,7 @@ class RunWriter:
         summary.update(fields)
         atomic_write(self.directory / "summary.json",
                      json.dumps(summary, indent=2, default=_json_default) + "\n")
+        return summary
 
 
 def _json_default(value):

@@ -31,6 +31,8 @@ def solver_discretisation(name: str, function: str, problem: dict):
         result = {"workpiece": np.asarray(result)}
     if name == "fem" and isinstance(result, dict):
         result = (result["points"], result["cells"])
+    elif name == "fem" and hasattr(result, "p") and hasattr(result, "t"):  # a scikit-fem mesh
+        result = (np.asarray(result.p).T, np.asarray(result.t).T)
     return result, None
 
 
