@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
-
 from test_metrics import lattice, p2_rectangle
+
 from verification import report
 from verification.case import load_case
 from verification.exact import homogeneous_compression

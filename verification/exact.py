@@ -64,7 +64,7 @@ def homogeneous_compression(material: dict, h0: float, w0: float, reductions,
     for k in range(n):
         d_yy = math.log(heights[k + 1] / heights[k])
 
-        def lateral_stress(d_xx, d_yy=d_yy):
+        def lateral_stress(d_xx, d_yy=d_yy, stress=stress, eqps=eqps):
             s, _ = radial_return(stress, eqps, np.array([d_xx, d_yy, 0.0]), material)
             return s[0]
 

@@ -383,7 +383,7 @@ def ladder_section(report: CaseReport, entries, case, out: Path) -> None:
     compare = finest.case["compare"]
     start = compare["force_from_reduction"]
     rows = []
-    for e, run in rungs:
+    for _, run in rungs:
         row = dict(solver=run.solver, resolution=run.spacing,
                    size=run.summary.get("n_particles") or run.summary.get("n_nodes"),
                    wall_time_s=run.summary.get("wall_time_s"))
@@ -405,8 +405,9 @@ def ladder_section(report: CaseReport, entries, case, out: Path) -> None:
     figure_error_time(table, out / "error_time.png", column, case)
     orders = {s: fitted_order(table[table["solver"] == s], column) for s in ("sph", "fem")}
     verdict = sooner(table, column)
-    text = (f"<p>Error norm: <code>{column}</code> (rel_l2 of the force curve beyond "
-            f"reduction {start:g}{'; max_abs relative error against the exact path' if 'exact' in column else ''}). "
+    norm = ("max_abs relative error against the exact path" if "exact" in column
+            else "rel_l2 of the force curve against the finest FEM run")
+    text = (f"<p>Error norm: <code>{column}</code> ({norm}, beyond reduction {start:g}). "
             f"Observed order of convergence: SPH {orders['sph']:.2f}, FEM {orders['fem']:.2f}. "
             f"{verdict}</p>")
     report.sections.append(("Error against run time", text + table_html(table)
