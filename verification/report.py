@@ -95,9 +95,11 @@ def check_versions(entries, allow_stale: bool) -> None:
 # --------------------------------------------------------------------------- building
 
 
-def build(root: Path, reports: Path, allow_stale: bool = False) -> list[Check]:
+def build(root: Path, reports: Path, allow_stale: bool = False,
+          entries: list[dict] | None = None) -> list[Check]:
+    """Write the reports for the runs listed in `root`'s index (or in `entries`)."""
     root, reports = Path(root), Path(reports)
-    entries = load_index(root)
+    entries = load_index(root) if entries is None else entries
     check_versions(entries, allow_stale)
     cases = sorted({e["case"] for e in entries})
     all_checks = []

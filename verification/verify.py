@@ -24,12 +24,16 @@ def verify(cases, quick: bool = False, sets=(), scheduler: str | None = None,
     names = list(cases) or shipped_cases()
     specs = [spec for name in names for spec in specs_for(name, quick, sets)]
     results = run_all(specs, root, scheduler=scheduler, workers=workers)
-    entries = [dict(case=s.case, solver=s.solver, label=s.label, study=s.study,
-                    sets=list(s.sets), meta=[list(m) for m in s.meta],
-                    directory=str(s.directory(root)), status=results[s].get("status"))
-               for s in specs]
-    report.write_index(root, entries)
+    report.write_index(root, index_entries(specs, root, results))
     return write_reports(root, reports)
+
+
+def index_entries(specs, root: Path, results: dict) -> list[dict]:
+    """What the report reads: each run's case, solver, study and directory."""
+    return [dict(case=s.case, solver=s.solver, label=s.label, study=s.study,
+                 sets=list(s.sets), meta=[list(m) for m in s.meta],
+                 directory=str(s.directory(root)), status=results[s].get("status"))
+            for s in specs]
 
 
 def write_reports(root: Path = RUN_ROOT, reports: Path = REPORTS, allow_stale=False) -> int:
