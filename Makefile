@@ -17,8 +17,11 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# The full set writes reports/ and then asserts the default-resolution tolerances (pytest -m
+# slow, reusing the cached runs). QUICK=1: the coarse rung of every case only.
 verify: $(STAMP)
 	$(PY) -m verification verify $(if $(QUICK),--quick,)
+	$(if $(QUICK),,$(PY) -m pytest -q -m slow)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
