@@ -9,4 +9,51 @@ none), unit, doc, and optionally min / max / min_exclusive / max_exclusive / cho
 PARAMETERS = [
     dict(name="mesh_size", kind="float", default=1.0e-3, unit="m",
          doc="target element size", min=0.0, min_exclusive=True),
+    dict(name="die_refinement", kind="float", default=1.0, unit="",
+         doc="element size near the dies / mesh_size (1 = uniform mesh)", min=0.05, max=1.0),
+    dict(name="refinement_band", kind="float", default=0.0, unit="m",
+         doc="distance from the die surfaces over which the size grades back to mesh_size",
+         min=0.0),
+    dict(name="quadrature_order", kind="int", default=4, unit="",
+         doc="triangle quadrature degree (4 = 6 points; 2 = 3 points is rank-deficient with "
+             "the mean dilatation)", min=3, max=8),
+    dict(name="volumetric", kind="choice", default="mean_dilatation", unit="",
+         doc="locking treatment: element-mean dilatation (F-bar, P2/P0) or none (locks)",
+         choices=["mean_dilatation", "none"]),
+    dict(name="increment", kind="float", default=0.005, unit="",
+         doc="first reduction increment (stroke / h0)", min=0.0, max=0.1, min_exclusive=True),
+    dict(name="max_increment", kind="float", default=0.01, unit="",
+         doc="largest reduction increment (steps grow by 1.5 after easy increments)",
+         min=0.0, max=0.1, min_exclusive=True),
+    dict(name="min_increment", kind="float", default=1.0e-6, unit="",
+         doc="cutbacks stop below this reduction increment", min=0.0, min_exclusive=True),
+    dict(name="max_cutbacks", kind="int", default=8, unit="",
+         doc="consecutive halvings of the increment before the run fails", min=0, max=30),
+    dict(name="newton_tol", kind="float", default=1.0e-8, unit="",
+         doc="Newton converges when |residual| <= newton_tol * |internal force|",
+         min=1e-14, max=1e-3),
+    dict(name="newton_max_iter", kind="int", default=20, unit="",
+         doc="Newton iterations per increment before a cutback", min=2, max=100),
+    dict(name="line_search", kind="bool", default=True, unit="",
+         doc="backtracking line search on the residual norm"),
+    dict(name="contact_penalty", kind="float", default=10.0, unit="",
+         doc="normal penalty stiffness per unit length of contact, in units of E / h "
+             "(penetration ~ pressure / (contact_penalty * E) * h)", min=0.0, min_exclusive=True),
+    dict(name="friction_penalty", kind="float", default=1.0, unit="",
+         doc="tangential (stick) penalty / normal penalty", min=0.0, min_exclusive=True),
+    dict(name="max_penetration", kind="float", default=0.05, unit="",
+         doc="the run fails when a node penetrates a die by more than this fraction of the "
+             "element size", min=0.0, min_exclusive=True),
+    dict(name="min_angle", kind="float", default=5.0, unit="deg",
+         doc="element quality threshold: the run fails (PhysicalFailure) when an element's "
+             "smallest interior angle drops below it (the remeshing issue acts on it)",
+         min=0.0, max=60.0),
+    dict(name="gauge", kind="bool", default=True, unit="",
+         doc="hold the mean horizontal translation and mean rotation of the workpiece at zero "
+             "(they are free between frictionless dies)"),
 ]
+
+
+def defaults() -> dict:
+    """The default value of every key (for the Python API, without a case file)."""
+    return {p["name"]: p["default"] for p in PARAMETERS}

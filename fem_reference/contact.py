@@ -1,0 +1,140 @@
+"""Rigid dies: point-to-polyline penalty contact with Coulomb stick/slip friction.
+
+Each die is its surface polyline, translated by the die displacement; the die body lies on
+its `side` ("above" | "below"). Contact points are the 3 Gauss points of every quadratic
+boundary edge of the workpiece, each with its reference length w_q (so a uniform pressure is
+carried exactly, and a corner node is loaded only by the edge that touches). Normal:
+F_N = k_n w_q <-g>, g the signed distance to the nearest die segment (positive outside the
+die); the point force goes to the edge's nodes with the edge shape functions. Friction: a
+tangential penalty k_t w_q on the slip since the last converged increment, returned onto
+|F_T| <= mu F_N (stick / slip), with its exact linearisation (the slip branch is
+non-symmetric). Without friction no tangential work is done at all.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+
+class RigidContact:
+    def __init__(self, edges, X, dies, friction, k_normal, friction_ratio, size):
+        from .model import _edge_shape, _gauss3
+
+        self.edges = np.asarray(edges)  # (B, 3) node ids (end, middle, end)
+        xi, wq = _gauss3()
+        self.N, dN = _edge_shape(xi)  # (3 points, 3 nodes)
+        jac = np.hypot(*np.einsum("qa,bak->kbq", dN, X[self.edges]))
+        self.weights = (jac * wq[None]).ravel()  # (B * 3,) reference length of each point
+        self.nodes = np.arange(len(self.weights))  # contact points
+        self.dies = [dict(name=d["name"], side=d["side"],
+                          surface=np.asarray(d["surface"], float)) for d in dies]
+        self.mu = float(friction)
+        self.kn = float(k_normal)
+        self.kt = float(k_normal * friction_ratio)
+        self.size = float(size)
+        n = len(self.nodes)
+        self.ft = np.zeros(n)  # committed tangential force on each contact node
+        self.die_of = np.full(n, -1)  # die each node touched at the last converged increment
+        self.die_disp = {d["name"]: np.zeros(2) for d in self.dies}
+
+    def gaps(self, x, die_disp):
+        """Signed gap, normal, tangent and die index of every contact node (nearest die)."""
+        n = len(self.nodes)
+        best = np.full(n, np.inf)
+        gap = np.full(n, np.inf)
+        normal = np.zeros((n, 2))
+        tangent = np.zeros((n, 2))
+        which = np.full(n, -1)
+        for k, die in enumerate(self.dies):
+            surf = die["surface"] + np.asarray(die_disp.get(die["name"], (0.0, 0.0)))
+            p0, p1 = surf[:-1], surf[1:]
+            t = p1 - p0
+            length = np.hypot(*t.T)
+            that = t / length[:, None]
+            nrm = np.column_stack([that[:, 1], -that[:, 0]])  # points out of an "above" die
+            if die["side"] == "below":
+                nrm = -nrm
+            rel = x[:, None, :] - p0[None]
+            s = np.clip((rel * t[None]).sum(-1) / length**2, 0.0, 1.0)
+            d = rel - s[..., None] * t[None]
+            dist = (d * d).sum(-1)
+            j = dist.argmin(1)
+            i = np.arange(n)
+            inside = (x[:, 0] >= surf[0, 0]) & (x[:, 0] <= surf[-1, 0])
+            g = (d[i, j] * nrm[j]).sum(1)
+            take = inside & (np.sqrt(dist[i, j]) < best)
+            best = np.where(take, np.sqrt(dist[i, j]), best)
+            gap = np.where(take, g, gap)
+            normal[take] = nrm[j[take]]
+            tangent[take] = that[j[take]]
+            which[take] = k
+        return gap, normal, tangent, which
+
+    def evaluate(self, x_nodes, x_committed, die_disp, tangent=True):
+        """Contact forces on the workpiece (ndof) and K_c = -d f_c / d u, at positions x."""
+        ndof = 2 * len(x_nodes)
+        x = self.points(x_nodes)
+        x_committed = self.points(x_committed)
+        gap, nrm, tan, which = self.gaps(x, die_disp)
+        active = gap < 0.0
+        w = self.weights
+        fn = np.where(active, -self.kn * w * np.where(active, gap, 0.0), 0.0)
+        force = fn[:, None] * nrm
+        blocks = np.zeros((len(x), 2, 2))
+        blocks[active] += self.kn * w[active, None, None] * np.einsum("ni,nj->nij",
+                                                                      nrm[active], nrm[active])
+        ft = np.zeros(len(x))
+        stick = np.zeros(len(x), bool)
+        slip_sign = np.zeros(len(x))
+        if self.mu > 0.0:
+            prev = np.where(which == self.die_of, self.ft, 0.0)
+            ddie = np.array([np.asarray(die_disp.get(self.dies[k]["name"], (0, 0)))
+                             - self.die_disp[self.dies[k]["name"]] if k >= 0 else (0.0, 0.0)
+                             for k in which])
+            slip = ((x - x_committed - ddie) * tan).sum(1)
+            trial = prev - self.kt * w * slip
+            limit = self.mu * fn
+            stick = active & (np.abs(trial) <= limit)
+            slide = active & ~stick
+            slip_sign = np.sign(trial)
+            ft = np.where(stick, trial, np.where(slide, slip_sign * limit, 0.0))
+            force += ft[:, None] * tan
+            blocks[stick] += self.kt * w[stick, None, None] * np.einsum("ni,nj->nij",
+                                                                        tan[stick], tan[stick])
+            blocks[slide] += (self.mu * self.kn * w[slide] * slip_sign[slide])[:, None, None] \
+                * np.einsum("ni,nj->nij", tan[slide], nrm[slide])
+        nb = len(self.edges)
+        edofs = np.stack([2 * self.edges, 2 * self.edges + 1], axis=-1).reshape(nb, 6)
+        fe = np.einsum("qa,bqk->bak", self.N, force.reshape(nb, 3, 2)).reshape(nb, 6)
+        f = np.bincount(edofs.ravel(), fe.ravel(), minlength=ndof)
+        K = None
+        if tangent:
+            hit = np.flatnonzero(active.reshape(nb, 3).any(1))
+            ke = np.einsum("qa,qc,bqkl->bakcl", self.N, self.N,
+                           blocks.reshape(nb, 3, 2, 2)[hit]).reshape(len(hit), 6, 6)
+            d = edofs[hit]
+            rows = np.repeat(d, 6, axis=1).ravel()
+            cols = np.tile(d, (1, 6)).ravel()
+            K = sp.csr_matrix((ke.ravel(), (rows, cols)), shape=(ndof, ndof))
+        die_force = {}
+        for k, die in enumerate(self.dies):
+            sel = active & (which == k)
+            die_force[die["name"]] = -force[sel].sum(0)  # force on the die
+        pen = np.where(active, -gap, 0.0)
+        info = dict(gap=gap, which=which, active=active, fn=fn, ft=ft, stick=stick,
+                    die_force=die_force, die_disp={k: np.array(v, float)
+                                                   for k, v in die_disp.items()},
+                    penetration=float(pen.max(initial=0.0)), force=force, x=x,
+                    penalty_energy=float((0.5 * self.kn * w * pen**2).sum()))
+        return f, K, info
+
+    def points(self, x_nodes):
+        """Current positions (B * 3, 2) of the contact points."""
+        return np.einsum("qa,bak->bqk", self.N, x_nodes[self.edges]).reshape(-1, 2)
+
+    def commit(self, info):
+        self.ft = np.where(info["active"], info["ft"], 0.0)
+        self.die_of = np.where(info["active"], info["which"], -1)
+        for name, d in info["die_disp"].items():
+            self.die_disp[name] = np.array(d, float)

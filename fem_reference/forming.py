@@ -1,0 +1,215 @@
+"""The forming run: a workpiece pressed between rigid dies, written through the run writer."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from . import material as mat
+from .errors import InputError, PhysicalFailure
+from .meshing import mesh_outline, size_function
+from .model import Model
+from .parameters import defaults
+from .solver import NotConverged, Stats, advance
+
+
+def settings(problem: dict) -> dict:
+    p = defaults()
+    p.update(problem.get("fem", {}))
+    return p
+
+
+def check(problem: dict) -> None:
+    p = settings(problem)
+    for die in problem["dies"]:
+        if die["model"] != "rigid":
+            raise InputError(f"dies.{die['name']}.model", "the FEM reference models rigid dies "
+                             "only (set model = \"rigid\")")
+    if p["max_increment"] < p["increment"]:
+        raise InputError("fem.max_increment", f"must be >= fem.increment ({p['increment']:g})")
+    if p["min_increment"] > p["increment"]:
+        raise InputError("fem.min_increment", f"must be <= fem.increment ({p['increment']:g})")
+    h0 = problem["loading"]["h0"]
+    if p["mesh_size"] > 0.5 * h0:
+        raise InputError("fem.mesh_size", f"must be <= h0 / 2 = {0.5 * h0:.4g} m")
+    boundary = np.asarray(problem["workpiece"]["boundary"], float)
+    for die in problem["dies"]:
+        from .meshing import polyline_distance
+        gap = polyline_distance(boundary, np.asarray(die["surface"], float)).min()
+        if gap > 1e-6 * h0:
+            raise InputError(f"dies.{die['name']}.profile",
+                             f"the FEM reference needs every die touching the workpiece at "
+                             f"t = 0 (gap {gap:.3g} m): its body is held by the dies alone")
+
+
+def contact_size(problem: dict) -> float:
+    p = settings(problem)
+    return p["mesh_size"] * p["die_refinement"]
+
+
+def mesh(problem: dict):
+    """The initial scikit-fem MeshTri2 of the workpiece (for `show` and for run)."""
+    p = settings(problem)
+    surfaces = [np.asarray(d["surface"], float) for d in problem["dies"]]
+    size = size_function(p["mesh_size"], surfaces, p["die_refinement"], p["refinement_band"])
+    return mesh_outline(np.asarray(problem["workpiece"]["boundary"], float), size)
+
+
+def build_model(problem: dict, m=None) -> Model:
+    p = settings(problem)
+    m = mesh(problem) if m is None else m
+    dies = [dict(name=d["name"], side=d["side"], surface=d["surface"]) for d in problem["dies"]]
+    return Model(m, problem["workpiece"]["material"], intorder=p["quadrature_order"],
+                 fbar=p["volumetric"] == "mean_dilatation", dies=dies,
+                 friction=problem["contact"]["friction"], contact_penalty=p["contact_penalty"],
+                 friction_penalty=p["friction_penalty"], contact_size=contact_size(problem),
+                 gauge=p["gauge"])
+
+
+def marker_map(model: Model, markers: np.ndarray):
+    """Sparse (n, N) interpolation of nodal values at material points of the reference mesh."""
+    from skfem import Basis, ElementTriP2, MeshTri
+
+    if len(markers) == 0:
+        return None
+    lin = MeshTri(model.mesh.p, model.mesh.t)
+    basis = Basis(lin, ElementTriP2())
+    centroid = model.X.mean(0)
+    pts = markers + 1e-9 * (centroid - markers)  # a hair inside: points on the outline
+    return basis.probes(pts.T)
+
+
+def run(problem: dict, writer) -> dict:
+    started = time.perf_counter()
+    check(problem)
+    p = settings(problem)
+    load = problem["loading"]
+    h0, target, vc = load["h0"], load["reduction"], load["closing_speed"]
+    t_build = time.perf_counter()
+    model = build_model(problem)
+    t_build = time.perf_counter() - t_build
+    material = problem["workpiece"]["material"]
+    h_c = contact_size(problem)
+    velocity = {d["name"]: np.asarray(d["velocity"], float) for d in problem["dies"]}
+    sides = {d["name"]: d["side"] for d in problem["dies"]}
+    force_die = load["force_die"]
+    probe = marker_map(model, np.asarray(load["markers"], float).reshape(-1, 2))
+    writer.log(f"fem: {model.ne} P2 elements, {model.nn} nodes, {model.nq} quadrature points "
+               f"per element, volumetric = {p['volumetric']}, contact penalty "
+               f"{model.contact.kn:.3g} N/m^3, mu = {model.contact.mu:g}")
+
+    def time_at(r):
+        return r * h0 / vc
+
+    def load_at(r):
+        from .model import Loads
+        t = time_at(r)
+        return Loads(die_displacement={k: v * t for k, v in velocity.items()})
+
+    stats = Stats()
+    acc = dict(external=0.0, plastic=0.0, friction=0.0, die_force={k: np.zeros(2)
+                                                                    for k in velocity},
+               die_disp={k: np.zeros(2) for k in velocity}, min_angle=180.0, pen=0.0)
+
+    def record(r, out):
+        """One history row (and marker row) for the committed state at reduction r."""
+        t = time_at(r)
+        x = model.positions()
+        b = x[model.boundary_nodes]
+        info = out.get("contact") if out else None
+        fdie = info["die_force"] if info else {k: np.zeros(2) for k in velocity}
+        ddisp = info["die_disp"] if info else {k: np.zeros(2) for k in velocity}
+        for k in velocity:
+            acc["external"] += float(-0.5 * (fdie[k] + acc["die_force"][k])
+                                     @ (ddisp[k] - acc["die_disp"][k]))
+            acc["die_force"][k], acc["die_disp"][k] = fdie[k].copy(), ddisp[k].copy()
+        fy = fdie[force_die][1]
+        force = fy if sides[force_die] == "above" else -fy
+        internal = float((model.w * mat.elastic_energy(material, model.state.be)).sum())
+        penalty = info["penalty_energy"] if info else 0.0
+        quality = model.quality()
+        row = dict(time=t, stroke=r * h0, reduction=r, force=force,
+                   width=float(b[:, 0].max() - b[:, 0].min()),
+                   height=float(b[:, 1].max() - b[:, 1].min()), area=model.area(),
+                   eqps_max=float(model.state.eqps.max()), kinetic_energy=0.0,
+                   internal_energy=internal, plastic_work=acc["plastic"],
+                   external_work=acc["external"],
+                   energy_error=acc["external"] - internal - acc["plastic"] - acc["friction"]
+                   - penalty,
+                   friction_work=acc["friction"], contact_energy=penalty,
+                   increments=stats.increments, newton_iterations=(stats.iterations[-1]
+                                                                   if stats.iterations else 0),
+                   cutbacks=stats.cutbacks, min_angle_deg=float(quality.min()),
+                   penetration_ratio=(info["penetration"] / h_c if info else 0.0))
+        acc["min_angle"] = min(acc["min_angle"], row["min_angle_deg"])
+        acc["pen"] = max(acc["pen"], row["penetration_ratio"])
+        writer.history(row)
+        if probe is not None:
+            writer.markers(t, r, load["markers"] + (probe @ model.u.reshape(-1, 2)))
+        return row
+
+    def snapshot(r):
+        sig = model.cauchy()
+        nodal_s = model.nodal_average(sig)
+        nodal_e = model.nodal_average(model.state.eqps[..., None])[:, 0]
+        data = dict(eqps=np.maximum(nodal_e, 0.0), stress_xx=nodal_s[:, 0],
+                    stress_yy=nodal_s[:, 1], stress_xy=nodal_s[:, 2], stress_zz=nodal_s[:, 3],
+                    stress_mises=mat.mises(nodal_s), displacement=model.u.reshape(-1, 2))
+        writer.snapshot(r, time_at(r), model.positions(), data, cells=("triangle6", model.enodes))
+
+    def on_converged(r, out, it):
+        info = out.get("contact")
+        q = model.quality()
+        e = int(np.argmin(q))
+        if q[e] < p["min_angle"]:
+            raise PhysicalFailure(
+                f"fem: increment {stats.increments}, reduction {r:.4f}: element {e} has a "
+                f"smallest angle of {q[e]:.2f} deg < fem.min_angle = {p['min_angle']:g} deg "
+                "(mesh too distorted: remeshing needed)")
+        if info is not None and info["penetration"] > p["max_penetration"] * h_c:
+            k = int(np.argmax(np.where(info["active"], -info["gap"], 0.0)))
+            raise PhysicalFailure(
+                f"fem: increment {stats.increments}, reduction {r:.4f}: node "
+                f"{model.contact.nodes[k]} penetrates a die by {info['penetration']:.3g} m = "
+                f"{info['penetration'] / h_c:.3g} element sizes > fem.max_penetration")
+        # plastic dissipation of this increment: trapezoidal sigma_y * d eqps
+        if model.plastic:
+            sy1, _ = mat.yield_stress(material, out["eqps"])
+            sy0, _ = mat.yield_stress(material, out["eqps"] - out["dgamma"])
+            acc["plastic"] += float((model.w * 0.5 * (sy0 + sy1) * out["dgamma"]).sum())
+        if info is not None and model.contact.mu > 0:
+            slip = info.get("slip_work", 0.0)
+            acc["friction"] += slip
+        record(r, out)
+        writer.progress(r, f"inc {stats.increments} it {it} cut {stats.cutbacks}")
+        if any(abs(r - s) < 1e-9 for s in snaps):
+            snapshot(r)
+
+    snaps = [float(s) for s in load["snapshots"]] + [target]
+    record(0.0, None)
+    snapshot(0.0)
+    try:
+        advance(model, 0.0, target, load_at, p, stats, on_converged, stops=snaps)
+    except NotConverged as exc:
+        el = f", element {exc.element}" if exc.element is not None else ""
+        raise PhysicalFailure(f"fem: {exc.args[0]}{el} (reduction {getattr(exc, 'lam', 0):.5f})"
+                              ) from None
+    wall = time.perf_counter() - started
+    tm = stats.timers
+    writer.log(f"fem: {stats.increments} increments, {sum(stats.iterations)} Newton "
+               f"iterations, {stats.cutbacks} cutbacks, {wall:.1f} s")
+    for hist in stats.residuals[-3:]:
+        writer.log("fem: residual history " + " ".join(f"{h:.2e}" for h in hist))
+    other = max(wall - tm.assembly - tm.solve - t_build, 0.0)
+    return dict(
+        n_nodes=model.nn, n_elements=model.ne, steps=stats.increments,
+        increments=stats.increments,
+        newton_iterations_mean=float(np.mean(stats.iterations)) if stats.iterations else 0.0,
+        cutbacks=stats.cutbacks, remeshes=0, max_penetration_ratio=acc["pen"],
+        min_angle_deg=acc["min_angle"],
+        physics_steps=dict(mesh=t_build / wall, assembly=tm.assembly / wall,
+                           linear_solve=tm.solve / wall, other=other / wall),
+        formulation="TL P2 + element-mean dilatation (F-bar), Hencky J2 exponential map, "
+                    "penalty rigid contact",
+    )

@@ -1,0 +1,204 @@
+"""J2 plasticity with logarithmic (Hencky) elastic strain and the exponential map (Simo 1992).
+
+Plane strain: the in-plane 2x2 part of every tensor plus its zz component. The state at a
+quadrature point is the elastic left Cauchy-Green tensor ``be`` = (xx, yy, xy, zz) and the
+equivalent plastic strain ``eqps``; both are plain arrays, so a remesh can transfer them.
+
+Every function here is written with analytic operations only (no abs, no eigen solver, no
+branch on an imaginary part), so it can be evaluated with complex numbers: ``stress_update``
+with a complex-perturbed deformation gradient returns, in the imaginary part, the exact
+derivative of the *algorithmic* stress (complex-step differentiation, Squire & Trapp 1998).
+That is how the solver gets its consistent tangent: exact to round-off, for every hardening
+law, without hand-coding the spectral derivatives of log and exp.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+LOCAL_TOL = 1e-13  # local Newton: |f| <= LOCAL_TOL * sigma_y
+LOCAL_MAX_ITER = 60
+
+
+def elastic_moduli(material: dict) -> tuple[float, float]:
+    """Shear and bulk modulus from E and nu."""
+    e, nu = material["youngs_modulus"], material["poisson_ratio"]
+    return e / (2.0 * (1.0 + nu)), e / (3.0 * (1.0 - 2.0 * nu))
+
+
+def yield_stress(material: dict, eqps):
+    """sigma_y(eqps) and its slope d sigma_y / d eqps (arrays, real or complex)."""
+    law = material["hardening"]
+    s0 = material["yield_stress"]
+    if law == "none":
+        return s0 + 0.0 * eqps, 0.0 * eqps
+    if law == "linear":
+        h = material["hardening_modulus"]
+        return s0 + h * eqps, h + 0.0 * eqps
+    k, n = material["swift_k"], material["swift_n"]
+    eps0 = material.get("swift_eps0") or (s0 / k) ** (1.0 / n)
+    base = eps0 + eqps
+    return k * base**n, n * k * base ** (n - 1.0)
+
+
+def _series_or(y, small, series, closed):
+    """Evaluate an analytic function of y by its series below `small`, else closed form."""
+    y_small = np.where(y.real < small, y, small)  # keep each branch in its own domain
+    y_big = np.where(y.real < small, 2 * small, y)
+    with np.errstate(all="ignore"):
+        return np.where(y.real < small, series(y_small), closed(y_big))
+
+
+def _atanh_sqrt_over_sqrt(y):
+    """atanh(sqrt(y)) / sqrt(y) = sum y^k / (2k + 1): analytic in y."""
+    def series(y):
+        out = np.zeros_like(y) + 1.0 / 21.0
+        for k in range(9, -1, -1):
+            out = 1.0 / (2 * k + 1) + y * out
+        return out
+
+    def closed(y):
+        r = np.sqrt(y)
+        return np.arctanh(r) / r
+
+    return _series_or(y, 1e-2, series, closed)
+
+
+def _cosh_sqrt(y):
+    def series(y):
+        out = np.zeros_like(y) + 1.0
+        for k in range(10, 0, -1):
+            out = 1.0 + y * out / ((2 * k) * (2 * k - 1))
+        return out
+
+    return _series_or(y, 1e-2, series, lambda y: np.cosh(np.sqrt(y)))
+
+
+def _sinh_sqrt_over_sqrt(y):
+    def series(y):
+        out = np.zeros_like(y) + 1.0
+        for k in range(10, 0, -1):
+            out = 1.0 + y * out / ((2 * k + 1) * (2 * k))
+        return out
+
+    def closed(y):
+        r = np.sqrt(y)
+        return np.sinh(r) / r
+
+    return _series_or(y, 1e-2, series, closed)
+
+
+def log_sym2(a, b, c):
+    """ln of the symmetric positive 2x2 [[a, c], [c, b]] = alpha I + beta A (no eigen solve)."""
+    m = 0.5 * (a + b)
+    d = 0.5 * (a - b)
+    det = a * b - c * c
+    g = _atanh_sqrt_over_sqrt((d * d + c * c) / (m * m))
+    alpha = 0.5 * np.log(det) - g
+    beta = g / m
+    return alpha + beta * a, alpha + beta * b, beta * c
+
+
+def exp_sym2(a, b, c):
+    """exp of the symmetric 2x2 [[a, c], [c, b]]."""
+    m = 0.5 * (a + b)
+    d = 0.5 * (a - b)
+    y = d * d + c * c
+    em = np.exp(m)
+    ch = _cosh_sqrt(y)
+    sh = _sinh_sqrt_over_sqrt(y)
+    return em * (ch + sh * d), em * (ch - sh * d), em * sh * c
+
+
+def return_map(material: dict, q_trial, eqps_n):
+    """Plastic multiplier of the radial return: q_trial - 3 G dg - sigma_y(eqps_n + dg) = 0.
+
+    Safeguarded Newton on the real parts (bracket [0, q_trial / 3G], bisection when a step
+    leaves it), then two Newton steps in the input's own number type, which carry the exact
+    derivative through a complex perturbation. Returns (dgamma, yielding mask).
+    """
+    shear, _ = elastic_moduli(material)
+    qr = np.real(q_trial)
+    er = np.real(eqps_n)
+    sy0, _ = yield_stress(material, er)
+    plastic = qr > sy0
+    dg = np.zeros_like(qr)
+    if not plastic.any():
+        return np.zeros_like(q_trial), plastic
+    q = qr[plastic]
+    e = er[plastic]
+    lo = np.zeros_like(q)
+    hi = q / (3.0 * shear)
+    x = np.zeros_like(q)
+    for _ in range(LOCAL_MAX_ITER):
+        sy, slope = yield_stress(material, e + x)
+        f = q - 3.0 * shear * x - sy
+        if np.all(np.abs(f) <= LOCAL_TOL * q):
+            break
+        lo = np.where(f > 0, x, lo)
+        hi = np.where(f < 0, x, hi)
+        step = x + f / (3.0 * shear + slope)
+        outside = (step <= lo) | (step >= hi)
+        x = np.where(outside, 0.5 * (lo + hi), step)
+    else:
+        if not np.all(np.abs(f) <= 1e-9 * q):
+            raise FloatingPointError("local return-map Newton did not converge")
+    dg[plastic] = x
+    if np.iscomplexobj(q_trial):
+        dgc = dg.astype(complex)
+        for _ in range(2):
+            sy, slope = yield_stress(material, eqps_n + dgc)
+            f = q_trial - 3.0 * shear * dgc - sy
+            dgc = np.where(plastic, dgc + f / (3.0 * shear + slope), 0.0)
+        return dgc, plastic
+    return dg, plastic
+
+
+def hencky_j2(material: dict, be_trial, eqps_n):
+    """Kirchhoff stress, updated be and eqps from the trial elastic left Cauchy-Green tensor.
+
+    be_trial: (..., 4) = (xx, yy, xy, zz). Returns tau (..., 4), be (..., 4), eqps, dgamma.
+    """
+    shear, bulk = elastic_moduli(material)
+    exx, eyy, exy = log_sym2(be_trial[..., 0], be_trial[..., 1], be_trial[..., 2])
+    exx, eyy, exy = 0.5 * exx, 0.5 * eyy, 0.5 * exy
+    ezz = 0.5 * np.log(be_trial[..., 3])
+    vol = exx + eyy + ezz
+    dxx, dyy, dzz = exx - vol / 3.0, eyy - vol / 3.0, ezz - vol / 3.0
+    if material.get("plastic") and material.get("yield_stress") is not None:
+        q = np.sqrt(6.0 * shear**2 * (dxx**2 + dyy**2 + dzz**2 + 2.0 * exy**2))
+        dg, _ = return_map(material, q, eqps_n)
+        with np.errstate(all="ignore"):
+            scale = np.where(dg.real > 0, 1.0 - 3.0 * shear * dg / np.where(dg.real > 0, q, 1),
+                             1.0)
+        dxx, dyy, dzz, exy = dxx * scale, dyy * scale, dzz * scale, exy * scale
+        eqps = eqps_n + dg
+    else:
+        dg = np.zeros_like(vol)
+        eqps = eqps_n + 0.0 * vol
+    p = bulk * vol
+    tau = np.stack([p + 2 * shear * dxx, p + 2 * shear * dyy, 2 * shear * exy,
+                    p + 2 * shear * dzz], axis=-1)
+    bxx, byy, bxy = exp_sym2(2 * (dxx + vol / 3), 2 * (dyy + vol / 3), 2 * exy)
+    bzz = np.exp(2 * (dzz + vol / 3))
+    be = np.stack([bxx, byy, bxy, bzz], axis=-1)
+    return tau, be, eqps, dg
+
+
+def elastic_energy(material: dict, be):
+    """Stored energy density (per unit reference volume of the unstressed state)."""
+    shear, bulk = elastic_moduli(material)
+    exx, eyy, exy = log_sym2(be[..., 0], be[..., 1], be[..., 2])
+    exx, eyy, exy = 0.5 * exx, 0.5 * eyy, 0.5 * exy
+    ezz = 0.5 * np.log(be[..., 3])
+    vol = exx + eyy + ezz
+    dev2 = (exx - vol / 3) ** 2 + (eyy - vol / 3) ** 2 + (ezz - vol / 3) ** 2 + 2 * exy**2
+    return 0.5 * bulk * vol**2 + shear * dev2
+
+
+def mises(tau):
+    """von Mises equivalent of a (..., 4) stress (xx, yy, xy, zz)."""
+    m = (tau[..., 0] + tau[..., 1] + tau[..., 3]) / 3.0
+    s2 = ((tau[..., 0] - m) ** 2 + (tau[..., 1] - m) ** 2 + (tau[..., 3] - m) ** 2
+          + 2 * tau[..., 2] ** 2)
+    return np.sqrt(1.5 * s2)

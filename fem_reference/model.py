@@ -1,0 +1,367 @@
+"""Total-Lagrangian (from the last meshed configuration) quasi-static J2 solid on P2 triangles.
+
+Kinematics: F = I + Grad u on the reference mesh (the mesh as generated; a remesh makes a new
+reference, issue 6). Volumetric locking is removed with an element-mean dilatation (F-bar,
+de Souza Neto et al. 1996): F_bar = (J_bar / J)^(1/2) F in plane strain, J_bar the element mean
+of J, so P2 displacement + P0 dilatation (a stable pair). The internal force is
+int P : Grad(du) dV with P = J sigma(F_bar) F^-T.
+
+Stress: Hencky J2 with the exponential map (material.py), objective for any rotation. The
+state per quadrature point (be, eqps, F_bar_n) is committed only when an increment converges.
+
+Consistent tangent: the first Piola stress P(F, J_bar) at all quadrature points is evaluated
+once with five complex perturbations (the four components of F and J_bar), which yields its
+exact derivatives; the F-bar coupling through J_bar is then assembled element by element.
+Everything is vectorised over elements and quadrature points.
+
+Scikit-fem supplies the mesh, the P2 basis (gradients, quadrature weights, dof numbering) and
+the L2 forms used for recovery; the element integrals here are small named einsum forms.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from . import material as mat
+
+CSTEP = 1e-30  # complex-step size: no subtractive cancellation, so any tiny value works
+
+
+class Inverted(Exception):
+    def __init__(self, element: int, jacobian: float):
+        self.element, self.jacobian = element, jacobian
+        super().__init__(f"element {element} inverted (J = {jacobian:.3g})")
+
+
+@dataclass
+class State:
+    """Committed state at quadrature points (plain arrays: what a remesh transfers)."""
+
+    be: np.ndarray  # (E, Q, 4) elastic left Cauchy-Green, (xx, yy, xy, zz)
+    eqps: np.ndarray  # (E, Q)
+    fbar_inv: np.ndarray  # (E, Q, 2, 2) inverse of F_bar at the last converged increment
+    tau: np.ndarray  # (E, Q, 4) Kirchhoff stress
+    jbar: np.ndarray  # (E, Q) J used by the stress (element mean when F-bar is on)
+
+    @classmethod
+    def initial(cls, ne: int, nq: int) -> State:
+        be = np.zeros((ne, nq, 4))
+        be[..., [0, 1, 3]] = 1.0
+        eye = np.broadcast_to(np.eye(2), (ne, nq, 2, 2)).copy()
+        return cls(be, np.zeros((ne, nq)), eye, np.zeros((ne, nq, 4)), np.ones((ne, nq)))
+
+    def copy(self) -> State:
+        return State(*(a.copy() for a in (self.be, self.eqps, self.fbar_inv, self.tau,
+                                           self.jbar)))
+
+
+# ----------------------------------------------------------------------- pointwise physics
+def inv2(F):
+    det = F[..., 0, 0] * F[..., 1, 1] - F[..., 0, 1] * F[..., 1, 0]
+    inv = np.empty_like(F)
+    inv[..., 0, 0] = F[..., 1, 1] / det
+    inv[..., 1, 1] = F[..., 0, 0] / det
+    inv[..., 0, 1] = -F[..., 0, 1] / det
+    inv[..., 1, 0] = -F[..., 1, 0] / det
+    return inv, det
+
+
+def first_piola(material: dict, F, jbar, state: State, fbar: bool):
+    """P = J sigma(F_bar) F^-T and the trial state, at every quadrature point.
+
+    F: (..., E, Q, 2, 2); jbar: (..., E, Q) (ignored, J used, when fbar is False).
+    """
+    finv, J = inv2(F)
+    if fbar:
+        Fb = np.sqrt(jbar / J)[..., None, None] * F
+    else:
+        Fb, jbar = F, J
+    f = Fb @ state.fbar_inv
+    b = state.be
+    bn = np.empty(b.shape[:-1] + (2, 2), dtype=b.dtype)
+    bn[..., 0, 0], bn[..., 1, 1] = b[..., 0], b[..., 1]
+    bn[..., 0, 1] = bn[..., 1, 0] = b[..., 2]
+    bt = f @ bn @ np.swapaxes(f, -1, -2)
+    trial = np.stack([bt[..., 0, 0], bt[..., 1, 1], 0.5 * (bt[..., 0, 1] + bt[..., 1, 0]),
+                      np.broadcast_to(b[..., 3], bt.shape[:-2])], axis=-1)
+    tau, be, eqps, dg = mat.hencky_j2(material, trial, np.broadcast_to(state.eqps, J.shape))
+    t2 = np.empty(tau.shape[:-1] + (2, 2), dtype=tau.dtype)
+    t2[..., 0, 0], t2[..., 1, 1] = tau[..., 0], tau[..., 1]
+    t2[..., 0, 1] = t2[..., 1, 0] = tau[..., 2]
+    P = (J / jbar)[..., None, None] * (t2 @ np.swapaxes(finv, -1, -2))
+    return P, dict(tau=tau, be=be, eqps=eqps, dgamma=dg, J=J, jbar=jbar, Fb=Fb)
+
+
+# ----------------------------------------------------------------------------- the model
+@dataclass
+class Loads:
+    """Everything that drives one increment: die displacements, pressure, prescribed dofs."""
+
+    die_displacement: dict = field(default_factory=dict)  # die name -> (2,) from t = 0
+    pressure: float = 0.0
+    prescribed: np.ndarray | None = None  # values at Model.fixed dofs
+
+
+class Model:
+    """A P2 plane-strain solid with optional dies, pressure facets and Dirichlet dofs."""
+
+    def __init__(self, mesh, material: dict, *, intorder: int = 4, fbar: bool = True,
+                 fixed_dofs=None, pressure_facets=None, dies=None, friction: float = 0.0,
+                 contact_penalty: float = 10.0, friction_penalty: float = 1.0,
+                 contact_size: float | None = None, gauge: bool = False):
+        from skfem import Basis, ElementTriP2
+
+        self.mesh = mesh
+        self.material = dict(material)
+        self.plastic = bool(material.get("plastic")) and material.get("yield_stress") is not None
+        self.fbar = fbar
+        self.basis = Basis(mesh, ElementTriP2(), intorder=intorder)
+        b = self.basis
+        self.X = b.doflocs.T.copy()  # (N, 2) node positions: vertices, then mid-sides
+        self.nn = len(self.X)
+        self.ndof = 2 * self.nn
+        self.enodes = b.element_dofs.T.copy()  # (E, 6)
+        self.ne, self.nq = b.dx.shape
+        self.w = b.dx.copy()  # (E, Q) quadrature weight * det(reference Jacobian)
+        self.dN = np.stack([b.basis[a][0].grad for a in range(6)], axis=0)  # (6, 2, E, Q)
+        self.dN = np.ascontiguousarray(np.transpose(self.dN, (2, 3, 0, 1)))  # (E, Q, 6, 2)
+        self.volume = self.w.sum(1)  # (E,)
+        edofs = np.stack([2 * self.enodes, 2 * self.enodes + 1], axis=-1).reshape(self.ne, 12)
+        self.edofs = edofs
+        self._rows = np.repeat(edofs, 12, axis=1).ravel()
+        self._cols = np.tile(edofs, (1, 12)).ravel()
+        self.state = State.initial(self.ne, self.nq)
+        self.u = np.zeros(self.ndof)
+        self.fixed = np.unique(np.asarray(fixed_dofs if fixed_dofs is not None else [], int))
+        self.free = np.setdiff1d(np.arange(self.ndof), self.fixed)
+        self._boundary()
+        self.pressure_matrix = (self._pressure_matrix(pressure_facets)
+                                if pressure_facets is not None else None)
+        self.contact = None
+        if dies:
+            from .contact import RigidContact
+            h = contact_size or float(np.sqrt(self.volume.mean() * 2.0))
+            self.contact = RigidContact(self.boundary_edges, self.X, dies,
+                                        friction, contact_penalty * material["youngs_modulus"]
+                                        / h, friction_penalty, h)
+        self.gauge = self._gauge_rows() if gauge else None
+
+    # ------------------------------------------------------------------- boundary geometry
+    def _boundary(self):
+        m = self.mesh
+        facets = m.boundary_facets()
+        v = m.facets[:, facets].T  # (B, 2) vertex ids
+        mid = m.nvertices + facets
+        # orient each boundary edge so the body lies on its left (CCW traversal)
+        elem = m.f2t[0, facets]
+        third = np.array([np.setdiff1d(m.t[:, e], v[k])[0] for k, e in enumerate(elem)])
+        a, c, o = self.X[v[:, 0]], self.X[v[:, 1]], self.X[third]
+        left = ((c - a)[:, 0] * (o - a)[:, 1] - (c - a)[:, 1] * (o - a)[:, 0]) > 0
+        v[~left] = v[~left][:, ::-1]
+        self.boundary_edges = np.column_stack([v[:, 0], mid, v[:, 1]])  # (B, 3) P2 edge nodes
+        self.boundary_facets = facets
+        nodes = np.unique(self.boundary_edges)
+        # tributary lengths int N_a dS (3-point Gauss on each quadratic edge)
+        xi, wq = _gauss3()
+        N, dN = _edge_shape(xi)
+        Xe = self.X[self.boundary_edges]  # (B, 3, 2)
+        jac = np.hypot(*np.einsum("qa,bak->kbq", dN, Xe))  # (B, Q)
+        contrib = np.einsum("qa,bq,q->ba", N, jac, wq)
+        weights = np.zeros(self.nn)
+        np.add.at(weights, self.boundary_edges, contrib)
+        self.boundary_nodes = nodes
+        self.boundary_weights = weights[nodes]
+
+    def _pressure_matrix(self, facet_mask):
+        """M with f_ext = -p M x: follower pressure on the chosen boundary edges (exact)."""
+        edges = self.boundary_edges[np.asarray(facet_mask, bool)]
+        xi, wq = _gauss3()
+        N, dN = _edge_shape(xi)
+        rot = np.array([[0.0, 1.0], [-1.0, 0.0]])  # outward normal * ds = rot @ dx/dxi
+        block = np.einsum("q,qa,qb,kl->akbl", wq, N, dN, rot).reshape(6, 6)
+        d = np.stack([2 * edges, 2 * edges + 1], axis=-1).reshape(len(edges), 6)
+        rows = np.repeat(d, 6, axis=1).ravel()
+        cols = np.tile(d, (1, 6)).ravel()
+        vals = np.tile(block.ravel(), len(edges))
+        return sp.csr_matrix((vals, (rows, cols)), shape=(self.ndof, self.ndof))
+
+    def _gauge_rows(self):
+        """Rigid translation in x and rotation held at zero (free modes between frictionless
+        dies), measured as int u dV and the skew part of the volume-weighted affine fit
+        u ~ c + A (X - Xc). Any homogeneous stretch or shear about the centroid, and any
+        solution symmetric about a vertical axis through it, satisfies both exactly."""
+        b = self.basis
+        N = np.stack([np.asarray(b.basis[a][0]) for a in range(6)], axis=-1)  # (E, Q, 6)
+        Xq = np.moveaxis(np.asarray(b.global_coordinates()), 0, -1)  # (E, Q, 2)
+        Xc = (self.w[..., None] * Xq).sum((0, 1)) / self.w.sum()
+        R = Xq - Xc
+        M = np.einsum("eq,eqi,eqj->ij", self.w, R, R)
+        vol = np.zeros(self.nn)
+        np.add.at(vol, self.enodes, np.einsum("eq,eqa->ea", self.w, N))
+        mom = np.zeros((self.nn, 2))
+        np.add.at(mom, self.enodes, np.einsum("eq,eqa,eqj->eaj", self.w, N, R))
+        g = mom @ np.linalg.inv(M)  # A = sum_a u_a g_a^T
+        C = np.zeros((2, self.ndof))
+        C[0, 0::2] = vol / self.w.sum()
+        C[1, 0::2] = -0.5 * g[:, 1]
+        C[1, 1::2] = 0.5 * g[:, 0]
+        return C
+
+    # -------------------------------------------------------------------------- kinematics
+    def deformation_gradient(self, u):
+        ue = u[self.edofs].reshape(self.ne, 6, 2)
+        F = np.einsum("eai,eqaj->eqij", ue, self.dN)
+        F[..., 0, 0] += 1.0
+        F[..., 1, 1] += 1.0
+        return F
+
+    def element_mean_j(self, J):
+        return (self.w * J).sum(1) / self.volume
+
+    def positions(self, u=None):
+        u = self.u if u is None else u
+        return self.X + u.reshape(-1, 2)
+
+    # ---------------------------------------------------------------------------- assembly
+    def evaluate(self, u, loads: Loads, tangent: bool = True, state: State | None = None):
+        """Residual (and tangent) at displacement u under loads; trial state in `out`."""
+        state = self.state if state is None else state
+        F = self.deformation_gradient(u)
+        J = F[..., 0, 0] * F[..., 1, 1] - F[..., 0, 1] * F[..., 1, 0]
+        if not np.all(J > 0) or not np.all(np.isfinite(J)):
+            bad = np.where(np.isfinite(J), J, -np.inf)
+            e = int(np.unravel_index(np.argmin(bad), J.shape)[0])
+            raise Inverted(e, float(J.min()))
+        jbar_e = self.element_mean_j(J)
+        jbar = np.broadcast_to(jbar_e[:, None], J.shape)
+        if tangent:
+            Fc = np.broadcast_to(F, (5,) + F.shape).astype(complex)
+            jc = np.broadcast_to(jbar, (5,) + J.shape).astype(complex)
+            for d in range(4):
+                Fc[d, ..., d // 2, d % 2] += 1j * CSTEP
+            jc[4] += 1j * CSTEP
+            Pc, out = first_piola(self.material, Fc, jc, state, self.fbar)
+            P = Pc[0].real
+            L = np.moveaxis(Pc[:4].imag / CSTEP, 0, -1).reshape(self.ne, self.nq, 2, 2, 2, 2)
+            Nj = Pc[4].imag / CSTEP  # dP/dJ_bar (E, Q, 2, 2)
+            out = {k: (v[0].real if np.iscomplexobj(v) else v[0]) for k, v in out.items()}
+        else:
+            P, out = first_piola(self.material, F, jbar, state, self.fbar)
+        out["F"] = F
+        re = np.einsum("eq,eqij,eqaj->eai", self.w, P, self.dN).reshape(self.ne, 12)
+        fint = np.bincount(self.edofs.ravel(), re.ravel(), minlength=self.ndof)
+        fext = np.zeros(self.ndof)
+        K = None
+        if tangent:
+            ke = np.einsum("eq,eqaj,eqkjlm,eqbm->eakbl", self.w, self.dN, L, self.dN,
+                           optimize=True).reshape(self.ne, 12, 12)
+            if self.fbar:
+                cof = np.empty_like(F)
+                cof[..., 0, 0], cof[..., 1, 1] = F[..., 1, 1], F[..., 0, 0]
+                cof[..., 0, 1], cof[..., 1, 0] = -F[..., 1, 0], -F[..., 0, 1]
+                h = np.einsum("eq,eqlm,eqbm->ebl", self.w / self.volume[:, None], cof,
+                              self.dN).reshape(self.ne, 12)
+                g = np.einsum("eq,eqaj,eqkj->eak", self.w, self.dN, Nj).reshape(self.ne, 12)
+                ke += g[:, :, None] * h[:, None, :]
+            K = sp.csr_matrix((ke.ravel(), (self._rows, self._cols)),
+                              shape=(self.ndof, self.ndof))
+        if self.pressure_matrix is not None and loads.pressure != 0.0:
+            x = self.positions(u).ravel()
+            fext -= loads.pressure * (self.pressure_matrix @ x)
+            if tangent:
+                K = K + loads.pressure * self.pressure_matrix
+        fcon = np.zeros(self.ndof)
+        if self.contact is not None:
+            fcon, kc, cinfo = self.contact.evaluate(self.positions(u), self.positions(self.u),
+                                                    loads.die_displacement, tangent)
+            out["contact"] = cinfo
+            if tangent:
+                K = K + kc
+        out["fint"], out["fext"], out["fcon"] = fint, fext, fcon
+        return fint - fext - fcon, K, out
+
+    # ----------------------------------------------------------------------- linear solve
+    def solve_linear(self, K, rhs):
+        """Solve K du = rhs on the free dofs (bordered by the gauge rows when they are on)."""
+        f = self.free
+        Kff = K[f][:, f]
+        if self.gauge is not None:
+            C = sp.csr_matrix(self.gauge[:, f])
+            A = sp.bmat([[Kff, C.T], [C, None]], format="csc")
+            x = spla.spsolve(A, np.concatenate([rhs[f], np.zeros(2)]))[: len(f)]
+        else:
+            x = spla.spsolve(Kff.tocsc(), rhs[f])
+        du = np.zeros(self.ndof)
+        du[f] = x
+        return du
+
+    def commit(self, u, out):
+        self.u = u.copy()
+        s = self.state
+        s.be = out["be"].copy()
+        s.eqps = np.array(out["eqps"], dtype=float)
+        s.tau = out["tau"].copy()
+        s.jbar = np.array(out["jbar"], dtype=float)
+        s.fbar_inv = inv2(out["Fb"])[0]
+        if self.contact is not None:
+            self.contact.commit(out["contact"])
+
+    # ----------------------------------------------------------------------- diagnostics
+    def cauchy(self, state: State | None = None):
+        s = self.state if state is None else state
+        return s.tau / s.jbar[..., None]
+
+    def quality(self, u=None):
+        """Minimum interior angle (degrees) of each element's vertex triangle, and min J."""
+        x = self.positions(u)
+        t = self.mesh.t.T
+        p = x[t]
+        ang = []
+        for i in range(3):
+            a = p[:, (i + 1) % 3] - p[:, i]
+            b = p[:, (i + 2) % 3] - p[:, i]
+            cosang = (a * b).sum(1) / (np.hypot(*a.T) * np.hypot(*b.T))
+            ang.append(np.degrees(np.arccos(np.clip(cosang, -1, 1))))
+        return np.min(ang, axis=0)
+
+    def area(self, u=None):
+        F = self.deformation_gradient(self.u if u is None else u)
+        J = F[..., 0, 0] * F[..., 1, 1] - F[..., 0, 1] * F[..., 1, 0]
+        return float((self.w * J).sum())
+
+    def nodal_average(self, values):
+        """Quadrature-point values (E, Q, ...) to nodes: per-element linear least-squares fit
+        evaluated at the element's nodes, averaged over the elements sharing each node."""
+        E = self._recovery_matrix()
+        v = np.asarray(values, float)
+        flat = v.reshape(self.ne, self.nq, -1)
+        at_nodes = np.einsum("aq,eqc->eac", E, flat)
+        total = np.zeros((self.nn, flat.shape[-1]))
+        np.add.at(total, self.enodes, at_nodes)
+        count = np.bincount(self.enodes.ravel(), minlength=self.nn)[:, None]
+        return (total / count).reshape((self.nn,) + v.shape[2:])
+
+    def _recovery_matrix(self):
+        if not hasattr(self, "_rec"):
+            xq = self.basis.quadrature[0]  # (2, Q) reference coordinates
+            V = np.column_stack([np.ones(self.nq), xq[0], xq[1]])
+            nodes = np.array([[0, 0], [1, 0], [0, 1], [0.5, 0], [0.5, 0.5], [0, 0.5]], float)
+            Vn = np.column_stack([np.ones(6), nodes[:, 0], nodes[:, 1]])
+            self._rec = Vn @ np.linalg.pinv(V)
+        return self._rec
+
+
+def _gauss3():
+    xi = 0.5 + 0.5 * np.array([-np.sqrt(0.6), 0.0, np.sqrt(0.6)])
+    return xi, np.array([5.0, 8.0, 5.0]) / 18.0
+
+
+def _edge_shape(xi):
+    """Quadratic edge shape functions on [0, 1], node order (end 0, middle, end 1)."""
+    N = np.column_stack([(1 - xi) * (1 - 2 * xi), 4 * xi * (1 - xi), xi * (2 * xi - 1)])
+    dN = np.column_stack([4 * xi - 3, 4 - 8 * xi, 4 * xi - 1])
+    return N, dN

@@ -1,0 +1,171 @@
+"""Newton-Raphson with line search, and load stepping with automatic cutback."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .model import Inverted, Loads, Model
+
+
+class NotConverged(Exception):
+    def __init__(self, message, element=None, residual=None):
+        self.element, self.residual = element, residual
+        super().__init__(message)
+
+
+@dataclass
+class Timers:
+    assembly: float = 0.0
+    solve: float = 0.0
+    contact: float = 0.0
+    total: float = 0.0
+
+
+@dataclass
+class Stats:
+    increments: int = 0
+    iterations: list = field(default_factory=list)
+    cutbacks: int = 0
+    residuals: list = field(default_factory=list)  # residual history of each increment
+    timers: Timers = field(default_factory=Timers)
+
+
+def _free_residual(model: Model, R):
+    """Out-of-balance force on the free dofs, less the gauge reactions (least squares)."""
+    r = R[model.free]
+    if model.gauge is not None:
+        C = model.gauge[:, model.free]
+        lam = np.linalg.lstsq(C.T, r, rcond=None)[0]
+        r = r - C.T @ lam
+    return r
+
+
+def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
+           predictor: np.ndarray | None = None):
+    """Equilibrium at `loads`, starting from the committed state. Returns (u, out, history)."""
+    tol, max_iter = params["newton_tol"], params["newton_max_iter"]
+    stats = stats or Stats()
+    u = model.u.copy()
+    dp = None
+    if len(model.fixed):
+        dp = loads.prescribed - u[model.fixed]
+    if predictor is not None:
+        trial = u + predictor
+        if dp is not None:
+            trial[model.fixed] = loads.prescribed
+            dp = None
+        try:
+            model.deformation_gradient(trial)
+            u = trial
+        except Inverted:
+            pass
+    history = []
+    for it in range(max_iter + 1):
+        t0 = time.perf_counter()
+        try:
+            R, K, out = model.evaluate(u, loads, tangent=True)
+        except Inverted as exc:
+            raise NotConverged(f"element {exc.element} inverted (J = {exc.jacobian:.3g}) at "
+                               f"Newton iteration {it}", exc.element) from None
+        stats.timers.assembly += time.perf_counter() - t0
+        if dp is not None and it == 0:
+            # linearised prescribed-displacement predictor: K_ff du_f = -R_f - K_fp du_p
+            R = R + K[:, model.fixed] @ dp
+        r = _free_residual(model, R)
+        norm = float(np.linalg.norm(r))
+        ref = max(float(np.linalg.norm(out["fint"])),
+                  float(np.linalg.norm(out["fext"] + out["fcon"])), 1e-300)
+        history.append(norm / ref)
+        if not np.isfinite(norm):
+            raise NotConverged(f"non-finite residual at Newton iteration {it}")
+        if norm <= tol * ref and not (dp is not None and it == 0):
+            return u, out, history, it
+        if it == max_iter:
+            break
+        t0 = time.perf_counter()
+        du = model.solve_linear(K, -R)
+        if dp is not None and it == 0:
+            du[model.fixed] = dp
+            dp = None
+            u = u + du
+            stats.timers.solve += time.perf_counter() - t0
+            continue
+        stats.timers.solve += time.perf_counter() - t0
+        if not np.all(np.isfinite(du)):
+            raise NotConverged(f"singular tangent at Newton iteration {it}")
+        alpha, best = 1.0, None
+        for _ in range(6 if params["line_search"] else 1):
+            trial = u + alpha * du
+            try:
+                Rt, _, _ = model.evaluate(trial, loads, tangent=False)
+                nt = float(np.linalg.norm(_free_residual(model, Rt)))
+            except Inverted:
+                nt = np.inf
+            if best is None or nt < best[1]:
+                best = (alpha, nt)
+            if nt < norm or nt <= tol * ref:
+                break
+            alpha *= 0.5
+        if not np.isfinite(best[1]):
+            raise NotConverged(f"every line-search step inverts an element at iteration {it}")
+        u = u + best[0] * du
+    worst = np.argmax(np.abs(R.reshape(-1, 2)).sum(1))
+    raise NotConverged(f"no convergence in {max_iter} Newton iterations (relative residual "
+                       f"{history[-1]:.3g}, largest at node {worst})", residual=history[-1])
+
+
+def advance(model: Model, start: float, stop: float, load_at, params: dict, stats: Stats,
+            on_converged=None, step: float | None = None, stops=()):
+    """Step the load parameter from start to stop with cutback on failure.
+
+    load_at(lam) -> Loads. Steps grow by 1.5 after easy increments up to params
+    "max_increment" and halve on failure down to "min_increment", at most "max_cutbacks"
+    halvings in a row. Every value in `stops` is hit exactly. on_converged(lam, out, it)
+    is called after each commit. Returns the step size to use next.
+    """
+    lam = start
+    step = step or params["increment"]
+    stops = sorted([s for s in stops if start < s < stop]) + [stop]
+    last_du, last_step = None, None
+    cuts = 0
+    while lam < stop - 1e-12 * max(1.0, abs(stop)):
+        target = min(s for s in stops if s > lam + 1e-12 * max(1.0, abs(stop)))
+        trial_step = min(step, target - lam)
+        if target - (lam + trial_step) < 1e-3 * trial_step:
+            trial_step = target - lam
+        new = lam + trial_step
+        pred = None
+        if last_du is not None and params.get("predictor", True):
+            pred = last_du * (trial_step / last_step)
+        try:
+            u, out, hist, it = newton(model, load_at(new), params, stats, predictor=pred)
+        except NotConverged as exc:
+            stats.cutbacks += 1
+            cuts += 1
+            step = 0.5 * trial_step
+            last_du = None
+            if cuts > params["max_cutbacks"] or step < params["min_increment"]:
+                exc.args = (f"increment {stats.increments + 1} ({start:g} -> {new:.6g}): "
+                            f"{exc.args[0]}; gave up after {cuts - 1} cutbacks "
+                            f"(step {trial_step:.3g})",)
+                exc.lam = new
+                raise exc
+            continue
+        cuts = 0
+        last_du = u - model.u
+        last_step = trial_step
+        model.commit(u, out)
+        lam = new
+        stats.increments += 1
+        stats.iterations.append(it)
+        stats.residuals.append(hist)
+        if on_converged is not None:
+            on_converged(lam, out, it)
+        if it <= params.get("easy_iterations", 4):
+            step = min(1.5 * trial_step, params["max_increment"])
+        else:
+            step = trial_step
+    return step

@@ -1,0 +1,96 @@
+"""FEM reference, assembled: patch test and the tangent against finite differences."""
+
+import copy
+
+import numpy as np
+import pytest
+
+from fem_reference import forming, solver
+from fem_reference.model import Loads
+from verification.case import load_case
+
+
+def compression(overrides=(), friction=0.0, yield_stress=None):
+    case = load_case("homogeneous_compression", ["fem.mesh_size=4e-3", *overrides])
+    problem = case.problem()
+    problem["contact"]["friction"] = friction
+    if yield_stress is not None:
+        problem["workpiece"]["material"]["yield_stress"] = yield_stress
+        problem["workpiece"]["material"]["hardening"] = "none"
+    return problem
+
+
+def driven(problem):
+    model = forming.build_model(problem)
+    h0, vc = problem["loading"]["h0"], problem["loading"]["closing_speed"]
+    vel = {d["name"]: np.asarray(d["velocity"]) for d in problem["dies"]}
+
+    def load_at(r):
+        return Loads(die_displacement={k: v * r * h0 / vc for k, v in vel.items()})
+
+    return model, load_at
+
+
+@pytest.mark.parametrize("fbar", [True, False])
+def test_patch_uniform_strain_is_reproduced(fbar):
+    """A homogeneous finite strain (elastic-plastic, with shear) on an unstructured curved-free
+    P2 mesh: interior-node residual / max boundary-node force <= 1e-10 (max norm), and every
+    quadrature point carries the same stress to 1e-10 relative."""
+    model, _ = driven(compression())
+    model.contact = None
+    model.fbar = fbar
+    Fh = np.array([[1.004, 0.0015], [0.0007, 0.993]])
+    u = ((Fh - np.eye(2)) @ model.X.T).T.ravel()
+    R, _, out = model.evaluate(u, Loads())
+    r = np.abs(R.reshape(-1, 2))
+    interior = np.setdiff1d(np.arange(model.nn), model.boundary_nodes)
+    assert out["dgamma"].min() > 0  # plastic everywhere
+    assert r[interior].max() <= 1e-10 * r[model.boundary_nodes].max()
+    tau = out["tau"]
+    assert np.abs(tau - tau[0, 0]).max() <= 1e-10 * np.abs(tau).max()
+
+
+def fd_error(model, u, loads, rng, eps):
+    R, K, _ = model.evaluate(u, loads)
+    v = rng.standard_normal(model.ndof)
+    v[model.fixed] = 0.0
+    Rp, _, _ = model.evaluate(u + eps * v, loads, tangent=False)
+    Rm, _, _ = model.evaluate(u - eps * v, loads, tangent=False)
+    fd = (Rp - Rm) / (2 * eps)
+    kv = K @ v
+    return np.linalg.norm(fd - kv) / np.linalg.norm(kv)
+
+
+def mid_increment_state(problem, r0, r1, fraction=0.6):
+    """Committed at reduction r0, then a displacement part-way to the solution at r1: every
+    plastic point is loading, contact is active, nothing sits on a kink."""
+    model, load_at = driven(problem)
+    stats = solver.Stats()
+    params = forming.settings(problem)
+    solver.advance(model, 0.0, r0, load_at, params, stats)
+    ahead = copy.deepcopy(model)
+    solver.advance(ahead, r0, r1, load_at, params, stats)
+    u = model.u + fraction * (ahead.u - model.u)
+    return model, u, load_at(r1)
+
+
+@pytest.mark.parametrize("label, yield_stress, friction", [
+    ("elastic", 1e12, 0.0), ("plastic", None, 0.0), ("plastic+friction", None, 0.3)])
+def test_tangent_matches_finite_differences(label, yield_stress, friction):
+    """|K v - (R(u + e v) - R(u - e v)) / 2e| / |K v| <= 1e-6 (2-norm), random v, at a state
+    part-way through an increment (contact on, plastic loading, friction when asked)."""
+    problem = compression(friction=friction, yield_stress=yield_stress)
+    # with friction: the converged end of the increment, where points both stick and slip
+    model, u, loads = mid_increment_state(problem, 0.02, 0.025, 1.0 if friction else 0.6)
+    _, _, out = model.evaluate(u, loads)
+    c = out["contact"]
+    assert c["active"].sum() > 0
+    if yield_stress is None:
+        assert (out["dgamma"] > 0).mean() > 0.5
+    else:
+        assert out["dgamma"].max() == 0.0
+    if friction:
+        stick, slide = c["stick"].sum(), (c["active"] & ~c["stick"]).sum()
+        assert stick > 0 and slide > 0, (stick, slide)
+    err = fd_error(model, u, loads, np.random.default_rng(4), 1e-9 * problem["loading"]["h0"])
+    assert err <= 1e-6, err
