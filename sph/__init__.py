@@ -1,0 +1,23 @@
+"""SPH solver for plane-strain elastic-plastic forming between dies (Sakai & Kawashima).
+
+Entry points (docs/contracts.md): `check`, `run`, `particles`, `InputError`,
+`PhysicalFailure`. The package receives plain data only and never imports the harness or the
+FEM reference.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InputError, PhysicalFailure
+from . import lattice as _lattice
+from .runner import run
+from .solver import check
+
+__all__ = ["check", "run", "particles", "InputError", "PhysicalFailure"]
+
+
+def particles(problem: dict) -> dict:
+    """Initial particles per body name: {"workpiece": (N, 2) array} (rigid dies have none)."""
+    wp = problem["workpiece"]
+    return {"workpiece": _lattice.lattice(np.asarray(wp["boundary"]), problem["sph"]["spacing"])}

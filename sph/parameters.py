@@ -4,7 +4,25 @@ The verification package turns these into validated keys (type, default, unit, r
 module imports nothing so the solver owns its parameters without depending on the harness.
 Each entry: name, kind ("float" | "int" | "bool" | "str" | "choice"), default ("required" for
 none), unit, doc, and optionally min / max / min_exclusive / max_exclusive / choices.
+
+Defaults, and why:
+
+* ``cfl = 0.3`` of the leapfrog stability bound ``COURANT_LIMIT`` = 0.5 (see below), so the
+  automatic step is 60 % of the largest step the solver accepts.
+* ``viscosity_alpha = 1.0``, ``viscosity_beta = 2.0``: Monaghan's standard values. With
+  ``viscosity_reconstruction`` on (default) the viscosity sees only the part of the relative
+  velocity that a linear field does not explain, ``v_ij - (L_i + L_j)/2 . r_ij``: it damps
+  particle noise and the waves of the start-up ramp but adds nothing under homogeneous flow,
+  where plain Monaghan viscosity (alpha c h rho |D| ~ 10 MPa at the shipped press speeds)
+  would bias the press force by several per cent.
+* ``artificial_stress`` on with epsilon 0.3, n 4 (Gray, Monaghan & Swift 2001).
+* ``kernel_correction`` on: the velocity gradient is renormalised, so it is exact for linear
+  fields at free surfaces and on the stretched lattices of large deformation.
+* ``contact_stiffness = 2`` P-wave moduli: the penalty penetration under a 300 MPa die
+  pressure is 0.15 % of a spacing, and the contact oscillation stays within the step bound.
 """
+
+COURANT_LIMIT = 0.5  # largest accepted dt = COURANT_LIMIT * h / (c + |v|max) (leapfrog)
 
 PARAMETERS = [
     dict(name="spacing", kind="float", default=1.14e-3, unit="m",
@@ -14,9 +32,56 @@ PARAMETERS = [
     dict(name="kernel", kind="choice", default="cubic_spline", unit="",
          doc="smoothing kernel", choices=["cubic_spline", "wendland_c2"]),
     dict(name="cfl", kind="float", default=0.3, unit="",
-         doc="time step dt = cfl * h / (c + |v|max)", min=0.0, max=1.0, min_exclusive=True),
+         doc="time step dt = cfl * h / (c + |v|max), also cfl/0.5 of the contact bound",
+         min=0.0, max=COURANT_LIMIT, min_exclusive=True),
     dict(name="time_step", kind="float", default=0.0, unit="s",
-         doc="fixed time step; 0 = from cfl. Refused above the stability bound", min=0.0),
+         doc="fixed time step; 0 = from cfl. Refused above the stability bound "
+             "0.5 h / (c + |v_die|max) and the contact bound", min=0.0),
     dict(name="ramp_time", kind="float", default=2.0e-4, unit="s",
-         doc="die velocity ramps in smoothly over this time", min=0.0),
+         doc="die velocity ramps in smoothly, v = V (1 - cos(pi t / T)) / 2, over this time",
+         min=0.0),
+    dict(name="update", kind="choice", default="radial_return", unit="",
+         doc="stress update: exact radial return on the Jaumann-rotated trial stress",
+         choices=["radial_return"]),
+    dict(name="kernel_correction", kind="bool", default=True, unit="",
+         doc="renormalise the velocity gradient (exact for linear fields, free surfaces too)"),
+    dict(name="correction_min_eigenvalue", kind="float", default=0.25, unit="",
+         doc="eigenvalues of the renormalisation moment matrix are bounded below by this",
+         min=0.01, max=1.0),
+    dict(name="viscosity_alpha", kind="float", default=1.0, unit="",
+         doc="Monaghan artificial viscosity, linear term", min=0.0, max=5.0),
+    dict(name="viscosity_beta", kind="float", default=2.0, unit="",
+         doc="Monaghan artificial viscosity, quadratic term", min=0.0, max=10.0),
+    dict(name="viscosity_reconstruction", kind="bool", default=True, unit="",
+         doc="viscosity acts on v_ij minus the linear field's part (L_i + L_j)/2 . r_ij"),
+    dict(name="artificial_stress", kind="bool", default=True, unit="",
+         doc="Gray-Monaghan-Swift artificial stress against the tensile instability"),
+    dict(name="artificial_stress_epsilon", kind="float", default=0.3, unit="",
+         doc="artificial stress factor epsilon", min=0.0, max=1.0),
+    dict(name="artificial_stress_exponent", kind="float", default=4.0, unit="",
+         doc="artificial stress exponent n, f = (W(r)/W(spacing))^n", min=1.0, max=8.0),
+    dict(name="contact_distance", kind="float", default=0.5, unit="spacing",
+         doc="a particle touches a die when its centre is this close (capped at its initial "
+             "distance to the workpiece outline)", min=0.0, max=1.0, min_exclusive=True),
+    dict(name="wall_ghosts", kind="bool", default=True, unit="",
+         doc="particles within 2h of a die they touch get mirror images behind it (full "
+             "kernel support along loaded dies, frictionless symmetry)"),
+    dict(name="contact_stiffness", kind="float", default=2.0, unit="P-wave modulus",
+         doc="penalty stiffness per particle, k = this * (K + 4G/3)", min=0.01, max=20.0),
+    dict(name="contact_damping", kind="float", default=0.3, unit="",
+         doc="normal contact damping, fraction of critical 2 sqrt(k m)", min=0.0, max=1.0),
+    dict(name="friction_stiffness", kind="float", default=1.0, unit="",
+         doc="tangential (stick) stiffness / normal penalty stiffness", min=0.01, max=10.0),
+    dict(name="neighbour_skin", kind="float", default=0.2, unit="spacing",
+         doc="Verlet skin of the neighbour list; rebuilt when a particle moved half of it",
+         min=0.0, max=2.0),
+    dict(name="output_interval", kind="float", default=0.01, unit="",
+         doc="history row every this much reduction (plus snapshots)", min=0.0,
+         min_exclusive=True, max=0.5),
+    dict(name="energy_tolerance", kind="float", default=0.10, unit="",
+         doc="stop (exit 3) when |energy error| / external work exceeds this", min=0.0,
+         min_exclusive=True, max=1.0),
+    dict(name="quasi_static_ratio", kind="float", default=0.01, unit="",
+         doc="warn when kinetic / internal energy exceeds this after the ramp", min=0.0,
+         min_exclusive=True),
 ]

@@ -1,0 +1,358 @@
+"""Rigid dies: the shared surface polylines, a segment grid, and penalty contact with friction.
+
+A rigid die translates with its prescribed (ramped) velocity, so its surface is stored once in
+its own frame and particles are looked up at x - u_die(t). Each polyline segment carries the
+normal pointing out of the die (into the workpiece). A workpiece particle i touches a die when
+its signed distance g to the surface is below its contact distance d_i: half a spacing,
+capped at the particle's initial distance to the workpiece outline, so the particle body's
+surface sits where the FEM sees it; the layer deforms with the body, d_i = d_i0 |F^T n|
+(without this the particle column between the die contacts is compressed by the full
+stroke and the strain is n/(n-1) times too large for n particles across).
+
+Along a loaded die the particles within 2h of it also get mirror images behind the surface
+(`select_ghosts`; frictionless symmetry: mirrored position, stress and normal velocity), which
+complete their kernel support, so a uniform stress state is an exact equilibrium next to the
+die and the die's reaction is the stress flux, not a truncated-kernel surface layer spread
+over several rows. The images' forces are part of the die's reaction and of its work. Contact law (penalty with damping — chosen over a
+kinematic constraint because it needs no iteration, conserves momentum between workpiece and
+die exactly and its work is accounted exactly as the die work minus the work on the
+particles):
+
+    f_n = max(0, k (d_i - g) - c v_n),  c = 2 zeta sqrt(k m_i)
+    f_t: elastic stick spring of stiffness k_t, capped at mu f_n (Coulomb slip), opposing
+         the velocity relative to the die; a stick state per particle and die.
+
+A particle whose centre has crossed the surface (g < 0) is reported as inside the die.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+def polyline_distance(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
+    """Distance from each point (n, 2) to an open polyline (K, 2), numpy, chunked."""
+    a, b = polyline[:-1], polyline[1:]
+    ab = b - a
+    len2 = np.maximum((ab ** 2).sum(axis=1), 1e-300)
+    out = np.empty(len(points))
+    for s in range(0, len(points), 512):
+        p = points[s:s + 512]
+        t = np.clip(((p[:, None, :] - a[None]) * ab[None]).sum(axis=2) / len2, 0.0, 1.0)
+        q = a[None] + t[..., None] * ab[None]
+        out[s:s + 512] = np.linalg.norm(p[:, None, :] - q, axis=2).min(axis=1)
+    return out
+
+
+class SegmentGrid:
+    """Die surface segments (die frame) binned into square cells for O(1) particle lookup.
+
+    Parameters
+    ----------
+    surface : (K, 2) float array
+        Surface polyline, x non-decreasing.
+    side : str
+        "above" | "below": where the die body lies.
+    reach : float
+        Particles farther than this from every segment are never tested.
+    cell : float
+        Cell size, m.
+    """
+
+    def __init__(self, surface: np.ndarray, side: str, reach: float, cell: float):
+        surface = np.asarray(surface, dtype=float)
+        a, b = surface[:-1], surface[1:]
+        keep = np.linalg.norm(b - a, axis=1) > 0.0
+        a, b = a[keep], b[keep]
+        t = b - a
+        t /= np.linalg.norm(t, axis=1)[:, None]
+        if side == "above":
+            normal = np.column_stack([t[:, 1], -t[:, 0]])
+        else:
+            normal = np.column_stack([-t[:, 1], t[:, 0]])
+        self.seg = np.ascontiguousarray(np.column_stack([a, b]))
+        self.normal = np.ascontiguousarray(normal)
+        self.x_range = np.array([surface[0, 0], surface[-1, 0]])
+        lo = np.minimum(a, b).min(axis=0) - reach
+        hi = np.maximum(a, b).max(axis=0) + reach
+        self.origin = lo
+        self.cell = float(cell)
+        self.nx = int(np.ceil((hi[0] - lo[0]) / cell)) + 1
+        self.ny = int(np.ceil((hi[1] - lo[1]) / cell)) + 1
+        buckets = [[] for _ in range(self.nx * self.ny)]
+        for k in range(len(a)):
+            smin = np.minimum(a[k], b[k]) - reach
+            smax = np.maximum(a[k], b[k]) + reach
+            i0, j0 = ((smin - lo) / cell).astype(int)
+            i1, j1 = ((smax - lo) / cell).astype(int)
+            for jj in range(max(j0, 0), min(j1, self.ny - 1) + 1):
+                for ii in range(max(i0, 0), min(i1, self.nx - 1) + 1):
+                    buckets[ii + self.nx * jj].append(k)
+        self.start = np.zeros(self.nx * self.ny + 1, np.int64)
+        self.start[1:] = np.cumsum([len(bk) for bk in buckets])
+        self.items = np.array([k for bk in buckets for k in bk], dtype=np.int64)
+
+
+@njit(cache=True, inline="always")
+def closest_on_surface(px, py, seg, normal, origin, cell, nx, ny, start, items, xlo, xhi):
+    """Signed distance from a die-frame point to the surface and the contact normal.
+
+    Returns
+    -------
+    (found, gap, nx, ny)
+        found False when no segment is within reach or the point is beyond the die's x range;
+        gap > 0 outside the die; (nx, ny) the unit normal out of the die at the closest point.
+    """
+    ci = int(math.floor((px - origin[0]) / cell))
+    cj = int(math.floor((py - origin[1]) / cell))
+    if ci < 0 or cj < 0 or ci >= nx or cj >= ny:
+        return False, 0.0, 0.0, 0.0
+    c = ci + nx * cj
+    best = 1e300
+    bk = -1
+    bt = 0.0
+    bqx = 0.0
+    bqy = 0.0
+    for s in range(start[c], start[c + 1]):
+        k = items[s]
+        ax = seg[k, 0]
+        ay = seg[k, 1]
+        ex = seg[k, 2] - ax
+        ey = seg[k, 3] - ay
+        t = ((px - ax) * ex + (py - ay) * ey) / (ex * ex + ey * ey)
+        if t < 0.0:
+            t = 0.0
+        elif t > 1.0:
+            t = 1.0
+        qx = ax + t * ex
+        qy = ay + t * ey
+        d2 = (px - qx) ** 2 + (py - qy) ** 2
+        if d2 < best:
+            best = d2
+            bk = k
+            bt = t
+            bqx = qx
+            bqy = qy
+    if bk < 0:
+        return False, 0.0, 0.0, 0.0
+    nseg = seg.shape[0]
+    mx = normal[bk, 0]
+    my = normal[bk, 1]
+    if bt <= 0.0 or bt >= 1.0:
+        if (bt <= 0.0 and bk == 0) or (bt >= 1.0 and bk == nseg - 1):
+            if px < xlo or px > xhi:
+                return False, 0.0, 0.0, 0.0
+        else:
+            adj = bk - 1 if bt <= 0.0 else bk + 1
+            mx += normal[adj, 0]
+            my += normal[adj, 1]
+            nm = math.sqrt(mx * mx + my * my)
+            if nm > 0.0:
+                mx /= nm
+                my /= nm
+    dxp = px - bqx
+    dyp = py - bqy
+    dist = math.sqrt(best)
+    side = dxp * mx + dyp * my
+    if bt > 0.0 and bt < 1.0:
+        return True, side, mx, my
+    sgn = 1.0 if side >= 0.0 else -1.0
+    if dist > 1e-12 * cell:
+        return True, sgn * dist, sgn * dxp / dist, sgn * dyp / dist
+    return True, 0.0, mx, my
+
+
+@njit(cache=True)
+def die_geometry(x, F, dcon, seg, normal, origin, cell, nx, ny, start, items, xlo, xhi,
+                 ux, uy, found, gap, nrm, deff):
+    """Closest-point geometry of every particle against one rigid die.
+
+    Parameters
+    ----------
+    x : (N, 2) float array
+        Particle positions.
+    F : (N, 4) float array
+        Deformation gradient [xx, xy, yx, yy]: the contact distance is a material layer, so
+        it is scaled by |F^T n| (the thickness ratio of a layer with current normal n).
+    dcon : (N,) float array
+        Contact distance of each particle in the reference configuration, m.
+    seg, normal, origin, cell, nx, ny, start, items, xlo, xhi : the die's `SegmentGrid`.
+    ux, uy : float
+        Die displacement since t = 0, m.
+    found : (N,) bool array, out
+        The die is within reach.
+    gap : (N,) float array, out
+        Signed distance to the surface (> 0 outside the die), m.
+    nrm : (N, 2) float array, out
+        Unit normal out of the die at the closest point.
+    deff : (N,) float array, out
+        Current contact distance d_i0 |F^T n|, m.
+    """
+    n = x.shape[0]
+    for i in range(n):
+        f, g, a, b = closest_on_surface(x[i, 0] - ux, x[i, 1] - uy, seg, normal, origin,
+                                        cell, nx, ny, start, items, xlo, xhi)
+        found[i] = f
+        gap[i] = g
+        nrm[i, 0] = a
+        nrm[i, 1] = b
+        if f:
+            gx = F[i, 0] * a + F[i, 2] * b
+            gy = F[i, 1] * a + F[i, 3] * b
+            deff[i] = dcon[i] * math.sqrt(gx * gx + gy * gy)
+        else:
+            deff[i] = 0.0
+
+
+@njit(cache=True)
+def select_ghosts(nbr, count, found, gap, nrm, deff, vdie, reach, gdie, gn, ggap, gvd):
+    """Which particles get a mirror image behind a die, and of which die.
+
+    A particle gets one when it is within `reach` (2h) of the die's surface beyond its own
+    contact distance and it or one of its neighbours touches that die (gap < contact
+    distance): the image completes the kernel support of the particles along a loaded die,
+    where a free-surface truncation would smear the die's reaction over several rows. The
+    nearest such die wins.
+
+    Parameters
+    ----------
+    nbr, count : neighbour table.
+    found, gap, deff : (D, N) arrays; nrm : (D, N, 2) — from `die_geometry` per die.
+    vdie : (D, 2) float array
+        Die velocities.
+    reach : float
+    gdie, gn, ggap, gvd : out, see `passes.velocity_gradient`.
+    """
+    nd = found.shape[0]
+    n = nbr.shape[0]
+    for i in range(n):
+        best = -1
+        bg = 1e300
+        for d in range(nd):
+            if not found[d, i] or gap[d, i] - deff[d, i] > reach or gap[d, i] <= 0.0:
+                continue
+            touch = gap[d, i] < 1.5 * deff[d, i]
+            if not touch:
+                for k in range(count[i]):
+                    j = nbr[i, k]
+                    if found[d, j] and gap[d, j] < 1.5 * deff[d, j]:
+                        touch = True
+                        break
+            if touch and gap[d, i] < bg:
+                bg = gap[d, i]
+                best = d
+        gdie[i] = best
+        if best >= 0:
+            gn[i, 0] = nrm[best, i, 0]
+            gn[i, 1] = nrm[best, i, 1]
+            ggap[i] = gap[best, i]
+            gvd[i, 0] = vdie[best, 0]
+            gvd[i, 1] = vdie[best, 1]
+        else:
+            ggap[i] = 0.0
+
+
+@njit(cache=True)
+def penalty_contact(v, m, found, gap, nrm, deff, vx, vy, k, zeta, mu, kt, dt, friction, ft,
+                    fc):
+    """Penalty contact of one body with one rigid die; adds the contact forces into fc.
+
+    Parameters
+    ----------
+    v : (N, 2) float array
+        Particle velocities.
+    m : (N,) float array
+        Masses, kg/m.
+    found, gap, nrm, deff : this die's geometry from `die_geometry`.
+    vx, vy : float
+        Die velocity, m/s.
+    k : float
+        Normal penalty stiffness, N/m per m of thickness.
+    zeta : float
+        Damping, fraction of critical.
+    mu : float
+        Coulomb coefficient.
+    kt : float
+        Tangential stick stiffness.
+    dt : float
+        Time step (stick-spring increment).
+    friction : bool
+        False: frictionless (no tangential state).
+    ft : (N, 2) float array, in/out
+        Tangential force state of each particle against this die.
+    fc : (N, 2) float array, in/out
+        Contact force on each particle (this die's part is added).
+
+    Returns
+    -------
+    tuple
+        (Fx, Fy) total force on the particles from this die (N/m), number in contact,
+        number sticking, index of a particle inside the die (-1 if none), its gap (m).
+    """
+    n = v.shape[0]
+    fx_tot = 0.0
+    fy_tot = 0.0
+    ncon = 0
+    nstick = 0
+    bad = -1
+    bad_gap = 0.0
+    for i in range(n):
+        if not found[i] or gap[i] >= deff[i]:
+            if friction:
+                ft[i, 0] = 0.0
+                ft[i, 1] = 0.0
+            continue
+        g = gap[i]
+        nxv = nrm[i, 0]
+        nyv = nrm[i, 1]
+        if g < 0.0 and bad < 0:
+            bad = i
+            bad_gap = g
+        rvx = v[i, 0] - vx
+        rvy = v[i, 1] - vy
+        vn = rvx * nxv + rvy * nyv
+        fn = k * (deff[i] - g) - 2.0 * zeta * math.sqrt(k * m[i]) * vn
+        if fn < 0.0:
+            fn = 0.0
+        fxi = fn * nxv
+        fyi = fn * nyv
+        ncon += 1
+        if friction:
+            tx = ft[i, 0] - kt * (rvx - vn * nxv) * dt
+            ty = ft[i, 1] - kt * (rvy - vn * nyv) * dt
+            tn = tx * nxv + ty * nyv
+            tx -= tn * nxv
+            ty -= tn * nyv
+            mag = math.sqrt(tx * tx + ty * ty)
+            cap = mu * fn
+            if mag > cap:
+                if mag > 0.0:
+                    tx *= cap / mag
+                    ty *= cap / mag
+            else:
+                nstick += 1
+            ft[i, 0] = tx
+            ft[i, 1] = ty
+            fxi += tx
+            fyi += ty
+        fc[i, 0] += fxi
+        fc[i, 1] += fyi
+        fx_tot += fxi
+        fy_tot += fyi
+    return fx_tot, fy_tot, ncon, nstick, bad, bad_gap
+
+
+@njit(cache=True)
+def inside_any(x, dcon, seg, normal, origin, cell, nx, ny, start, items, xlo, xhi, ux, uy):
+    """Signed gaps of all particles to one die (diagnostics, tests): nan where out of reach."""
+    n = x.shape[0]
+    out = np.full(n, np.nan)
+    for i in range(n):
+        found, gap, a, b = closest_on_surface(x[i, 0] - ux, x[i, 1] - uy, seg, normal, origin,
+                                              cell, nx, ny, start, items, xlo, xhi)
+        if found:
+            out[i] = gap
+    return out

@@ -1,0 +1,242 @@
+"""Hypoelastic-plastic plane strain with the full 3x3 stress, as numba kernels.
+
+Stress rows are [xx, yy, xy, zz] (tension positive); sigma_zz is carried, and the deviator and
+J2 include s_zz. The objective update is the Jaumann rate, integrated exactly for the spin of
+a step: sigma <- Q sigma Q^T with Q = exp(Omega dt), Omega = (L - L^T)/2 — a rotation by
+phi = -omega dt, omega = (dvx/dy - dvy/dx)/2 (phi = +theta_dot dt for a counter-clockwise
+rigid rotation theta_dot). This is sigma_dot = sigma_J + Omega sigma - sigma Omega to first
+order and keeps the invariants exactly. Then the elastic predictor with D dt (d_zz = 0) and
+the exact radial return: the plastic multiplier solves
+q_trial - 3 G dgamma - sigma_y(eqps + dgamma) = 0 by a bracketed Newton iteration with the
+hardening slope H'.
+
+Hardening codes: 0 none (sigma_y = Y), 1 linear (Y + H eqps), 2 Swift (K (eps0 + eqps)^n).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+HARDENING_CODES = {"none": 0, "linear": 1, "swift": 2}
+
+
+@njit(cache=True, inline="always")
+def flow_stress(eqps, y0, law, hmod, sk, sn, se0):
+    """sigma_y(eqps) and its slope H' = d sigma_y / d eqps.
+
+    Parameters
+    ----------
+    eqps : float
+        Equivalent plastic strain.
+    y0 : float
+        Initial yield stress, Pa.
+    law : int
+        Hardening code (module doc).
+    hmod : float
+        Linear hardening modulus, Pa.
+    sk, sn, se0 : float
+        Swift K (Pa), n and eps0.
+
+    Returns
+    -------
+    (float, float)
+        sigma_y (Pa), H' (Pa).
+    """
+    if law == 0:
+        return y0, 0.0
+    if law == 1:
+        return y0 + hmod * eqps, hmod
+    base = se0 + eqps
+    sy = sk * base ** sn
+    return sy, sn * sy / base
+
+
+@njit(cache=True, inline="always")
+def return_map(sxx, syy, sxy, szz, eqps, G, y0, law, hmod, sk, sn, se0):
+    """Exact radial return of a trial stress onto the von Mises surface.
+
+    Parameters
+    ----------
+    sxx, syy, sxy, szz : float
+        Trial stress, Pa.
+    eqps : float
+        Equivalent plastic strain before the step.
+    G : float
+        Shear modulus, Pa.
+    y0, law, hmod, sk, sn, se0 : hardening (see `flow_stress`).
+
+    Returns
+    -------
+    tuple
+        (sxx, syy, sxy, szz, dgamma, sigma_y) after the return; dgamma = 0 when elastic.
+    """
+    p = (sxx + syy + szz) / 3.0
+    dxx = sxx - p
+    dyy = syy - p
+    dzz = szz - p
+    q = math.sqrt(1.5 * (dxx * dxx + dyy * dyy + dzz * dzz + 2.0 * sxy * sxy))
+    sy, hp = flow_stress(eqps, y0, law, hmod, sk, sn, se0)
+    if q <= sy:
+        return sxx, syy, sxy, szz, 0.0, sy
+    lo = 0.0
+    hi = q / (3.0 * G)
+    dg = 0.0
+    for _ in range(60):
+        sy, hp = flow_stress(eqps + dg, y0, law, hmod, sk, sn, se0)
+        res = q - 3.0 * G * dg - sy
+        if abs(res) <= 1e-14 * sy:
+            break
+        if res > 0.0:
+            lo = dg
+        else:
+            hi = dg
+        step = dg + res / (3.0 * G + hp)
+        if step <= lo or step >= hi:
+            step = 0.5 * (lo + hi)
+        if step == dg:
+            break
+        dg = step
+    sy, hp = flow_stress(eqps + dg, y0, law, hmod, sk, sn, se0)
+    f = 1.0 - 3.0 * G * dg / q
+    return dxx * f + p, dyy * f + p, sxy * f, dzz * f + p, dg, sy
+
+
+@njit(cache=True, inline="always")
+def rotate_stress(sxx, syy, sxy, phi):
+    """In-plane stress rotated by phi (counter-clockwise): Q sigma Q^T."""
+    c = math.cos(phi)
+    s = math.sin(phi)
+    cc = c * c
+    ss = s * s
+    cs = c * s
+    return (cc * sxx - 2.0 * cs * sxy + ss * syy,
+            ss * sxx + 2.0 * cs * sxy + cc * syy,
+            cs * (sxx - syy) + (cc - ss) * sxy)
+
+
+@njit(cache=True)
+def point_update(stress, eqps, L, dt, G, K, plastic, y0, law, hmod, sk, sn, se0):
+    """One material-point update (tests): Jaumann rotation, elastic predictor, radial return.
+
+    Parameters
+    ----------
+    stress : (4,) float array, updated in place
+    eqps : float
+    L : (4,) float array
+        Velocity gradient [dvx/dx, dvx/dy, dvy/dx, dvy/dy].
+    dt : float
+    G, K : float
+        Shear and bulk moduli, Pa.
+    plastic : bool
+    y0, law, hmod, sk, sn, se0 : hardening.
+
+    Returns
+    -------
+    (float, float)
+        New eqps and dgamma.
+    """
+    lam = K - 2.0 * G / 3.0
+    exx = L[0] * dt
+    eyy = L[3] * dt
+    exy = 0.5 * (L[1] + L[2]) * dt
+    phi = -0.5 * (L[1] - L[2]) * dt
+    sxx, syy, sxy = rotate_stress(stress[0], stress[1], stress[2], phi)
+    szz = stress[3]
+    tr = lam * (exx + eyy)
+    sxx += tr + 2.0 * G * exx
+    syy += tr + 2.0 * G * eyy
+    szz += tr
+    sxy += 2.0 * G * exy
+    dg = 0.0
+    if plastic:
+        sxx, syy, sxy, szz, dg, sy = return_map(sxx, syy, sxy, szz, eqps, G, y0, law, hmod,
+                                                sk, sn, se0)
+    stress[0] = sxx
+    stress[1] = syy
+    stress[2] = sxy
+    stress[3] = szz
+    return eqps + dg, dg
+
+
+@njit(cache=True, parallel=True)
+def stress_update(stress, eqps, rho, m, L, F, dt, G, K, plastic, y0, law, hmod, sk, sn, se0):
+    """Material step of every particle of a body over dt; density by continuity.
+
+    rho <- rho exp(-tr(D) dt); deformation gradient F <- (I + L dt) F (rows [xx, xy, yx,
+    yy], used to scale the contact distance with the deformation). Returns (elastic energy after the step, plastic work of the
+    step), J/m: elastic energy density s:s/(4G) + p^2/(2K), plastic work V sigma_y dgamma.
+
+    Parameters
+    ----------
+    stress : (N, 4) float array, in/out
+    eqps : (N,) float array, in/out
+    rho : (N,) float array, in/out
+    m : (N,) float array
+    L : (N, 4) float array
+    F : (N, 4) float array, in/out
+    dt : float
+    G, K : float
+    plastic : bool
+        False: elastic only, no return map.
+    y0, law, hmod, sk, sn, se0 : hardening.
+    """
+    n = stress.shape[0]
+    lam = K - 2.0 * G / 3.0
+    e_el = 0.0
+    w_p = 0.0
+    for i in prange(n):
+        exx = L[i, 0] * dt
+        eyy = L[i, 3] * dt
+        exy = 0.5 * (L[i, 1] + L[i, 2]) * dt
+        phi = -0.5 * (L[i, 1] - L[i, 2]) * dt
+        sxx, syy, sxy = rotate_stress(stress[i, 0], stress[i, 1], stress[i, 2], phi)
+        szz = stress[i, 3]
+        tr = lam * (exx + eyy)
+        sxx += tr + 2.0 * G * exx
+        syy += tr + 2.0 * G * eyy
+        szz += tr
+        sxy += 2.0 * G * exy
+        rho[i] *= math.exp(-(exx + eyy))
+        f0 = F[i, 0]
+        f1 = F[i, 1]
+        f2 = F[i, 2]
+        f3 = F[i, 3]
+        F[i, 0] = f0 + dt * (L[i, 0] * f0 + L[i, 1] * f2)
+        F[i, 1] = f1 + dt * (L[i, 0] * f1 + L[i, 1] * f3)
+        F[i, 2] = f2 + dt * (L[i, 2] * f0 + L[i, 3] * f2)
+        F[i, 3] = f3 + dt * (L[i, 2] * f1 + L[i, 3] * f3)
+        vol = m[i] / rho[i]
+        if plastic:
+            sxx, syy, sxy, szz, dg, sy = return_map(sxx, syy, sxy, szz, eqps[i], G, y0, law,
+                                                    hmod, sk, sn, se0)
+            if dg > 0.0:
+                eqps[i] += dg
+                w_p += vol * sy * dg
+        stress[i, 0] = sxx
+        stress[i, 1] = syy
+        stress[i, 2] = sxy
+        stress[i, 3] = szz
+        p = (sxx + syy + szz) / 3.0
+        a = sxx - p
+        b = syy - p
+        d = szz - p
+        e_el += vol * ((a * a + b * b + d * d + 2.0 * sxy * sxy) / (4.0 * G)
+                       + p * p / (2.0 * K))
+    return e_el, w_p
+
+
+@njit(cache=True)
+def von_mises(stress):
+    """Equivalent stress sqrt(3/2 s:s) with the full deviator (s_zz included), (N,)."""
+    n = stress.shape[0]
+    out = np.empty(n)
+    for i in range(n):
+        p = (stress[i, 0] + stress[i, 1] + stress[i, 3]) / 3.0
+        a = stress[i, 0] - p
+        b = stress[i, 1] - p
+        d = stress[i, 3] - p
+        out[i] = math.sqrt(1.5 * (a * a + b * b + d * d + 2.0 * stress[i, 2] ** 2))
+    return out

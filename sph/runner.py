@@ -1,0 +1,241 @@
+"""The time loop of a run: events (history rows, snapshots, the end), output, progress."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from . import kernels
+from .errors import PhysicalFailure
+from .solver import ENERGY_CHECK_EVERY, Simulation
+
+
+def marker_weights(X0: np.ndarray, markers: np.ndarray, h: float, kind: int):
+    """Linear moving-least-squares weights in the reference configuration.
+
+    u(X_m) = sum_j c_j u_j reproduces any linear displacement field exactly, also on the
+    outline where the kernel is cut by the free surface.
+
+    Returns
+    -------
+    list of (indices, coefficients)
+    """
+    out = []
+    for xm in np.asarray(markers, dtype=float).reshape(-1, 2):
+        d = X0 - xm
+        r = np.linalg.norm(d, axis=1)
+        idx = np.flatnonzero(r < 2.0 * h)
+        if len(idx) == 0:
+            idx = np.array([int(np.argmin(r))])
+        w = kernels.kernel_values(r[idx], h, kind)[0]
+        w = np.maximum(w, 1e-12 * w.max() if w.max() > 0 else 1.0)
+        P = np.column_stack([np.ones(len(idx)), d[idx]])
+        A = (P * w[:, None]).T @ P
+        if len(idx) >= 3 and np.linalg.cond(A) < 1e10:
+            coeff = w * (P @ np.linalg.solve(A, np.array([1.0, 0.0, 0.0])))
+        else:
+            coeff = w / w.sum()
+        out.append((idx, coeff))
+    return out
+
+
+class Runner:
+    """Drives a `Simulation` to loading.reduction, writing through the run writer."""
+
+    def __init__(self, problem: dict, writer=None):
+        self.problem = problem
+        self.writer = writer
+        self.sim = Simulation(problem)
+        sim = self.sim
+        loading = problem["loading"]
+        self.target = float(loading["reduction"])
+        interval = sim.params["output_interval"]
+        reductions = set(np.round(np.arange(0.0, self.target, interval), 12).tolist())
+        snaps = [float(s) for s in np.asarray(loading["snapshots"], dtype=float)]
+        reductions |= set(snaps)
+        reductions.add(self.target)
+        self.snapshot_at = set(snaps) | {0.0, self.target}
+        self.events = sorted(reductions)
+        self.event_times = [sim.time_for_reduction(r) for r in self.events]
+        self.markers = np.asarray(loading["markers"], dtype=float).reshape(-1, 2)
+        self.marker_w = marker_weights(sim.workpiece.X0, self.markers, sim.h, sim.kernel)
+        self.rows = []
+        self.warned = False
+        self.quasi_static_violations = 0
+        self.output_seconds = 0.0
+        self.max_energy_error = 0.0
+        self.max_kinetic_ratio = 0.0
+
+    # ---------------------------------------------------------------------- outputs
+    def marker_positions(self) -> np.ndarray:
+        b = self.sim.workpiece
+        u = b.x - b.X0
+        out = np.empty((len(self.marker_w), 2))
+        for k, (idx, c) in enumerate(self.marker_w):
+            out[k] = self.markers[k] + c @ u[idx]
+        return out
+
+    def row(self, reduction: float) -> dict:
+        sim = self.sim
+        b = sim.workpiece
+        width, height = sim.extents()
+        d = sim.force_die
+        speed = float(np.linalg.norm(d.V))
+        force = float(d.force @ d.V) / speed if speed > 0 else float(-d.force[1])
+        internal = sim.elastic_energy + sim.plastic_work
+        ratio = sim.kinetic_energy / internal if internal > 0 else 0.0
+        area = sim.area()
+        row = dict(
+            time=sim.t, stroke=sim.stroke(sim.t), reduction=reduction, force=force,
+            width=width, height=height, area=area, eqps_max=float(b.eqps.max()),
+            kinetic_energy=sim.kinetic_energy, internal_energy=internal,
+            plastic_work=sim.plastic_work, external_work=sim.external_work,
+            energy_error=sim.energy_error(), elastic_energy=sim.elastic_energy,
+            contact_work=sim.contact_work, numerical_work=sim.numerical_work,
+            kinetic_ratio=ratio, area_change=area / sim.area0 - 1.0,
+            eqps_mean=float(np.sum(b.eqps * b.m / b.rho) / area), dt=sim.dt_last,
+            step=sim.step_index,
+        )
+        for die in sim.dies:
+            row[f"contact_{die.name}"] = die.n_contact
+            if die.n_stick:
+                row[f"stick_{die.name}"] = die.n_stick
+        return row
+
+    def point_data(self) -> dict:
+        b = self.sim.workpiece
+        from .material import von_mises
+
+        s = b.stress
+        return dict(
+            eqps=b.eqps.copy(), stress_xx=s[:, 0].copy(), stress_yy=s[:, 1].copy(),
+            stress_xy=s[:, 2].copy(), stress_zz=s[:, 3].copy(), displacement=b.x - b.X0,
+            velocity=b.v.copy(), density=b.rho.copy(), pressure=-(s[:, 0] + s[:, 1] + s[:, 3]) / 3,
+            von_mises=von_mises(s), contact_distance=self.sim.dcon.copy(),
+        )
+
+    def output(self, reduction: float) -> None:
+        t0 = time.perf_counter()
+        sim = self.sim
+        row = self.row(reduction)
+        self.max_energy_error = max(self.max_energy_error, abs(row["energy_error"]))
+        after_ramp = sim.t > sim.ramp.T
+        if after_ramp:
+            self.max_kinetic_ratio = max(self.max_kinetic_ratio, row["kinetic_ratio"])
+            if row["kinetic_ratio"] > sim.params["quasi_static_ratio"]:
+                self.quasi_static_violations += 1
+                if not self.warned and self.writer is not None:
+                    self.writer.log(
+                        f"WARNING: not quasi-static at reduction {reduction:.4f}: kinetic / "
+                        f"internal energy = {row['kinetic_ratio']:.3g} > "
+                        f"{sim.params['quasi_static_ratio']:g}")
+                self.warned = True
+        self.rows.append(row)
+        if self.writer is not None:
+            self.writer.history(row)
+            if len(self.markers):
+                self.writer.markers(sim.t, reduction, self.marker_positions())
+            if any(abs(reduction - s) < 1e-12 for s in self.snapshot_at):
+                self.writer.snapshot(reduction, sim.t, sim.workpiece.x.copy(),
+                                     self.point_data())
+            self.writer.progress(reduction, f"F={row['force']:.4g} N/m "
+                                 f"dE={row['energy_error']:+.2%} dt={sim.dt_last:.3g}s")
+        self.output_seconds += time.perf_counter() - t0
+
+    # ---------------------------------------------------------------------- the loop
+    def run(self) -> dict:
+        sim = self.sim
+        started = time.perf_counter()
+        if self.writer is not None:
+            self.writer.log(f"sph: {len(sim.workpiece.x)} particles, h = {sim.h:.4g} m, "
+                            f"dt ~ {sim.dt_estimate:.4g} s, steps: "
+                            f"{[s.name for s in sim.steps]}")
+        ev = 0
+        t_end = self.event_times[-1]
+        tol = 1e-6 * max(sim.dt_estimate, 1e-30)
+        sim.dt_last = 0.0
+        while True:
+            sim.compute_rates()
+            at_event = abs(sim.t - self.event_times[ev]) <= tol
+            nxt = self.event_times[ev + 1] if at_event and ev + 1 < len(self.events) \
+                else self.event_times[ev]
+            dt = sim.auto_dt(sim.vmax)
+            landing = False
+            if nxt - sim.t > tol:
+                remaining = nxt - sim.t
+                if remaining <= dt:
+                    dt = remaining
+                    landing = True
+                elif remaining < 2.0 * dt:
+                    dt = 0.5 * remaining  # no sliver step before an event
+            sim.dt_last = dt
+            sim.kick_drift(dt)
+            if (at_event or sim.step_index % ENERGY_CHECK_EVERY == 0) and sim.t > 0.25 * sim.ramp.T:
+                sim.check_energy()
+            if at_event:
+                self.output(self.events[ev])
+                if ev == len(self.events) - 1:
+                    break
+                ev += 1
+            sim.t = nxt if landing else sim.t + dt
+            if sim.t > t_end * (1 + 1e-9) + tol:
+                raise PhysicalFailure(f"step {sim.step_index}: passed the end time {t_end}")
+            sim.dt_prev = dt
+            sim.step_index += 1
+        wall = time.perf_counter() - started
+        last = self.rows[-1]
+        steps = sim.physics_steps()
+        steps.append(dict(name="output", seconds=round(self.output_seconds, 6),
+                          share=round(self.output_seconds / max(wall, 1e-9), 4)))
+        n = len(sim.workpiece.x)
+        return dict(
+            n_particles=n, bodies={b.name: len(b.x) for b in sim.bodies},
+            steps=sim.step_index + 1, physics_steps=steps,
+            smoothing_length=sim.h, spacing=sim.spacing,
+            dt_mean=sim.t / max(sim.step_index, 1),
+            neighbours_mean=sim.workpiece.neighbours_mean,
+            neighbour_rebuilds=sim.workpiece.rebuilds,
+            particle_steps_per_s=n * (sim.step_index + 1) / max(wall, 1e-9),
+            loop_wall_s=wall,
+            final_force=last["force"], final_reduction=last["reduction"],
+            area_change=last["area_change"], eqps_max=last["eqps_max"],
+            energy_error_final=last["energy_error"], energy_error_max=self.max_energy_error,
+            kinetic_ratio_max_after_ramp=self.max_kinetic_ratio,
+            quasi_static_rows_violated=self.quasi_static_violations,
+        )
+
+
+PARALLEL_FROM = 4000  # particles; below this one thread is faster (shared cores, fork cost)
+
+
+def choose_threads(n_particles: int) -> int:
+    """Threads for a run: SPH_NUM_THREADS if set, else 1 below PARALLEL_FROM particles."""
+    import os
+
+    import numba
+
+    top = numba.config.NUMBA_NUM_THREADS
+    env = os.environ.get("SPH_NUM_THREADS")
+    if env:
+        return max(1, min(top, int(env)))
+    return 1 if n_particles < PARALLEL_FROM else top
+
+
+def run(problem: dict, writer=None) -> dict:
+    """Run the problem to loading.reduction; returns the summary extras."""
+    import numba
+
+    runner = Runner(problem, writer)
+    before = numba.get_num_threads()
+    threads = choose_threads(len(runner.sim.workpiece.x))
+    numba.set_num_threads(threads)
+    try:
+        extras = runner.run()
+    finally:
+        numba.set_num_threads(before)
+    extras["numba_threads"] = threads
+    if not math.isfinite(extras["final_force"]):
+        raise PhysicalFailure("final force is not finite")
+    return extras

@@ -1,0 +1,521 @@
+"""Orchestration: bodies, dies, the ordered physics steps of a scene, the time loop, output.
+
+A step is a small object with a `name` and `__call__(sim)`; the scene builds only the steps
+it needs (no plasticity step for an elastic body, no artificial-stress step when it is off,
+a frictionless contact step when mu = 0), and each step's wall time is measured, so
+`summary.json` lists the steps that ran and their shares. Bodies are never summed together in
+SPH sums: each body has its own neighbour table and pair passes, and bodies meet only through
+contact steps (rigid dies now; particle dies of the paper-method issue plug in as further
+bodies and a body-body contact step).
+
+Time stepping (leapfrog, velocities at half steps): at t^n the kinematics pass takes the
+velocity gradient of v^{n-1/2} on x^n, the material step advances stress and density over the
+previous step dt_{n-1}, the momentum pass and the contact steps give a^n, then
+v^{n+1/2} = v^{n-1/2} + (dt_{n-1} + dt_n)/2 a^n and x^{n+1} = x^n + dt_n v^{n+1/2}.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from . import contact, integrate, kernels, lattice, material, passes
+from .errors import InputError, PhysicalFailure
+from .parameters import COURANT_LIMIT
+
+SPEED_LIMIT = 10.0  # particles faster than this many sound speeds stop the run
+ENERGY_CHECK_EVERY = 20  # steps between energy-error checks (and at every output row)
+
+
+# ----------------------------------------------------------------------------- set-up pieces
+class Material:
+    """Elastic constants and hardening of one material dict (docs/contracts.md)."""
+
+    def __init__(self, d: dict):
+        e, nu = float(d["youngs_modulus"]), float(d["poisson_ratio"])
+        self.name = d.get("name", "")
+        self.E, self.nu = e, nu
+        self.G = e / (2.0 * (1.0 + nu))
+        self.K = e / (3.0 * (1.0 - 2.0 * nu))
+        self.M = self.K + 4.0 * self.G / 3.0  # P-wave modulus
+        self.rho0 = float(d["density"])
+        self.c = math.sqrt(self.M / self.rho0)
+        self.plastic = bool(d.get("plastic", d.get("yield_stress") is not None))
+        self.y0 = float(d["yield_stress"]) if self.plastic else 0.0
+        law = d.get("hardening", "none") if self.plastic else "none"
+        self.law = material.HARDENING_CODES[law]
+        self.hmod = float(d.get("hardening_modulus") or 0.0)
+        self.sk = float(d.get("swift_k") or 0.0)
+        self.sn = float(d.get("swift_n") or 0.0)
+        if law == "swift":
+            self.se0 = float(d.get("swift_eps0") or (self.y0 / self.sk) ** (1.0 / self.sn))
+        else:
+            self.se0 = 0.0
+
+    def hardening_args(self):
+        return (self.y0, self.law, self.hmod, self.sk, self.sn, self.se0)
+
+
+class Ramp:
+    """Die velocity factor f(t) = (1 - cos(pi t / T)) / 2 for t < T, then 1; S = int f dt."""
+
+    def __init__(self, T: float):
+        self.T = float(T)
+
+    def factor(self, t: float) -> float:
+        if self.T <= 0.0 or t >= self.T:
+            return 1.0
+        return 0.5 * (1.0 - math.cos(math.pi * t / self.T))
+
+    def integral(self, t: float) -> float:
+        T = self.T
+        if T <= 0.0:
+            return t
+        if t >= T:
+            return 0.5 * T + (t - T)
+        return 0.5 * t - T * math.sin(math.pi * t / T) / (2.0 * math.pi)
+
+    def time_for(self, s: float) -> float:
+        """Inverse of `integral`."""
+        T = self.T
+        if T <= 0.0:
+            return s
+        if s >= 0.5 * T:
+            return s + 0.5 * T
+        lo, hi = 0.0, T
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            if self.integral(mid) < s:
+                lo = mid
+            else:
+                hi = mid
+        return 0.5 * (lo + hi)
+
+
+class RigidDie:
+    """A rigid die: its surface in its own frame, a segment grid, the prescribed motion."""
+
+    def __init__(self, d: dict, ramp: Ramp, reach: float, cell: float):
+        self.name = d["name"]
+        self.side = d["side"]
+        self.V = np.asarray(d["velocity"], dtype=float)
+        self.ramp = ramp
+        self.grid = contact.SegmentGrid(d["surface"], d["side"], reach, cell)
+        self.force = np.zeros(2)  # force on the workpiece particles at the last step
+        self.n_contact = 0
+        self.n_stick = 0
+
+    def displacement(self, t):
+        return self.V * self.ramp.integral(t)
+
+    def velocity(self, t):
+        return self.V * self.ramp.factor(t)
+
+    def grid_args(self):
+        g = self.grid
+        return (g.seg, g.normal, g.origin, g.cell, g.nx, g.ny, g.start, g.items,
+                g.x_range[0], g.x_range[1])
+
+
+class Body:
+    """One particle body: state arrays, its neighbour table and per-entry pass factors."""
+
+    def __init__(self, name: str, positions: np.ndarray, mat: Material, spacing: float,
+                 h: float, skin: float):
+        n = len(positions)
+        self.name = name
+        self.mat = mat
+        self.spacing = spacing
+        self.h = h
+        self.skin = skin
+        self.X0 = np.ascontiguousarray(positions, dtype=float)
+        self.x = self.X0.copy()
+        self.v = np.zeros((n, 2))
+        self.rho = np.full(n, mat.rho0)
+        self.m = np.full(n, mat.rho0 * spacing * spacing)
+        self.stress = np.zeros((n, 4))
+        self.eqps = np.zeros(n)
+        self.F = np.tile(np.array([1.0, 0.0, 0.0, 1.0]), (n, 1))
+        self.L = np.zeros((n, 4))
+        self.B = np.zeros((n, 3))
+        self.T = np.zeros((n, 4))
+        self.R = np.zeros((n, 3))
+        self.a_phys = np.zeros((n, 2))
+        self.a_num = np.zeros((n, 2))
+        self.fc = np.zeros((n, 2))
+        # mirror images behind rigid dies (none: gdie = -1)
+        self.gdie = np.full(n, -1, np.int64)
+        self.gn = np.zeros((n, 2))
+        self.ggap = np.zeros(n)
+        self.gvd = np.zeros((n, 2))
+        self.fg = np.zeros((1, n, 2))
+        self.Lg = np.zeros((n, 4))
+        self.max_neighbours = 64
+        self.x_built = None
+        self.rebuilds = 0
+        self.neighbours_mean = 0.0
+
+    def ensure_neighbours(self) -> None:
+        if self.x_built is not None:
+            moved = np.max(np.abs(self.x - self.x_built))
+            if 2.0 * moved < self.skin:
+                return
+        radius = 2.0 * self.h + self.skin
+        while True:
+            nbr, count = kernels.build_neighbours(self.x, radius, self.max_neighbours)
+            if count.max() <= self.max_neighbours:
+                break
+            self.max_neighbours = int(count.max()) + 16
+        self.nbr, self.count = nbr, count
+        width = nbr.shape[1]
+        self.grad = np.zeros((len(self.x), width))
+        self.art_factor = np.zeros((len(self.x), width))
+        self.x_built = self.x.copy()
+        self.rebuilds += 1
+        self.neighbours_mean = float(count.mean())
+
+
+# ------------------------------------------------------------------------------- the steps
+class Step:
+    name = "step"
+
+    def __init__(self):
+        self.seconds = 0.0
+
+    def __call__(self, sim):
+        raise NotImplementedError
+
+
+class NeighbourStep(Step):
+    name = "neighbours"
+
+    def __call__(self, sim):
+        for body in sim.bodies:
+            body.ensure_neighbours()
+
+
+class KinematicsStep(Step):
+    """Pass 1: kernel gradients, velocity gradient (renormalised if asked)."""
+
+    name = "kinematics"
+
+    def __call__(self, sim):
+        p = sim.params
+        for b in sim.bodies:
+            passes.velocity_gradient(b.x, b.v, b.m, b.rho, b.nbr, b.count, b.h, sim.kernel,
+                                     p["kernel_correction"], p["correction_min_eigenvalue"],
+                                     b.grad, b.art_factor, sim.want_art, sim.w_spacing,
+                                     p["artificial_stress_exponent"], b.L, b.B,
+                                     sim.use_ghosts, b.gdie, b.gn, b.ggap, b.gvd, b.Lg)
+
+
+class StressStep(Step):
+    """Jaumann rotation, elastic predictor and (plastic bodies) the radial return."""
+
+    def __init__(self, plastic: bool):
+        super().__init__()
+        self.plastic = plastic
+        self.name = "elastoplastic_update" if plastic else "elastic_update"
+
+    def __call__(self, sim):
+        e_el = 0.0
+        for b in sim.bodies:
+            mt = b.mat
+            e, wp = material.stress_update(b.stress, b.eqps, b.rho, b.m, b.L, b.F, sim.dt_prev,
+                                           mt.G, mt.K, self.plastic and mt.plastic,
+                                           *mt.hardening_args())
+            e_el += e
+            sim.plastic_work += wp
+        sim.elastic_energy = e_el
+        if sim.use_ghosts:
+            b = sim.workpiece
+            s, lg = b.stress, b.Lg
+            sim.ghost_power = float(np.sum(b.m / b.rho * (s[:, 0] * lg[:, 0] + s[:, 1] * lg[:, 3]
+                                                          + s[:, 2] * (lg[:, 1] + lg[:, 2]))))
+
+
+class ArtificialStressStep(Step):
+    name = "artificial_stress"
+
+    def __call__(self, sim):
+        eps = sim.params["artificial_stress_epsilon"]
+        for b in sim.bodies:
+            passes.artificial_stress_tensor(b.stress, b.rho, eps, b.R)
+
+
+class MomentumStep(Step):
+    """Pass 2: symmetric momentum, artificial viscosity (and artificial stress)."""
+
+    name = "momentum"
+
+    def __call__(self, sim):
+        p = sim.params
+        for b in sim.bodies:
+            passes.stress_flux(b.stress, b.B, b.rho, b.T)
+            passes.momentum(b.x, b.v, b.m, b.rho, b.T, b.L, b.nbr, b.count, b.grad,
+                            b.art_factor, b.R, sim.want_art, p["viscosity_alpha"],
+                            p["viscosity_beta"], b.mat.c, b.h, p["viscosity_reconstruction"],
+                            b.a_phys, b.a_num, sim.kernel, sim.use_ghosts, b.gdie, b.gn,
+                            b.ggap, b.fg)
+            if sim.use_ghosts:
+                b.fc[:] = b.fg.sum(axis=0)
+            else:
+                b.fc[:] = 0.0
+
+
+class DieGeometryStep(Step):
+    """Closest points, gaps and normals against every rigid die; the mirror images."""
+
+    name = "die_geometry"
+
+    def __init__(self, sim):
+        super().__init__()
+        n, nd = len(sim.workpiece.x), len(sim.dies)
+        self.found = np.zeros((nd, n), dtype=np.bool_)
+        self.gap = np.zeros((nd, n))
+        self.nrm = np.zeros((nd, n, 2))
+        self.deff = np.zeros((nd, n))
+        self.vdie = np.zeros((nd, 2))
+        sim.workpiece.fg = np.zeros((nd, n, 2))
+
+    def __call__(self, sim):
+        b = sim.workpiece
+        for k, d in enumerate(sim.dies):
+            u = d.displacement(sim.t)
+            self.vdie[k] = d.velocity(sim.t)
+            contact.die_geometry(b.x, b.F, sim.dcon, *d.grid_args(), u[0], u[1],
+                                 self.found[k], self.gap[k], self.nrm[k], self.deff[k])
+        if sim.use_ghosts:
+            contact.select_ghosts(b.nbr, b.count, self.found, self.gap, self.nrm, self.deff,
+                                  self.vdie, 2.0 * sim.h, b.gdie, b.gn, b.ggap, b.gvd)
+
+
+class RigidContactStep(Step):
+    """Workpiece against every rigid die: penalty normal force, Coulomb friction."""
+
+    def __init__(self, sim, friction: float, geometry: DieGeometryStep):
+        super().__init__()
+        self.mu = float(friction)
+        self.friction = self.mu > 0.0
+        self.name = "contact_friction" if self.friction else "contact"
+        self.geo = geometry
+        b = sim.workpiece
+        self.ft = {d.name: np.zeros((len(b.x), 2)) for d in sim.dies}
+
+    def __call__(self, sim):
+        b = sim.workpiece
+        t = sim.t
+        g = self.geo
+        for k, d in enumerate(sim.dies):
+            vd = g.vdie[k]
+            fx, fy, ncon, nstick, bad, gap = contact.penalty_contact(
+                b.v, b.m, g.found[k], g.gap[k], g.nrm[k], g.deff[k], vd[0], vd[1],
+                sim.k_contact, sim.params["contact_damping"], self.mu, sim.k_tangent,
+                max(sim.dt_prev, sim.dt_estimate), self.friction, self.ft[d.name], b.fc)
+            d.force[:] = (fx, fy)
+            if sim.use_ghosts:
+                d.force += b.fg[k].sum(axis=0)
+            d.n_contact, d.n_stick = ncon, nstick
+            if bad >= 0:
+                raise PhysicalFailure(
+                    f"step {sim.step_index}, t = {t:.6g} s: particle {bad} of "
+                    f"'{b.name}' at ({b.x[bad, 0]:.6g}, {b.x[bad, 1]:.6g}) m is inside die "
+                    f"'{d.name}' (signed gap {gap:.3g} m below its surface)")
+
+
+# ---------------------------------------------------------------------------- the simulation
+class Simulation:
+    """One SPH run of a problem dict (docs/contracts.md)."""
+
+    def __init__(self, problem: dict):
+        self.problem = problem
+        p = self.params = dict(problem["sph"])
+        self.kernel = kernels.KERNEL_CODES[p["kernel"]]
+        self.spacing = float(p["spacing"])
+        self.h = p["smoothing_ratio"] * self.spacing
+        self.w_spacing = float(kernels.kernel_values(np.array([self.spacing]), self.h,
+                                                     self.kernel)[0][0])
+        wp = problem["workpiece"]
+        mat = Material(wp["material"])
+        pts = lattice.lattice(np.asarray(wp["boundary"]), self.spacing)
+        self.workpiece = Body("workpiece", pts, mat, self.spacing, self.h,
+                              p["neighbour_skin"] * self.spacing)
+        self.bodies = [self.workpiece]
+        self.c_max = max(b.mat.c for b in self.bodies)
+        self.m_min = min(float(b.m.min()) for b in self.bodies)
+        self.M_max = max(b.mat.M for b in self.bodies)
+        self.k_contact = p["contact_stiffness"] * self.M_max
+        self.k_tangent = p["friction_stiffness"] * self.k_contact
+        self.dcon = np.minimum(p["contact_distance"] * self.spacing,
+                               lattice.outline_distance(pts, np.asarray(wp["boundary"])))
+        loading = problem["loading"]
+        self.h0 = float(loading["h0"])
+        self.closing = float(loading["closing_speed"])
+        self.ramp = Ramp(p["ramp_time"])
+        reach = self.spacing * (1.0 + p["contact_distance"])
+        self.dies = [RigidDie(d, self.ramp, reach, self.spacing) for d in problem["dies"]]
+        self.force_die = next(d for d in self.dies if d.name == loading["force_die"])
+        self.want_art = bool(p["artificial_stress"])
+        self.v_die_max = max(float(np.linalg.norm(d.V)) for d in self.dies)
+        self.use_ghosts = bool(p["wall_ghosts"])
+        geometry = DieGeometryStep(self)
+        self.steps = [NeighbourStep(), geometry, KinematicsStep(), StressStep(mat.plastic)]
+        if self.want_art:
+            self.steps.append(ArtificialStressStep())
+        self.steps.append(MomentumStep())
+        self.steps.append(RigidContactStep(self, problem["contact"]["friction"], geometry))
+        # state of the time loop
+        self.t = 0.0
+        self.dt_prev = 0.0
+        self.dt_estimate = self.auto_dt(self.v_die_max)
+        self.step_index = 0
+        self.plastic_work = 0.0
+        self.ghost_power = 0.0
+        self.elastic_energy = 0.0
+        self.external_work = 0.0
+        self.contact_work = 0.0
+        self.numerical_work = 0.0
+        self.kinetic_energy = 0.0
+        self.vmax = 0.0
+        self.integrate_seconds = 0.0
+        self.area0 = float(np.sum(self.workpiece.m / self.workpiece.rho))
+
+    # -- time step -----------------------------------------------------------------------
+    def stability_bound(self, vmax: float) -> float:
+        """Largest accepted dt: COURANT_LIMIT h/(c + |v|max) and the contact oscillation."""
+        courant = COURANT_LIMIT * self.h / (self.c_max + vmax)
+        contact_dt = COURANT_LIMIT * 2.0 * math.sqrt(self.m_min / (self.k_contact + self.M_max))
+        return min(courant, contact_dt)
+
+    def auto_dt(self, vmax: float) -> float:
+        fixed = self.params["time_step"]
+        if fixed > 0.0:
+            return fixed
+        return self.params["cfl"] / COURANT_LIMIT * self.stability_bound(vmax)
+
+    # -- loading ---------------------------------------------------------------------------
+    def stroke(self, t: float) -> float:
+        return self.closing * self.ramp.integral(t)
+
+    def time_for_reduction(self, r: float) -> float:
+        return self.ramp.time_for(r * self.h0 / self.closing)
+
+
+    # -- one step ----------------------------------------------------------------------------
+    def compute_rates(self) -> None:
+        """Every physics step at t^n: accelerations and contact forces of all bodies."""
+        for step in self.steps:
+            t0 = time.perf_counter()
+            step(self)
+            step.seconds += time.perf_counter() - t0
+
+    def kick_drift(self, dt: float) -> None:
+        """Leapfrog update with dt_n = dt, energy bookkeeping and the health checks."""
+        t0 = time.perf_counter()
+        dt_kick = 0.5 * (self.dt_prev + dt)
+        ke = 0.0
+        p_con = 0.0
+        p_num = 0.0
+        vmax = 0.0
+        for b in self.bodies:
+            pc, pn, k, vm, bad, imax = integrate.kick_drift(b.x, b.v, b.m, b.a_phys, b.a_num,
+                                                            b.fc, b.stress, dt_kick, dt)
+            where = f"step {self.step_index}, t = {self.t:.6g} s"
+            if bad >= 0:
+                raise PhysicalFailure(
+                    f"{where}: particle {bad} of '{b.name}' has a non-finite "
+                    f"velocity or stress (v = {b.v[bad].tolist()}, stress = "
+                    f"{b.stress[bad].tolist()})")
+            if not math.isfinite(vm) or vm > SPEED_LIMIT * b.mat.c:
+                raise PhysicalFailure(
+                    f"{where}: particle {imax} of '{b.name}' at ({b.x[imax, 0]:.6g}, "
+                    f"{b.x[imax, 1]:.6g}) m moves at {vm:.4g} m/s, faster than "
+                    f"{SPEED_LIMIT:g} c = {SPEED_LIMIT * b.mat.c:.4g} m/s")
+            ke += k
+            p_con += pc
+            p_num += pn
+            vmax = max(vmax, vm)
+        w_ext = sum(float(d.force @ d.velocity(self.t)) for d in self.dies) * dt_kick
+        self.external_work += w_ext
+        self.contact_work += w_ext - (p_con + self.ghost_power) * dt_kick
+        self.numerical_work += p_num * dt_kick
+        self.kinetic_energy = ke
+        self.vmax = vmax
+        self.integrate_seconds += time.perf_counter() - t0
+
+    def energy_error(self) -> float:
+        """(W_ext - KE - E_el - W_p - W_contact - W_num) / max(W_ext, floor)."""
+        residual = (self.external_work - self.kinetic_energy - self.elastic_energy
+                    - self.plastic_work - self.contact_work - self.numerical_work)
+        floor = 0.5 * self.M_max * 1e-8 * self.area0  # energy of a 1e-4 uniform strain
+        return residual / max(abs(self.external_work), floor)
+
+    def check_energy(self) -> float:
+        err = self.energy_error()
+        tol = self.params["energy_tolerance"]
+        if not math.isfinite(err) or abs(err) > tol:
+            raise PhysicalFailure(
+                f"step {self.step_index}, t = {self.t:.6g} s: energy error {err:.4g} exceeds "
+                f"{tol:g} (external work {self.external_work:.6g} J/m, kinetic "
+                f"{self.kinetic_energy:.6g}, elastic {self.elastic_energy:.6g}, plastic "
+                f"{self.plastic_work:.6g}, contact {self.contact_work:.6g}, numerical "
+                f"{self.numerical_work:.6g} J/m)")
+        return err
+
+    # -- measurements ------------------------------------------------------------------------
+    def extents(self) -> tuple[float, float]:
+        """Width, height: centre extents plus one (stretched) spacing, as the body's faces."""
+        b = self.workpiece
+        ext = b.x.max(axis=0) - b.x.min(axis=0)
+        ext0 = b.X0.max(axis=0) - b.X0.min(axis=0)
+        stretch = np.where(ext0 > 0, ext / np.where(ext0 > 0, ext0, 1.0), 1.0)
+        full = ext + self.spacing * stretch
+        return float(full[0]), float(full[1])
+
+    def area(self) -> float:
+        b = self.workpiece
+        return float(np.sum(b.m / b.rho))
+
+    def physics_steps(self) -> list[dict]:
+        entries = [(s.name, s.seconds) for s in self.steps]
+        entries.append(("integrate", self.integrate_seconds))
+        total = sum(sec for _, sec in entries) or 1.0
+        return [dict(name=n, seconds=round(sec, 6), share=round(sec / total, 4))
+                for n, sec in entries]
+
+
+def check(problem: dict) -> None:
+    """Raise InputError for values the SPH solver cannot run (before any output exists)."""
+    p = problem["sph"]
+    for d in problem["dies"]:
+        if d["model"] != "rigid":
+            raise InputError(f"dies.{d['name']}.model",
+                             f"\"{d['model']}\" dies (particle bodies) are not in the SPH core "
+                             "yet: use model = \"rigid\"")
+    wp = problem["workpiece"]
+    pts = lattice.lattice(np.asarray(wp["boundary"]), p["spacing"])
+    extent = pts.max(axis=0) - pts.min(axis=0) if len(pts) else np.zeros(2)
+    if len(pts) < 9 or (extent < 2.0 * p["spacing"]).any():
+        raise InputError("sph.spacing", f"{p['spacing']:g} m gives {len(pts)} particles: "
+                         "need at least 3 across the workpiece in x and y")
+    if problem["loading"]["closing_speed"] <= 0.0:
+        raise InputError("dies", "dies must close")
+    sim_like = _bound_only(problem)
+    if p["time_step"] > 0.0 and p["time_step"] > sim_like:
+        raise InputError("sph.time_step",
+                         f"{p['time_step']:g} s is above the stability bound {sim_like:.4g} s "
+                         f"(min of {COURANT_LIMIT} h/(c + |v_die|max) and the contact bound "
+                         f"{COURANT_LIMIT} * 2 sqrt(m/(k + K + 4G/3)))")
+
+
+def _bound_only(problem: dict) -> float:
+    p = problem["sph"]
+    mat = Material(problem["workpiece"]["material"])
+    h = p["smoothing_ratio"] * p["spacing"]
+    vmax = max(float(np.linalg.norm(d["velocity"])) for d in problem["dies"])
+    courant = COURANT_LIMIT * h / (mat.c + vmax)
+    m = mat.rho0 * p["spacing"] ** 2
+    k = p["contact_stiffness"] * mat.M
+    return min(courant, COURANT_LIMIT * 2.0 * math.sqrt(m / (k + mat.M)))
