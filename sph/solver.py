@@ -440,7 +440,7 @@ class Simulation:
         w_ext = sum(float(d.force @ d.velocity(self.t)) for d in self.dies) * dt_kick
         self.external_work += w_ext
         self.contact_work += w_ext - (p_con + self.ghost_power) * dt_kick
-        self.numerical_work += p_num * dt_kick
+        self.numerical_work -= p_num * dt_kick  # energy the numerical terms dissipate
         self.kinetic_energy = ke
         self.vmax = vmax
         self.integrate_seconds += time.perf_counter() - t0
