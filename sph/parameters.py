@@ -7,6 +7,10 @@ none), unit, doc, and optionally min / max / min_exclusive / max_exclusive / cho
 
 Defaults, and why:
 
+* ``smoothing_ratio = 1.5`` (the paper: 1.2-1.5; issue default 1.3): under 50 % plane-strain
+  compression the lattice stretches 2:1 laterally, and with h = 1.3 dx the lateral support
+  keeps one neighbour per side; the 20 x 20 homogeneous case then goes unstable at 46 %
+  (force -40 %), while h = 1.5 dx stays within 2 % of the exact force to 50 %.
 * ``cfl = 0.3`` of the leapfrog stability bound ``COURANT_LIMIT`` = 0.5 (see below), so the
   automatic step is 60 % of the largest step the solver accepts.
 * ``viscosity_alpha = 1.0``, ``viscosity_beta = 2.0``: Monaghan's standard values. With
@@ -27,7 +31,7 @@ COURANT_LIMIT = 0.5  # largest accepted dt = COURANT_LIMIT * h / (c + |v|max) (l
 PARAMETERS = [
     dict(name="spacing", kind="float", default=1.14e-3, unit="m",
          doc="initial particle spacing", min=0.0, min_exclusive=True),
-    dict(name="smoothing_ratio", kind="float", default=1.3, unit="",
+    dict(name="smoothing_ratio", kind="float", default=1.5, unit="",
          doc="smoothing length h / spacing", min=1.0, max=2.0),
     dict(name="kernel", kind="choice", default="cubic_spline", unit="",
          doc="smoothing kernel", choices=["cubic_spline", "wendland_c2"]),
