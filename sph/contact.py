@@ -257,7 +257,7 @@ def select_ghosts(nbr, count, found, gap, nrm, deff, vdie, reach, gdie, gn, ggap
 
 @njit(cache=True)
 def penalty_contact(v, m, found, gap, nrm, deff, vx, vy, k, zeta, mu, kt, dt, friction, ft,
-                    fc):
+                    fc, fg):
     """Penalty contact of one body with one rigid die; adds the contact forces into fc.
 
     Parameters
@@ -285,6 +285,11 @@ def penalty_contact(v, m, found, gap, nrm, deff, vx, vy, k, zeta, mu, kt, dt, fr
         Tangential force state of each particle against this die.
     fc : (N, 2) float array, in/out
         Contact force on each particle (this die's part is added).
+    fg : (N, 2) float array
+        Force of this die's mirror images on each particle (zeros without images). The images
+        carry most of the die's normal load, spread over the particles within 2h of it, so
+        friction acts where the normal load acts: on every particle with f_n + fg . n > 0,
+        capped at mu (f_n + fg . n).
 
     Returns
     -------
@@ -300,7 +305,7 @@ def penalty_contact(v, m, found, gap, nrm, deff, vx, vy, k, zeta, mu, kt, dt, fr
     bad = -1
     bad_gap = 0.0
     for i in range(n):
-        if not found[i] or gap[i] >= deff[i]:
+        if not found[i]:
             if friction:
                 ft[i, 0] = 0.0
                 ft[i, 1] = 0.0
@@ -308,36 +313,46 @@ def penalty_contact(v, m, found, gap, nrm, deff, vx, vy, k, zeta, mu, kt, dt, fr
         g = gap[i]
         nxv = nrm[i, 0]
         nyv = nrm[i, 1]
-        if g < 0.0 and bad < 0:
-            bad = i
-            bad_gap = g
+        touching = g < deff[i]
         rvx = v[i, 0] - vx
         rvy = v[i, 1] - vy
         vn = rvx * nxv + rvy * nyv
-        fn = k * (deff[i] - g) - 2.0 * zeta * math.sqrt(k * m[i]) * vn
-        if fn < 0.0:
-            fn = 0.0
+        fn = 0.0
+        if touching:
+            if g < 0.0 and bad < 0:
+                bad = i
+                bad_gap = g
+            fn = k * (deff[i] - g) - 2.0 * zeta * math.sqrt(k * m[i]) * vn
+            if fn < 0.0:
+                fn = 0.0
+            ncon += 1
         fxi = fn * nxv
         fyi = fn * nyv
-        ncon += 1
         if friction:
-            tx = ft[i, 0] - kt * (rvx - vn * nxv) * dt
-            ty = ft[i, 1] - kt * (rvy - vn * nyv) * dt
-            tn = tx * nxv + ty * nyv
-            tx -= tn * nxv
-            ty -= tn * nyv
-            mag = math.sqrt(tx * tx + ty * ty)
-            cap = mu * fn
-            if mag > cap:
-                if mag > 0.0:
-                    tx *= cap / mag
-                    ty *= cap / mag
+            load = fn + max(fg[i, 0] * nxv + fg[i, 1] * nyv, 0.0)
+            if load <= 0.0:
+                ft[i, 0] = 0.0
+                ft[i, 1] = 0.0
             else:
-                nstick += 1
-            ft[i, 0] = tx
-            ft[i, 1] = ty
-            fxi += tx
-            fyi += ty
+                tx = ft[i, 0] - kt * (rvx - vn * nxv) * dt
+                ty = ft[i, 1] - kt * (rvy - vn * nyv) * dt
+                tn = tx * nxv + ty * nyv
+                tx -= tn * nxv
+                ty -= tn * nyv
+                mag = math.sqrt(tx * tx + ty * ty)
+                cap = mu * load
+                if mag > cap:
+                    if mag > 0.0:
+                        tx *= cap / mag
+                        ty *= cap / mag
+                elif touching:
+                    nstick += 1
+                ft[i, 0] = tx
+                ft[i, 1] = ty
+                fxi += tx
+                fyi += ty
+        if fxi == 0.0 and fyi == 0.0:
+            continue
         fc[i, 0] += fxi
         fc[i, 1] += fyi
         fx_tot += fxi

@@ -98,9 +98,10 @@ class Runner:
             eqps_mean=float(np.sum(b.eqps * b.m / b.rho) / area), dt=sim.dt_last,
             step=sim.step_index,
         )
+        friction = any(st.name == "contact_friction" for st in sim.steps)
         for die in sim.dies:
             row[f"contact_{die.name}"] = die.n_contact
-            if die.n_stick:
+            if friction:
                 row[f"stick_{die.name}"] = die.n_stick
         return row
 

@@ -303,6 +303,7 @@ class RigidContactStep(Step):
         self.geo = geometry
         b = sim.workpiece
         self.ft = {d.name: np.zeros((len(b.x), 2)) for d in sim.dies}
+        self.no_ghost = np.zeros((len(b.x), 2))
 
     def __call__(self, sim):
         b = sim.workpiece
@@ -313,7 +314,8 @@ class RigidContactStep(Step):
             fx, fy, ncon, nstick, bad, gap = contact.penalty_contact(
                 b.v, b.m, g.found[k], g.gap[k], g.nrm[k], g.deff[k], vd[0], vd[1],
                 sim.k_contact, sim.params["contact_damping"], self.mu, sim.k_tangent,
-                max(sim.dt_prev, sim.dt_estimate), self.friction, self.ft[d.name], b.fc)
+                max(sim.dt_prev, sim.dt_estimate), self.friction, self.ft[d.name], b.fc,
+                b.fg[k] if sim.use_ghosts else self.no_ghost)
             d.force[:] = (fx, fy)
             if sim.use_ghosts:
                 d.force += b.fg[k].sum(axis=0)

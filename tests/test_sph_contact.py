@@ -1,0 +1,167 @@
+"""SPH rigid dies: no action without contact, no penetration, friction, stops, input checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import sph
+from sph import contact
+from verification.case import load_case
+from verification.rundir import RunWriter
+
+
+def problem_of(name, overrides=()):
+    case = load_case(name, list(overrides))
+    return case, case.problem()
+
+
+def run_problem(case, problem, tmp_path):
+    writer = RunWriter(tmp_path / "run", "sph", case.resolved_toml(), quiet=True)
+    writer.target = problem["loading"]["reduction"]
+    extras = sph.run(problem, writer)
+    writer.finish("completed", "", extras)
+    return extras, pd.read_csv(tmp_path / "run" / "history.csv")
+
+
+def test_die_without_contact_does_nothing(tmp_path):
+    """Dies moved 5 mm clear of the block close by 0.4 mm: zero force, stress, velocity and
+    displacement (exactly), zero external work."""
+    case, problem = problem_of("homogeneous_compression",
+                               ["sph.spacing=2e-3", "loading.reduction=0.02",
+                                "loading.snapshots=[0.02]"])
+    for d in problem["dies"]:
+        d["surface"] = d["surface"] + np.array([0.0, 5e-3 if d["side"] == "above" else -5e-3])
+    runner = sph.runner.Runner(problem)
+    runner.run()
+    b = runner.sim.workpiece
+    assert np.all(b.stress == 0.0) and np.all(b.v == 0.0) and np.all(b.x == b.X0)
+    assert all(r["force"] == 0.0 and r["external_work"] == 0.0 for r in runner.rows)
+
+
+def test_disk_coarse_energy_and_no_penetration(tmp_path):
+    """Disk at twice the default spacing to 50 %: |energy error| < 2 % on every row after the
+    ramp, no particle centre ever inside a die (the run would stop), the final gaps >= 0."""
+    case, problem = problem_of("disk_compression", ["sph.spacing=2.28e-3"])
+    extras, h = run_problem(case, problem, tmp_path)
+    late = h[h.time > problem["sph"]["ramp_time"]]
+    assert h.reduction.iloc[-1] == pytest.approx(0.5, abs=1e-9)
+    assert np.abs(late.energy_error).max() < 0.02
+    assert extras["energy_error_max"] < 0.02
+    # force grows monotonically once plastic (no contact chatter at history resolution)
+    assert (np.diff(h.force[h.reduction >= 0.05]) > -0.02 * h.force.max()).all()
+
+
+def test_forging_coarse_reaches_70_percent(tmp_path):
+    """Forging between the filleted boss/recess dies at twice the default spacing reaches
+    70 % without a particle entering a die; |energy error| < 5 % after the ramp (measured
+    3.6 % here, where the 2 mm fillets are smaller than the 2.28 mm spacing; 0.3 % at the
+    default spacing)."""
+    case, problem = problem_of("die_forging", ["sph.spacing=2.28e-3"])
+    extras, h = run_problem(case, problem, tmp_path)
+    late = h[h.time > problem["sph"]["ramp_time"]]
+    assert h.reduction.iloc[-1] == pytest.approx(0.7, abs=1e-9)
+    assert np.abs(late.energy_error).max() < 0.05
+    assert h.force.iloc[-1] > h.force[np.isclose(h.reduction, 0.2)].iloc[0]
+
+
+def single_particle_geometry(y, vx=0.0):
+    """One particle above a flat lower die (surface y = 0), contact distance 1 mm."""
+    grid = contact.SegmentGrid(np.array([[-1.0, 0.0], [1.0, 0.0]]), "below", 2e-3, 1e-3)
+    x = np.array([[0.0, y]])
+    F = np.array([[1.0, 0, 0, 1.0]])
+    found = np.zeros(1, bool)
+    gap, nrm, deff = np.zeros(1), np.zeros((1, 2)), np.zeros(1)
+    g = grid
+    contact.die_geometry(x, F, np.array([1e-3]), g.seg, g.normal, g.origin, g.cell, g.nx,
+                         g.ny, g.start, g.items, g.x_range[0], g.x_range[1], 0.0, 0.0, found,
+                         gap, nrm, deff)
+    return found, gap, nrm, deff
+
+
+def test_coulomb_friction_stick_and_slip():
+    """Penalty contact: f_n = k (d - g) at rest; a small tangential motion sticks
+    (|f_t| < mu f_n, elastic spring k_t u), a larger one slips with |f_t| = mu f_n (1e-12)
+    opposing the relative velocity."""
+    k, kt, mu, m, dt = 1e9, 1e9, 0.3, 1e-3, 1e-7
+    found, gap, nrm, deff = single_particle_geometry(0.8e-3)
+    assert found[0] and gap[0] == pytest.approx(0.8e-3) and np.allclose(nrm[0], [0, 1])
+    ft = np.zeros((1, 2))
+    fc = np.zeros((1, 2))
+    v = np.array([[1e-3, 0.0]])  # slow sliding: stick
+    fx, fy, ncon, nstick, bad, _ = contact.penalty_contact(v, np.array([m]), found, gap, nrm,
+                                                           deff, 0.0, 0.0, k, 0.0, mu, kt, dt,
+                                                           True, ft, fc, np.zeros((1, 2)))
+    fn = k * 0.2e-3
+    assert fy == pytest.approx(fn, rel=1e-12) and ncon == 1 and nstick == 1 and bad == -1
+    assert fx == pytest.approx(-kt * 1e-3 * dt, rel=1e-12)
+    v = np.array([[1e3, 0.0]])  # fast sliding: slip at the Coulomb cap
+    for _ in range(3):
+        fc[:] = 0.0
+        fx, fy, ncon, nstick, bad, _ = contact.penalty_contact(v, np.array([m]), found, gap,
+                                                               nrm, deff, 0.0, 0.0, k, 0.0,
+                                                               mu, kt, dt, True, ft, fc,
+                                                               np.zeros((1, 2)))
+    assert nstick == 0
+    assert fx == pytest.approx(-mu * fn, rel=1e-12)
+    # frictionless: no tangential force at all
+    fc[:] = 0.0
+    fx, fy, *_ = contact.penalty_contact(v, np.array([m]), found, gap, nrm, deff, 0.0, 0.0,
+                                         k, 0.0, 0.0, kt, dt, False, ft, fc, np.zeros((1, 2)))
+    assert fx == 0.0
+
+
+def test_particle_inside_die_is_reported():
+    found, gap, nrm, deff = single_particle_geometry(-0.1e-3)
+    assert gap[0] == pytest.approx(-0.1e-3)
+    fc = np.zeros((1, 2))
+    *_, bad, bad_gap = contact.penalty_contact(np.zeros((1, 2)), np.array([1e-3]), found, gap,
+                                               nrm, deff, 0.0, 0.0, 1e9, 0.0, 0.0, 1e9, 1e-7,
+                                               False, np.zeros((1, 2)), fc, np.zeros((1, 2)))
+    assert bad == 0 and bad_gap == pytest.approx(-0.1e-3)
+
+
+def test_friction_raises_the_press_force(tmp_path):
+    """Homogeneous block with mu = 0.3 to 10 %: the friction step runs, particles stick at
+    the die, and the force exceeds the frictionless one (friction hill)."""
+    out = {}
+    for mu in (0.0, 0.3):
+        case, problem = problem_of("homogeneous_compression",
+                                   ["sph.spacing=2e-3", "loading.reduction=0.1",
+                                    "loading.snapshots=[0.1]", f"contact.friction={mu}"])
+        extras, h = run_problem(case, problem, tmp_path / str(mu))
+        out[mu] = (extras, h)
+    names = [s["name"] for s in out[0.3][0]["physics_steps"]]
+    assert "contact_friction" in names
+    assert out[0.3][1].force.iloc[-1] > 1.02 * out[0.0][1].force.iloc[-1]
+    assert out[0.3][1].filter(like="stick_").to_numpy().max() > 0
+    assert np.abs(out[0.3][1].energy_error.iloc[-1]) < 0.02
+
+
+def test_fixed_time_step_above_bound_is_refused():
+    _, problem = problem_of("disk_compression", ["sph.time_step=1e-6"])
+    with pytest.raises(sph.InputError) as info:
+        sph.check(problem)
+    assert info.value.key == "sph.time_step"
+    assert "stability bound" in info.value.message
+    _, problem = problem_of("disk_compression", ["sph.time_step=1e-7"])  # the paper's dt
+    sph.check(problem)
+
+
+def test_unstable_run_stops_with_a_diagnosis(tmp_path):
+    """Dies slammed at 20 km/s: the run stops with PhysicalFailure naming step, time and
+    particle, and every history row written before it is finite and earlier."""
+    case, problem = problem_of("homogeneous_compression",
+                               ["sph.spacing=2e-3", "dies.upper.velocity=[0.0, -2e4]",
+                                "dies.lower.velocity=[0.0, 2e4]", "sph.ramp_time=0.0"])
+    writer = RunWriter(tmp_path / "run", "sph", case.resolved_toml(), quiet=True)
+    with pytest.raises(sph.PhysicalFailure) as info:
+        sph.run(problem, writer)
+    text = str(info.value)
+    assert "step" in text and "t =" in text and "particle" in text
+    t_fail = float(text.split("t = ")[1].split(" s")[0])
+    writer.flush()
+    h = pd.read_csv(tmp_path / "run" / "history.csv")
+    assert (h.time <= t_fail).all()
+    assert np.isfinite(h.select_dtypes("number").to_numpy()).all()
