@@ -17,6 +17,10 @@ from numba import njit, prange
 
 from .kernels import kernel_dw, kernel_w
 
+# fast-math without the no-NaN/no-Inf assumptions, so a blow-up still propagates as NaN to the
+# health checks of the integrator
+FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
+
 
 @njit(cache=True, inline="always")
 def _bounded_inverse(a, b, d, lam_min):
@@ -46,7 +50,7 @@ def _bounded_inverse(a, b, d, lam_min):
     return (i2 + (i1 - i2) * ex * ex, (i1 - i2) * ex * ey, i2 + (i1 - i2) * ey * ey)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, fastmath=FAST)
 def velocity_gradient(x, v, m, rho, nbr, count, h, kind, correct, lam_min, grad,
                       art_factor, want_art, w_spacing, art_n, L, B,
                       use_ghosts, gdie, gn, ggap, gvd, Lg):
@@ -121,7 +125,12 @@ def velocity_gradient(x, v, m, rho, nbr, count, h, kind, correct, lam_min, grad,
             g = kernel_dw(r, h, kind) / r
             grad[i, k] = g
             if want_art:
-                art_factor[i, k] = (kernel_w(r, h, kind) / w_spacing) ** art_n
+                q = kernel_w(r, h, kind) / w_spacing
+                if art_n == 4.0:
+                    q2 = q * q
+                    art_factor[i, k] = q2 * q2
+                else:
+                    art_factor[i, k] = q ** art_n
             vj = m[j] / rho[j]
             wx = g * dx0
             wy = g * dx1
@@ -240,7 +249,7 @@ def stress_flux(stress, B, rho, T):
         T[i, 3] = (sxy * bxy + syy * byy) * r
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, fastmath=FAST)
 def momentum(x, v, m, rho, T, L, nbr, count, grad, art_factor, R, want_art,
              alpha, beta, c, h, reconstruct, a_phys, a_num, kind, use_ghosts, gdie, gn, ggap,
              fg):

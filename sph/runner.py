@@ -9,7 +9,7 @@ import numpy as np
 
 from . import kernels
 from .errors import PhysicalFailure
-from .solver import ENERGY_CHECK_EVERY, Simulation
+from .solver import ENERGY_CHECK_EVERY, Simulation, choose_threads  # noqa: F401
 
 
 def marker_weights(X0: np.ndarray, markers: np.ndarray, h: float, kind: int):
@@ -208,30 +208,13 @@ class Runner:
         )
 
 
-PARALLEL_FROM = 4000  # particles; below this one thread is faster (shared cores, fork cost)
-
-
-def choose_threads(n_particles: int) -> int:
-    """Threads for a run: SPH_NUM_THREADS if set, else 1 below PARALLEL_FROM particles."""
-    import os
-
-    import numba
-
-    top = numba.config.NUMBA_NUM_THREADS
-    env = os.environ.get("SPH_NUM_THREADS")
-    if env:
-        return max(1, min(top, int(env)))
-    return 1 if n_particles < PARALLEL_FROM else top
-
-
 def run(problem: dict, writer=None) -> dict:
     """Run the problem to loading.reduction; returns the summary extras."""
     import numba
 
-    runner = Runner(problem, writer)
     before = numba.get_num_threads()
-    threads = choose_threads(len(runner.sim.workpiece.x))
-    numba.set_num_threads(threads)
+    runner = Runner(problem, writer)  # sets the thread count for its size
+    threads = numba.get_num_threads()
     try:
         extras = runner.run()
     finally:

@@ -29,6 +29,22 @@ SPEED_LIMIT = 10.0  # particles faster than this many sound speeds stop the run
 ENERGY_CHECK_EVERY = 20  # steps between energy-error checks (and at every output row)
 
 
+PARALLEL_FROM = 4000  # particles; below this one thread is faster (shared cores, fork cost)
+
+
+def choose_threads(n_particles: int) -> int:
+    """Threads for a run: SPH_NUM_THREADS if set, else 1 below PARALLEL_FROM particles."""
+    import os
+
+    import numba
+
+    top = numba.config.NUMBA_NUM_THREADS
+    env = os.environ.get("SPH_NUM_THREADS")
+    if env:
+        return max(1, min(top, int(env)))
+    return 1 if n_particles < PARALLEL_FROM else top
+
+
 # ----------------------------------------------------------------------------- set-up pieces
 class Material:
     """Elastic constants and hardening of one material dict (docs/contracts.md)."""
@@ -345,6 +361,9 @@ class Simulation:
         self.workpiece = Body("workpiece", pts, mat, self.spacing, self.h,
                               p["neighbour_skin"] * self.spacing)
         self.bodies = [self.workpiece]
+        import numba
+
+        numba.set_num_threads(choose_threads(sum(len(b.x) for b in self.bodies)))
         self.c_max = max(b.mat.c for b in self.bodies)
         self.m_min = min(float(b.m.min()) for b in self.bodies)
         self.M_max = max(b.mat.M for b in self.bodies)
