@@ -97,7 +97,8 @@ def mesh_outline(polygon: np.ndarray, size, algorithm: int = 6):
     try:
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.model.add("workpiece")
-        tags = [gmsh.model.geo.addPoint(x, y, 0.0, c) for (x, y), c in zip(boundary, lc, strict=True)]
+        tags = [gmsh.model.geo.addPoint(x, y, 0.0, c)
+                for (x, y), c in zip(boundary, lc, strict=True)]
         lines = [gmsh.model.geo.addLine(tags[i], tags[(i + 1) % len(tags)])
                  for i in range(len(tags))]
         loop = gmsh.model.geo.addCurveLoop(lines)

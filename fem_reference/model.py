@@ -70,6 +70,16 @@ def inv2(F):
     return inv, det
 
 
+def mul2(A, B):
+    """Batched 2x2 product, written out (much faster than matmul on tiny matrices)."""
+    C = np.empty(np.broadcast_shapes(A.shape, B.shape), dtype=np.result_type(A, B))
+    C[..., 0, 0] = A[..., 0, 0] * B[..., 0, 0] + A[..., 0, 1] * B[..., 1, 0]
+    C[..., 0, 1] = A[..., 0, 0] * B[..., 0, 1] + A[..., 0, 1] * B[..., 1, 1]
+    C[..., 1, 0] = A[..., 1, 0] * B[..., 0, 0] + A[..., 1, 1] * B[..., 1, 0]
+    C[..., 1, 1] = A[..., 1, 0] * B[..., 0, 1] + A[..., 1, 1] * B[..., 1, 1]
+    return C
+
+
 def first_piola(material: dict, F, jbar, state: State, fbar: bool):
     """P = J sigma(F_bar) F^-T and the trial state, at every quadrature point.
 
@@ -80,19 +90,20 @@ def first_piola(material: dict, F, jbar, state: State, fbar: bool):
         Fb = np.sqrt(jbar / J)[..., None, None] * F
     else:
         Fb, jbar = F, J
-    f = Fb @ state.fbar_inv
+    f = mul2(Fb, state.fbar_inv)
     b = state.be
-    bn = np.empty(b.shape[:-1] + (2, 2), dtype=b.dtype)
-    bn[..., 0, 0], bn[..., 1, 1] = b[..., 0], b[..., 1]
-    bn[..., 0, 1] = bn[..., 1, 0] = b[..., 2]
-    bt = f @ bn @ np.swapaxes(f, -1, -2)
-    trial = np.stack([bt[..., 0, 0], bt[..., 1, 1], 0.5 * (bt[..., 0, 1] + bt[..., 1, 0]),
-                      np.broadcast_to(b[..., 3], bt.shape[:-2])], axis=-1)
+    # trial be = f be_n f^T, symmetric: written out
+    f00, f01, f10, f11 = f[..., 0, 0], f[..., 0, 1], f[..., 1, 0], f[..., 1, 1]
+    bxx, byy, bxy = b[..., 0], b[..., 1], b[..., 2]
+    r0x, r0y = f00 * bxx + f01 * bxy, f00 * bxy + f01 * byy  # row 0 of f be
+    r1x, r1y = f10 * bxx + f11 * bxy, f10 * bxy + f11 * byy
+    trial = np.stack([r0x * f00 + r0y * f01, r1x * f10 + r1y * f11, r0x * f10 + r0y * f11,
+                      np.broadcast_to(b[..., 3], f00.shape)], axis=-1)
     tau, be, eqps, dg = mat.hencky_j2(material, trial, np.broadcast_to(state.eqps, J.shape))
     t2 = np.empty(tau.shape[:-1] + (2, 2), dtype=tau.dtype)
     t2[..., 0, 0], t2[..., 1, 1] = tau[..., 0], tau[..., 1]
     t2[..., 0, 1] = t2[..., 1, 0] = tau[..., 2]
-    P = (J / jbar)[..., None, None] * (t2 @ np.swapaxes(finv, -1, -2))
+    P = (J / jbar)[..., None, None] * mul2(t2, np.swapaxes(finv, -1, -2))
     return P, dict(tau=tau, be=be, eqps=eqps, dgamma=dg, J=J, jbar=jbar, Fb=Fb)
 
 
@@ -130,6 +141,11 @@ class Model:
         self.dN = np.stack([b.basis[a][0].grad for a in range(6)], axis=0)  # (6, 2, E, Q)
         self.dN = np.ascontiguousarray(np.transpose(self.dN, (2, 3, 0, 1)))  # (E, Q, 6, 2)
         self.volume = self.w.sum(1)  # (E,)
+        # B[e, q, (i, j), (a, k)] = delta_ik dN_a/dX_j: Grad u = B u_e (TL: built once)
+        B = np.zeros((self.ne, self.nq, 2, 2, 6, 2))
+        for i in range(2):
+            B[:, :, i, :, :, i] = np.swapaxes(self.dN, -1, -2)
+        self.B = B.reshape(self.ne, self.nq * 4, 12)
         edofs = np.stack([2 * self.enodes, 2 * self.enodes + 1], axis=-1).reshape(self.ne, 12)
         self.edofs = edofs
         self._rows = np.repeat(edofs, 12, axis=1).ravel()
@@ -213,8 +229,7 @@ class Model:
 
     # -------------------------------------------------------------------------- kinematics
     def deformation_gradient(self, u):
-        ue = u[self.edofs].reshape(self.ne, 6, 2)
-        F = np.einsum("eai,eqaj->eqij", ue, self.dN)
+        F = (self.B @ u[self.edofs][:, :, None]).reshape(self.ne, self.nq, 2, 2)
         F[..., 0, 0] += 1.0
         F[..., 1, 1] += 1.0
         return F
@@ -252,20 +267,22 @@ class Model:
         else:
             P, out = first_piola(self.material, F, jbar, state, self.fbar)
         out["F"] = F
-        re = np.einsum("eq,eqij,eqaj->eai", self.w, P, self.dN).reshape(self.ne, 12)
+        wP = (self.w[..., None, None] * P).reshape(self.ne, 1, self.nq * 4)
+        re = (wP @ self.B)[:, 0]
         fint = np.bincount(self.edofs.ravel(), re.ravel(), minlength=self.ndof)
         fext = np.zeros(self.ndof)
         K = None
         if tangent:
-            ke = np.einsum("eq,eqaj,eqkjlm,eqbm->eakbl", self.w, self.dN, L, self.dN,
-                           optimize=True).reshape(self.ne, 12, 12)
+            Lw = self.w[..., None, None] * L.reshape(self.ne, self.nq, 4, 4)
+            T = (Lw @ self.B.reshape(self.ne, self.nq, 4, 12)).reshape(self.ne, self.nq * 4, 12)
+            ke = np.swapaxes(self.B, 1, 2) @ T
             if self.fbar:
                 cof = np.empty_like(F)
                 cof[..., 0, 0], cof[..., 1, 1] = F[..., 1, 1], F[..., 0, 0]
                 cof[..., 0, 1], cof[..., 1, 0] = -F[..., 1, 0], -F[..., 0, 1]
-                h = np.einsum("eq,eqlm,eqbm->ebl", self.w / self.volume[:, None], cof,
-                              self.dN).reshape(self.ne, 12)
-                g = np.einsum("eq,eqaj,eqkj->eak", self.w, self.dN, Nj).reshape(self.ne, 12)
+                wc = ((self.w / self.volume[:, None])[..., None, None] * cof)
+                h = (wc.reshape(self.ne, 1, -1) @ self.B)[:, 0]
+                g = ((self.w[..., None, None] * Nj).reshape(self.ne, 1, -1) @ self.B)[:, 0]
                 ke += g[:, :, None] * h[:, None, :]
             K = sp.csr_matrix((ke.ravel(), (self._rows, self._cols)),
                               shape=(self.ndof, self.ndof))

@@ -43,6 +43,42 @@ def _free_residual(model: Model, R):
     return r
 
 
+def _line_search(model: Model, loads: Loads, u, du, R0, enabled: bool, tries: int = 4):
+    """Step length along du: the full step unless it grows the energy slope s = du . R by
+    more than half of |s(0)|; then regula falsi on s(alpha) (Crisfield). Steps that invert an
+    element are halved."""
+    f = model.free
+    s0 = float(du[f] @ R0[f])
+    alpha, lo, hi, s_lo, s_hi = 1.0, 0.0, None, s0, None
+    best = None
+    for _ in range(tries if enabled else 1):
+        try:
+            Rt, _, _ = model.evaluate(u + alpha * du, loads, tangent=False)
+        except Inverted:
+            hi, s_hi = alpha, None
+            alpha *= 0.5
+            continue
+        s = float(du[f] @ Rt[f])
+        if best is None or abs(s) < best[1]:
+            best = (alpha, abs(s))
+        if abs(s) <= 0.5 * abs(s0) or not enabled:
+            return alpha
+        if s < 0:  # still descending: the root lies beyond alpha
+            lo, s_lo = alpha, s
+            if hi is None:
+                return alpha  # the full step undershoots: take it
+        else:
+            hi, s_hi = alpha, s
+        if s_hi is None:
+            alpha = 0.5 * (lo + hi)
+        else:
+            alpha = lo - s_lo * (hi - lo) / (s_hi - s_lo)
+            alpha = min(max(alpha, lo + 0.1 * (hi - lo)), hi - 0.1 * (hi - lo))
+    if best is None:
+        raise NotConverged("every line-search step inverts an element")
+    return best[0]
+
+
 def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
            predictor: np.ndarray | None = None):
     """Equilibrium at `loads`, starting from the committed state. Returns (u, out, history)."""
@@ -96,22 +132,8 @@ def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
         stats.timers.solve += time.perf_counter() - t0
         if not np.all(np.isfinite(du)):
             raise NotConverged(f"singular tangent at Newton iteration {it}")
-        alpha, best = 1.0, None
-        for _ in range(6 if params["line_search"] else 1):
-            trial = u + alpha * du
-            try:
-                Rt, _, _ = model.evaluate(trial, loads, tangent=False)
-                nt = float(np.linalg.norm(_free_residual(model, Rt)))
-            except Inverted:
-                nt = np.inf
-            if best is None or nt < best[1]:
-                best = (alpha, nt)
-            if nt < norm or nt <= tol * ref:
-                break
-            alpha *= 0.5
-        if not np.isfinite(best[1]):
-            raise NotConverged(f"every line-search step inverts an element at iteration {it}")
-        u = u + best[0] * du
+        near = norm <= 1e3 * tol * ref  # quadratic range: the slope test is round-off there
+        u = u + _line_search(model, loads, u, du, R, params["line_search"] and not near) * du
     worst = np.argmax(np.abs(R.reshape(-1, 2)).sum(1))
     raise NotConverged(f"no convergence in {max_iter} Newton iterations (relative residual "
                        f"{history[-1]:.3g}, largest at node {worst})", residual=history[-1])
