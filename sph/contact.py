@@ -167,7 +167,7 @@ def closest_on_surface(px, py, seg, normal, origin, cell, nx, ny, start, items, 
 
 @njit(cache=True)
 def die_geometry(x, F, dcon, seg, normal, origin, cell, nx, ny, start, items, xlo, xhi,
-                 ux, uy, found, gap, nrm, deff):
+                 ux, uy, found, gap, nrm, deff, candidates):
     """Closest-point geometry of every particle against one rigid die.
 
     Parameters
@@ -190,9 +190,12 @@ def die_geometry(x, F, dcon, seg, normal, origin, cell, nx, ny, start, items, xl
         Unit normal out of the die at the closest point.
     deff : (N,) float array, out
         Current contact distance d_i0 |F^T n|, m.
+    candidates : (C,) int array
+        The particles that can be within reach (`SegmentGrid` box); the others are not found.
     """
-    n = x.shape[0]
-    for i in range(n):
+    found[:] = False
+    for c in range(candidates.shape[0]):
+        i = candidates[c]
         f, g, a, b = closest_on_surface(x[i, 0] - ux, x[i, 1] - uy, seg, normal, origin,
                                         cell, nx, ny, start, items, xlo, xhi)
         found[i] = f

@@ -29,11 +29,13 @@ SPEED_LIMIT = 10.0  # particles faster than this many sound speeds stop the run
 ENERGY_CHECK_EVERY = 20  # steps between energy-error checks (and at every output row)
 
 
-PARALLEL_FROM = 4000  # particles; below this one thread is faster (shared cores, fork cost)
+PARALLEL_FROM = 4000  # particles; below this one thread is faster (fork/join cost per pass)
 
 
 def choose_threads(n_particles: int) -> int:
-    """Threads for a run: SPH_NUM_THREADS if set, else 1 below PARALLEL_FROM particles."""
+    """Threads for a run: SPH_NUM_THREADS if set; else 1 below PARALLEL_FROM particles, and
+    above it the cores the load average leaves idle (on a shared machine a second thread
+    that has to wait for a busy core makes every pass wait: measured 6x slower at N = 1e4)."""
     import os
 
     import numba
@@ -42,7 +44,14 @@ def choose_threads(n_particles: int) -> int:
     env = os.environ.get("SPH_NUM_THREADS")
     if env:
         return max(1, min(top, int(env)))
-    return 1 if n_particles < PARALLEL_FROM else top
+    if n_particles < PARALLEL_FROM:
+        return 1
+    try:
+        busy = os.getloadavg()[0]
+    except OSError:
+        busy = 0.0
+    idle = int((os.cpu_count() or 1) - busy + 0.5)
+    return max(1, min(top, idle))
 
 
 # ----------------------------------------------------------------------------- set-up pieces
@@ -295,14 +304,35 @@ class DieGeometryStep(Step):
         self.deff = np.zeros((nd, n))
         self.vdie = np.zeros((nd, 2))
         sim.workpiece.fg = np.zeros((nd, n, 2))
+        self.candidates = [None] * nd
+        self.cand_u = [None] * nd
+        self.cand_build = -1
+
+    def update_candidates(self, sim, k, d, u):
+        """Particles inside the die's grid box (plus the skin), rebuilt with the neighbour
+        table or when the die has moved half a skin since."""
+        b = sim.workpiece
+        g = d.grid
+        lo = g.origin - b.skin
+        hi = g.origin + np.array([g.nx, g.ny]) * g.cell + b.skin
+        p = b.x - u
+        inside = np.all((p > lo) & (p < hi), axis=1)
+        self.candidates[k] = np.flatnonzero(inside).astype(np.int64)
+        self.cand_u[k] = u.copy()
 
     def __call__(self, sim):
         b = sim.workpiece
+        rebuilt = b.rebuilds != self.cand_build
+        self.cand_build = b.rebuilds
         for k, d in enumerate(sim.dies):
             u = d.displacement(sim.t)
+            if rebuilt or self.candidates[k] is None or \
+                    2.0 * np.max(np.abs(u - self.cand_u[k])) >= b.skin:
+                self.update_candidates(sim, k, d, u)
             self.vdie[k] = d.velocity(sim.t)
             contact.die_geometry(b.x, b.F, sim.dcon, *d.grid_args(), u[0], u[1],
-                                 self.found[k], self.gap[k], self.nrm[k], self.deff[k])
+                                 self.found[k], self.gap[k], self.nrm[k], self.deff[k],
+                                 self.candidates[k])
         if sim.use_ghosts:
             contact.select_ghosts(b.nbr, b.count, self.found, self.gap, self.nrm, self.deff,
                                   self.vdie, 2.0 * sim.h, b.gdie, b.gn, b.ggap, b.gvd)
