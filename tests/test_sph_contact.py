@@ -76,7 +76,7 @@ def single_particle_geometry(y, vx=0.0):
     g = grid
     contact.die_geometry(x, F, np.array([1e-3]), g.seg, g.normal, g.origin, g.cell, g.nx,
                          g.ny, g.start, g.items, g.x_range[0], g.x_range[1], 0.0, 0.0, found,
-                         gap, nrm, deff)
+                         gap, nrm, deff, np.arange(1))
     return found, gap, nrm, deff
 
 
