@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import InputError, PhysicalFailure
 from . import lattice as _lattice
+from .errors import InputError, PhysicalFailure
 from .runner import run
 from .solver import check
 

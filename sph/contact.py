@@ -13,14 +13,18 @@ Along a loaded die the particles within 2h of it also get mirror images behind t
 (`select_ghosts`; frictionless symmetry: mirrored position, stress and normal velocity), which
 complete their kernel support, so a uniform stress state is an exact equilibrium next to the
 die and the die's reaction is the stress flux, not a truncated-kernel surface layer spread
-over several rows. The images' forces are part of the die's reaction and of its work. Contact law (penalty with damping — chosen over a
-kinematic constraint because it needs no iteration, conserves momentum between workpiece and
-die exactly and its work is accounted exactly as the die work minus the work on the
-particles):
+over several rows. The images' forces are part of the die's reaction and of its work.
+
+Contact law (penalty with damping — chosen over a kinematic constraint because it needs no
+iteration, conserves momentum between workpiece and die exactly, and its work is accounted:
+the interface work is the die work minus the work done on the particles and the images'
+share of the stress power, so it holds the penalty springs' energy, their damping and the
+friction dissipation):
 
     f_n = max(0, k (d_i - g) - c v_n),  c = 2 zeta sqrt(k m_i)
-    f_t: elastic stick spring of stiffness k_t, capped at mu f_n (Coulomb slip), opposing
-         the velocity relative to the die; a stick state per particle and die.
+    f_t: elastic stick spring of stiffness k_t, capped at mu (f_n + images' normal load),
+         opposing the velocity relative to the die; a stick state per particle and die,
+         on every particle that carries normal load (the images spread it over 2h).
 
 A particle whose centre has crossed the surface (g < 0) is reported as inside the die.
 """

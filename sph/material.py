@@ -166,8 +166,9 @@ def stress_update(stress, eqps, rho, m, L, F, dt, G, K, plastic, y0, law, hmod, 
     """Material step of every particle of a body over dt; density by continuity.
 
     rho <- rho exp(-tr(D) dt); deformation gradient F <- (I + L dt) F (rows [xx, xy, yx,
-    yy], used to scale the contact distance with the deformation). Returns (elastic energy after the step, plastic work of the
-    step), J/m: elastic energy density s:s/(4G) + p^2/(2K), plastic work V sigma_y dgamma.
+    yy], used to scale the contact distance with the deformation). Returns (elastic energy
+    after the step, plastic work of the step), J/m: elastic energy density
+    s:s/(4G) + p^2/(2K), plastic work V sigma_y dgamma.
 
     Parameters
     ----------

@@ -16,7 +16,8 @@ from verification.rundir import RunWriter
                                          ("homogeneous_compression", 0.5)])
 def test_shipped_case_reaches_its_target(name, target, tmp_path):
     """Default resolution: the run completes at the target reduction (a particle inside a die
-    would have stopped it), |energy error| < 2 % on every row after the ramp."""
+    would have stopped it), |energy error| < 2 % and kinetic / internal energy < 1 %
+    (quasi-static) on every row after the ramp."""
     case = load_case(name)
     problem = case.problem()
     sph.check(problem)
@@ -30,3 +31,4 @@ def test_shipped_case_reaches_its_target(name, target, tmp_path):
           f"{extras['loop_wall_s']:.1f} s, energy error max {np.abs(late.energy_error).max():.4f}")
     assert h.reduction.iloc[-1] == pytest.approx(target, abs=1e-9)
     assert np.abs(late.energy_error).max() < 0.02
+    assert late.kinetic_ratio.max() < 0.01
