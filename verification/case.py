@@ -188,6 +188,12 @@ def closing_speed(dies: list[dict]) -> float:
     return float(np.mean(below) - np.mean(above))
 
 
+def load_case_text(path) -> Case:
+    """A case from a resolved_case.toml beside a run (already layered and complete)."""
+    path = Path(path)
+    return cross_check(resolve_sections(read_toml(path), path.name), path.name)
+
+
 def load_case(name_or_path: str, overrides: list[str] | tuple = ()) -> Case:
     path = find_case_file(name_or_path)
     raw = read_toml(path)

@@ -105,11 +105,22 @@ def marker_displacements(run: Run) -> pd.DataFrame | None:
     return out
 
 
+def extent_changes(history: pd.DataFrame) -> pd.DataFrame:
+    """Width and height changes since t = 0: the bulge, free of the offset a particle
+    lattice's extent has at t = 0 (it spans whole spacings, the outline does not)."""
+    out = history[["reduction"]].copy()
+    out["width_change"] = history["width"] - history["width"].iloc[0]
+    out["height_change"] = history["height"] - history["height"].iloc[0]
+    return out
+
+
 def bulge_difference(test: Run, ref: Run, h0: float) -> dict:
-    """Width, height and marker displacements, test - ref, as fractions of h0 (max_abs)."""
+    """Width and height changes and marker displacements, test - ref, as fractions of h0
+    (max_abs)."""
     result = {}
-    for column in ("width", "height"):
-        result[column] = curve_difference(test.history, ref.history, column, scale=h0)
+    a, b = extent_changes(test.history), extent_changes(ref.history)
+    for column in ("width_change", "height_change"):
+        result[column] = curve_difference(a, b, column, scale=h0)
     mt, mr = marker_displacements(test), marker_displacements(ref)
     if mt is not None and mr is not None:
         for marker in sorted(set(mt["marker"]) & set(mr["marker"])):

@@ -215,7 +215,10 @@ def compare_pair(report: CaseReport, pair, study: str, out: Path) -> None:
 
 
 def sph_h0(run) -> float:
-    return float(run.history["height"].iloc[0])
+    """h0 of the case geometry (the y extent of the workpiece outline)."""
+    from .case import load_case_text
+
+    return load_case_text(run.directory / "resolved_case.toml").h0
 
 
 def area_drift(run) -> float:
@@ -277,12 +280,13 @@ def figure_curves(sph, fem, h0, path: Path, exact: str = "none") -> None:
     ax.set(xlabel="reduction", ylabel="(SPH - FEM) / FEM [%]", title="force difference")
     ax.axhline(0, color="k", lw=0.5)
     ax = axes[1, 0]
-    for column, colour in (("width", "tab:blue"), ("height", "tab:orange")):
+    for column, colour in (("width_change", "tab:blue"), ("height_change", "tab:orange")):
         for run, style in ((sph, "-"), (fem, "--")):
-            ax.plot(run.history["reduction"], run.history[column] / h0, style, color=colour,
+            changes = metrics.extent_changes(run.history)
+            ax.plot(changes["reduction"], changes[column] / h0, style, color=colour,
                     label=f"{column} {run.solver}")
     ms, mf = metrics.marker_displacements(sph), metrics.marker_displacements(fem)
-    ax.set(xlabel="reduction", ylabel="extent / h0", title="bulge (paper Fig. 7)")
+    ax.set(xlabel="reduction", ylabel="extent change / h0", title="bulge (paper Fig. 7)")
     ax.legend(fontsize=7)
     ax = axes[1, 1]
     if ms is not None and mf is not None:

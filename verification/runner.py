@@ -63,25 +63,33 @@ def read_summary(directory: Path) -> dict | None:
 
 
 def execute(spec: RunSpec, directory: str) -> dict:
-    """Run one spec into `directory` (in a dask worker); returns its summary.
+    """Run one spec into `directory` (from a dask worker); returns its summary.
 
-    Input the harness refuses (e.g. a time step above the stability bound) is a result too:
-    the summary says "refused" with the message, and no solver output is written.
+    Each run is its own process (`python -m verification run`): a solver that crashes, leaks
+    or installs signal handlers (gmsh does) cannot take the worker down with it. Input the
+    harness refuses (e.g. a time step above the stability bound) is a result too: the summary
+    says "refused" with the message, and no solver output is written.
     """
-    from .case import load_case
-    from .harness import run_case
+    import subprocess
+
     from .rundir import atomic_write
-    from .schema import CaseError
 
     directory = Path(directory)
-    try:
-        case = load_case(spec.case, list(spec.sets))
-        code, summary = run_case(case, spec.solver, directory, quiet=True)
-    except CaseError as exc:
+    command = [sys.executable, "-m", "verification", "run", spec.case, "--solver",
+               spec.solver, "--out", str(directory), "--quiet"]
+    for item in spec.sets:
+        command += ["--set", item]
+    done = subprocess.run(command, capture_output=True, text=True, cwd=os.getcwd())
+    summary = read_summary(directory)
+    if done.returncode == 2:
         directory.mkdir(parents=True, exist_ok=True)
-        summary = dict(status="refused", reason=str(exc), solver=spec.solver)
+        summary = dict(status="refused", reason=done.stderr.strip().removeprefix("error: "),
+                       solver=spec.solver, code_version=code_version(spec.solver))
         atomic_write(directory / "summary.json", json.dumps(summary, indent=2) + "\n")
-    summary.setdefault("code_version", code_version(spec.solver))
+    elif summary is None or done.returncode not in (0, 3):
+        tail = done.stderr.strip().splitlines()[-3:]
+        summary = dict(summary or {}, status="error", solver=spec.solver,
+                       reason=f"exit {done.returncode}: " + " | ".join(tail))
     return summary
 
 
@@ -109,7 +117,8 @@ def run_all(specs: list[RunSpec], root: Path, scheduler: str | None = None,
         cluster = None
     else:
         n = workers or min(len(todo), os.cpu_count() or 1)
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+        # Workers only wait on run subprocesses (see execute), so threads are enough.
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=False,
                                dashboard_address=None, silence_logs=40)
         client = Client(cluster)
     try:
