@@ -137,8 +137,11 @@ def bench_block(n_target: int, steps: int) -> dict:
     )
 
 
-def compile_probe() -> dict:
-    """A fresh process runs a tiny case; reports load/compile time and numba cache misses."""
+def compile_probe(cache_dir: str | None = None) -> dict:
+    """A fresh process runs a tiny case; reports load/compile time and numba cache misses.
+
+    With `cache_dir` the process uses that numba cache (empty on the first call: the compile
+    time; filled on the second: a second run must not recompile)."""
     code = (
         "import time, json; t=time.perf_counter();"
         "import sph, numba; from sph import kernels, passes, material, contact, integrate;"
@@ -153,6 +156,8 @@ def compile_probe() -> dict:
         "print(json.dumps(dict(seconds=time.perf_counter()-t, cache_misses=misses)))"
     )
     env = dict(os.environ)
+    if cache_dir is not None:
+        env["NUMBA_CACHE_DIR"] = cache_dir
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=ROOT, env=env, timeout=900)
     if out.returncode != 0:
@@ -175,8 +180,12 @@ def bench_disk() -> dict:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     quick = "--quick" in argv
-    first = compile_probe()  # compiles (or loads) every kernel into the cache
-    second = compile_probe()
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as fresh:
+        first = compile_probe(fresh)  # empty cache: compiles every kernel
+        second = compile_probe(fresh)  # same cache: must load, not recompile
+    compile_probe()  # make sure the project's own cache is filled for the timings below
     sizes = [(1_000, 400), (10_000, 100)] + ([] if quick else [(100_000, 20)])
     blocks = [bench_block(n, s) for n, s in sizes]
     ns = np.array([b["n_particles"] for b in blocks], float)
