@@ -67,6 +67,10 @@ PARAMETERS = [
     dict(name="contact_distance", kind="float", default=0.5, unit="spacing",
          doc="a particle touches a die when its centre is this close (capped at its initial "
              "distance to the workpiece outline)", min=0.0, max=1.0, min_exclusive=True),
+    dict(name="hourglass_control", kind="float", default=0.0, unit="",
+         doc="stiffness-based hourglass control coefficient (Ganzenmueller 2015) on pairs that "
+             "were neighbours initially; 0 = off (for elastic dynamics, e.g. bending)",
+         min=0.0, max=100.0),
     dict(name="wall_ghosts", kind="bool", default=True, unit="",
          doc="particles within 2h of a die they touch get mirror images behind it (full "
              "kernel support along loaded dies, frictionless symmetry)"),

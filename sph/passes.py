@@ -252,7 +252,7 @@ def stress_flux(stress, B, rho, T):
 @njit(cache=True, parallel=True, fastmath=FAST)
 def momentum(x, v, m, rho, T, L, nbr, count, grad, art_factor, R, want_art,
              alpha, beta, c, h, reconstruct, a_phys, a_num, kind, use_ghosts, gdie, gn, ggap,
-             fg):
+             fg, hourglass, X0, F, young):
     """Pass 2: momentum equation, Monaghan viscosity and artificial stress.
 
     dv_i/dt = (1/rho_i) sum_j m_j (T_i + T_j) . grad_i W_ij                       (a_phys)
@@ -290,6 +290,13 @@ def momentum(x, v, m, rho, T, L, nbr, count, grad, art_factor, R, want_art,
         T' = Q T Q.
     fg : (D, N, 2) float array, out
         Force on each particle from the images of die d, N/m (part of the die's reaction).
+    hourglass : float
+        Stiffness-based hourglass control (Ganzenmueller 2015), 0 = off: for pairs that were
+        neighbours in the reference configuration, the pair error
+        delta = ((F_i + F_j)/2 X_ij - x_ij) . e_ij (e_ij = x_ij / |x_ij|) is resisted by
+        f_i = hourglass E V_i V_j W(|X_ij|) delta / |X_ij|^2 e_ij (symmetric pair force, part
+        of a_num). It removes the zero-energy modes the corrected collocation admits.
+    X0 : (N, 2) reference positions; F : (N, 4) deformation gradients; young : E, Pa.
     """
     n = x.shape[0]
     supp2 = 4.0 * h * h
@@ -336,6 +343,22 @@ def momentum(x, v, m, rho, T, L, nbr, count, grad, art_factor, R, want_art,
                 pxy += (R[i, 2] + R[j, 2]) * f
             nx += mj * (pxx * wx + pxy * wy)
             ny += mj * (pxy * wx + pyy * wy)
+            if hourglass > 0.0:
+                D0 = X0[i, 0] - X0[j, 0]
+                D1 = X0[i, 1] - X0[j, 1]
+                R2 = D0 * D0 + D1 * D1
+                if R2 < supp2:
+                    rref = math.sqrt(R2)
+                    p0 = 0.5 * ((F[i, 0] + F[j, 0]) * D0 + (F[i, 1] + F[j, 1]) * D1)
+                    p1 = 0.5 * ((F[i, 2] + F[j, 2]) * D0 + (F[i, 3] + F[j, 3]) * D1)
+                    r = math.sqrt(dx0 * dx0 + dx1 * dx1)
+                    e0 = dx0 / r
+                    e1 = dx1 / r
+                    delta = (p0 - dx0) * e0 + (p1 - dx1) * e1
+                    coef = (hourglass * young * (m[j] / rho[j]) * kernel_w(rref, h, kind)
+                            * delta / R2 / rho[i])
+                    nx += coef * e0
+                    ny += coef * e1
         ri = 1.0 / rho[i]
         if use_ghosts:
             for d in range(fg.shape[0]):

@@ -283,7 +283,7 @@ class MomentumStep(Step):
                             b.art_factor, b.R, sim.want_art, p["viscosity_alpha"],
                             p["viscosity_beta"], b.mat.c, b.h, p["viscosity_reconstruction"],
                             b.a_phys, b.a_num, sim.kernel, sim.use_ghosts, b.gdie, b.gn,
-                            b.ggap, b.fg)
+                            b.ggap, b.fg, p["hourglass_control"], b.X0, b.F, b.mat.E)
             if sim.use_ghosts:
                 b.fc[:] = b.fg.sum(axis=0)
             else:

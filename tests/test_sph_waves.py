@@ -71,7 +71,7 @@ def test_p_wave_speed():
     assert abs(speed / c - 1) < 0.02
 
 
-def plate_period(n_thick: int) -> tuple[float, float]:
+def plate_period(n_thick: int, **sph) -> tuple[float, float]:
     """Measured first period of the clamped GMS plate with n_thick particles across, and
     thin-plate theory."""
     E, nu, rho = 2e6, 0.3975, 1000.0
@@ -80,7 +80,7 @@ def plate_period(n_thick: int) -> tuple[float, float]:
     clamp = 4 * dx
     poly = [[-clamp, -H / 2], [L, -H / 2], [L, H / 2], [-clamp, H / 2]]
     sim = Simulation(free_body_problem(poly, dx, dict(youngs_modulus=E, poisson_ratio=nu,
-                                                      density=rho)))
+                                                      density=rho), **sph))
     b = sim.workpiece
     kL = 1.875
     k = kL / L
@@ -113,14 +113,26 @@ def plate_period(n_thick: int) -> tuple[float, float]:
     return float(tc[-1]), period
 
 
-@pytest.mark.slow
 def test_oscillating_plate_period():
     """Gray, Monaghan & Swift (2001) plate: L 0.2 m, H 0.02 m, E 2e6 Pa, nu 0.3975,
-    rho 1000, clamped over one end, V_f = 0.01. Measured: +15 % at 8 and +9 % at 12
-    particles across (first-order convergence, the plate is too soft at coarse
-    resolution). Asserted: the error shrinks with resolution, and the first-order
-    Richardson extrapolation of the period is within 6 % of thin-plate theory
-    T = 2 pi / omega, omega^2 = E H^2 k^4 / (12 rho (1 - nu^2)), kL = 1.875."""
+    rho 1000, clamped over one end, V_f = 0.01, 8 particles across, with the hourglass
+    control on (sph.hourglass_control = 10): first period within 6 % of thin-plate theory
+    T = 2 pi / omega, omega^2 = E H^2 k^4 / (12 rho (1 - nu^2)), kL = 1.875 (T = 0.254 s).
+    Measured +4.3 % here and +3.9 % at 12 across; the coefficient matters (20: -2.7 % and
+    +0.2 %), and without it the plate is too soft (next test)."""
+    measured, theory = plate_period(8, hourglass_control=10.0)
+    print(f"plate period {measured:.4f} s, theory {theory:.4f} s "
+          f"({measured / theory - 1:+.2%})")
+    assert abs(measured / theory - 1) < 0.06
+
+
+@pytest.mark.slow
+def test_oscillating_plate_without_hourglass_control_converges():
+    """The same plate with the core's defaults (no hourglass control): +15 % at 8 and +9 %
+    at 12 particles across — first-order convergence, the error grows with h (the corrected
+    collocation admits zero-energy modes that soften bending). Asserted: the error shrinks
+    with resolution, and the first-order Richardson extrapolation of the period is within
+    6 % of thin-plate theory."""
     t8, theory = plate_period(8)
     t12, _ = plate_period(12)
     extrapolated = t12 + (t12 - t8) * (1 / 12) / (1 / 8 - 1 / 12)
