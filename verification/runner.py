@@ -79,6 +79,9 @@ def execute(spec: RunSpec, directory: str) -> dict:
                spec.solver, "--out", str(directory), "--quiet"]
     for item in spec.sets:
         command += ["--set", item]
+    interrupted = read_summary(directory) or {}
+    if interrupted.get("status") == "running" and (directory / "checkpoint.npz").exists():
+        command.append("--resume")  # an interrupted sweep picks up where this run stopped
     done = subprocess.run(command, capture_output=True, text=True, cwd=os.getcwd())
     summary = read_summary(directory)
     if done.returncode == 2:
