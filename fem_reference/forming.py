@@ -167,6 +167,16 @@ def run(problem: dict, writer) -> dict:
                                      @ (ddisp[k] - acc["die_disp"][k]))
             acc["die_force"][k], acc["die_disp"][k] = fdie[k].copy(), ddisp[k].copy()
         fy = fdie[force_die][1]
+        half_width = 0.0
+        if info is not None:
+            k = [d["name"] for d in model.contact.dies].index(force_die)
+            sel = info["active"] & (info["which"] == k)
+            fn = info["fn"][sel]
+            if fn.sum() > 0:
+                xs = info["x"][sel, 0]
+                xc = (fn * xs).sum() / fn.sum()
+                # 2 x the rms lever arm: exactly a for a Hertzian p0 sqrt(1 - x^2 / a^2)
+                half_width = 2.0 * float(np.sqrt((fn * (xs - xc) ** 2).sum() / fn.sum()))
         force = fy if sides[force_die] == "above" else -fy
         internal = float((model.w * mat.elastic_energy(material, model.state.be)).sum())
         penalty = info["penalty_energy"] if info else 0.0
@@ -183,7 +193,8 @@ def run(problem: dict, writer) -> dict:
                    increments=stats.increments, newton_iterations=(stats.iterations[-1]
                                                                    if stats.iterations else 0),
                    cutbacks=stats.cutbacks, min_angle_deg=float(quality.min()),
-                   penetration_ratio=(info["penetration"] / h_c if info else 0.0))
+                   penetration_ratio=(info["penetration"] / h_c if info else 0.0),
+                   contact_half_width=half_width)
         acc["min_angle"] = min(acc["min_angle"], row["min_angle_deg"])
         acc["pen"] = max(acc["pen"], row["penetration_ratio"])
         writer.history(row)
@@ -243,6 +254,7 @@ def run(problem: dict, writer) -> dict:
                f"iterations, {stats.cutbacks} cutbacks, {wall:.1f} s")
     for hist in stats.residuals[-3:]:
         writer.log("fem: residual history " + " ".join(f"{h:.2e}" for h in hist))
+    contact = model.contact_time
     other = max(wall - tm.assembly - tm.solve - t_build, 0.0)
     return dict(
         n_nodes=model.nn, n_elements=model.ne, steps=stats.increments,
@@ -250,8 +262,9 @@ def run(problem: dict, writer) -> dict:
         newton_iterations_mean=float(np.mean(stats.iterations)) if stats.iterations else 0.0,
         cutbacks=stats.cutbacks, remeshes=0, max_penetration_ratio=acc["pen"],
         min_angle_deg=acc["min_angle"],
-        physics_steps=dict(mesh=t_build / wall, assembly=tm.assembly / wall,
-                           linear_solve=tm.solve / wall, other=other / wall),
+        physics_steps=dict(mesh=t_build / wall, assembly=max(tm.assembly - contact, 0) / wall,
+                           contact=contact / wall, linear_solve=tm.solve / wall,
+                           line_search_and_output=other / wall),
         formulation="TL P2 + element-mean dilatation (F-bar), Hencky J2 exponential map, "
                     "penalty rigid contact",
     )

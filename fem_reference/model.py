@@ -20,6 +20,7 @@ the L2 forms used for recovery; the element integrals here are small named einsu
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -165,6 +166,7 @@ class Model:
                                         friction, contact_penalty * material["youngs_modulus"]
                                         / h, friction_penalty, h)
         self.gauge = self._gauge_rows() if gauge else None
+        self.contact_time = 0.0  # wall time spent in contact evaluation (for the benchmark)
 
     # ------------------------------------------------------------------- boundary geometry
     def _boundary(self):
@@ -293,11 +295,13 @@ class Model:
                 K = K + loads.pressure * self.pressure_matrix
         fcon = np.zeros(self.ndof)
         if self.contact is not None:
+            t0 = time.perf_counter()
             fcon, kc, cinfo = self.contact.evaluate(self.positions(u), self.positions(self.u),
                                                     loads.die_displacement, tangent)
             out["contact"] = cinfo
             if tangent:
                 K = K + kc
+            self.contact_time += time.perf_counter() - t0
         out["fint"], out["fext"], out["fcon"] = fint, fext, fcon
         return fint - fext - fcon, K, out
 
@@ -309,9 +313,10 @@ class Model:
         if self.gauge is not None:
             C = sp.csr_matrix(self.gauge[:, f])
             A = sp.bmat([[Kff, C.T], [C, None]], format="csc")
-            x = spla.spsolve(A, np.concatenate([rhs[f], np.zeros(2)]))[: len(f)]
+            x = spla.spsolve(A, np.concatenate([rhs[f], np.zeros(2)]),
+                             permc_spec="MMD_AT_PLUS_A")[: len(f)]
         else:
-            x = spla.spsolve(Kff.tocsc(), rhs[f])
+            x = spla.spsolve(Kff.tocsc(), rhs[f], permc_spec="MMD_AT_PLUS_A")
         du = np.zeros(self.ndof)
         du[f] = x
         return du

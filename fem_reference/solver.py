@@ -186,7 +186,9 @@ def advance(model: Model, start: float, stop: float, load_at, params: dict, stat
         stats.residuals.append(hist)
         if on_converged is not None:
             on_converged(lam, out, it)
-        if it <= params.get("easy_iterations", 4):
+        # Newton costs about the same per increment whatever its size here, so grow the step
+        # back after a cutback unless the increment was hard
+        if it <= params.get("easy_iterations", 12):
             step = min(1.5 * trial_step, params["max_increment"])
         else:
             step = trial_step

@@ -1,0 +1,64 @@
+"""FEM reference on the disk case: Hertz contact width (elastic) and the plastic run."""
+
+import numpy as np
+import pytest
+
+import fem_reference
+from verification.case import load_case
+from verification.rundir import RunWriter
+
+
+def run_disk(tmp_path, overrides, elastic=False):
+    case = load_case("disk_compression", overrides)
+    problem = case.problem()
+    if elastic:
+        m = problem["workpiece"]["material"]
+        m.update(yield_stress=None, plastic=False, hardening="none")
+    writer = RunWriter(tmp_path / "run", "fem", case.resolved_toml(), quiet=True)
+    extras = fem_reference.run(problem, writer)
+    return problem, writer, extras
+
+
+def test_elastic_disk_contact_half_width_is_hertzian(tmp_path):
+    """Elastic disk (R = 20 mm) between rigid flat plates, mesh refined to 0.1 mm at the
+    plates: at every row the contact half-width (2 x the rms lever arm of the contact forces,
+    exact for a Hertzian pressure) is within 10 % of a = sqrt(4 P R / (pi E*))."""
+    problem, writer, _ = run_disk(tmp_path, [
+        "loading.reduction=0.005", "loading.snapshots=[0.005]", "fem.mesh_size=2e-3",
+        "fem.die_refinement=0.05", "fem.refinement_band=4e-3", "fem.increment=0.0025"],
+        elastic=True)
+    m = problem["workpiece"]["material"]
+    e_star = m["youngs_modulus"] / (1 - m["poisson_ratio"] ** 2)
+    radius = problem["workpiece"]["shape"]["radius"]
+    rows = writer.rows[1:]
+    assert len(rows) >= 2
+    for row in rows:
+        a = np.sqrt(4 * row["force"] * radius / (np.pi * e_star))
+        assert row["contact_half_width"] == pytest.approx(a, rel=0.10)
+        assert a > 5 * 1e-4  # resolved by at least 5 refined elements
+
+
+def test_plastic_disk_first_tenth(tmp_path):
+    """Coarse disk to 10 %: completes, area conserved to 0.1 % (plastic flow is isochoric,
+    elastic volume change ~ 1e-3), penetration under 1 % of the element size, force rising,
+    markers symmetric about the vertical axis (|x| of the +-45 degree markers equal to 1 %)."""
+    problem, writer, extras = run_disk(tmp_path, [
+        "loading.reduction=0.1", "loading.snapshots=[0.1]", "fem.mesh_size=2.5e-3"])
+    rows = writer.rows
+    assert rows[-1]["reduction"] == pytest.approx(0.1)
+    area = np.array([r["area"] for r in rows])
+    assert np.abs(area / problem["workpiece"]["area"] - 1).max() < 1e-3
+    force = np.array([r["force"] for r in rows])
+    assert (np.diff(force) > 0).all()
+    assert extras["max_penetration_ratio"] < 0.01
+    last = [r for r in writer.marker_rows if r[1] == rows[-1]["reduction"]]
+    x45, xm45 = last[1][3], last[2][3]
+    assert x45 == pytest.approx(xm45, rel=1e-2)
+
+
+@pytest.mark.slow
+def test_disk_default_mesh_to_half(tmp_path):
+    """The shipped disk case on its default mesh reaches 50 % with penetration under 1 %."""
+    problem, writer, extras = run_disk(tmp_path, [])
+    assert writer.rows[-1]["reduction"] == pytest.approx(0.5)
+    assert extras["max_penetration_ratio"] < 0.01
