@@ -215,42 +215,69 @@ def die_geometry(x, F, dcon, seg, normal, origin, cell, nx, ny, start, items, xl
 
 
 @njit(cache=True)
-def select_ghosts(nbr, count, found, gap, nrm, deff, vdie, reach, gdie, gn, ggap, gvd):
+def select_ghosts(x, F, spacing, nbr, count, found, gap, nrm, deff, vdie, reach, gdie, gn,
+                  ggap, gvd, gw):
     """Which particles get a mirror image behind a die, and of which die.
 
-    A particle gets one when it is within `reach` (2h) of the die's surface beyond its own
-    contact distance and it or one of its neighbours touches that die (gap < contact
-    distance): the image completes the kernel support of the particles along a loaded die,
-    where a free-surface truncation would smear the die's reaction over several rows. The
-    nearest such die wins.
+    The image is the die's reaction written as a symmetry plane, so it may only stand where
+    the body touches the die: a particle gets one when it is within `reach` (2h) of the die's
+    surface beyond its own contact distance and its foot point on the die lies on the contact
+    patch — some touching particle j (gap < 1.5 d_j; itself included) is within half the
+    current lateral spacing of it along the die, |t . (x_i - x_j)| <= s_j / 2 with
+    s_j = spacing / |F_j^T n| (the lattice spacing stretched along the die by the layer's
+    thinning, J = 1). The columns above the touching particles get images (their kernel support
+    is completed next to a loaded die); the particles beside the contact edge do not: an
+    image there would push them off the die across an open gap, widening the contact by up
+    to 2h (measured: disk at 2.28 mm, force +8 % and the equator 1.7 mm farther out at 50 %
+    with the old "a neighbour touches" rule). The nearest such die wins.
+
+    The image's weight (its volume fraction, `gw`) follows the touching particle's approach:
+    1 at gap <= d_j, 0 at gap >= 1.5 d_j, a smoothstep between, so a particle rolling onto the
+    die (the contact patch growing by one particle at a time) brings its images in over a
+    distance instead of at once (at once, the disk's force jumped by +-15 % at 2.28 mm).
 
     Parameters
     ----------
+    x : (N, 2) positions; F : (N, 4) deformation gradients; spacing : initial spacing, m.
     nbr, count : neighbour table.
     found, gap, deff : (D, N) arrays; nrm : (D, N, 2) — from `die_geometry` per die.
     vdie : (D, 2) float array
         Die velocities.
     reach : float
-    gdie, gn, ggap, gvd : out, see `passes.velocity_gradient`.
+    gdie, gn, ggap, gvd, gw : out, see `passes.velocity_gradient`.
     """
     nd = found.shape[0]
     n = nbr.shape[0]
     for i in range(n):
         best = -1
         bg = 1e300
+        bw = 0.0
         for d in range(nd):
             if not found[d, i] or gap[d, i] - deff[d, i] > reach or gap[d, i] <= 0.0:
                 continue
-            touch = gap[d, i] < 1.5 * deff[d, i]
-            if not touch:
-                for k in range(count[i]):
-                    j = nbr[i, k]
-                    if found[d, j] and gap[d, j] < 1.5 * deff[d, j]:
-                        touch = True
-                        break
+            touch = False
+            wmax = 0.0
+            for kk in range(count[i] + 1):
+                j = nbr[i, kk] if kk < count[i] else np.int64(i)
+                if not found[d, j] or gap[d, j] >= 1.5 * deff[d, j]:
+                    continue
+                n0 = nrm[d, j, 0]
+                n1 = nrm[d, j, 1]
+                gx = F[j, 0] * n0 + F[j, 2] * n1
+                gy = F[j, 1] * n0 + F[j, 3] * n1
+                thin = math.sqrt(gx * gx + gy * gy)
+                half = 0.5 * spacing / max(thin, 1e-12)
+                off = -(x[i, 0] - x[j, 0]) * n1 + (x[i, 1] - x[j, 1]) * n0
+                if abs(off) <= half:
+                    touch = True
+                    u = (1.5 * deff[d, j] - gap[d, j]) / (0.5 * deff[d, j])
+                    w = 1.0 if u >= 1.0 else u * u * (3.0 - 2.0 * u)
+                    if w > wmax:
+                        wmax = w
             if touch and gap[d, i] < bg:
                 bg = gap[d, i]
                 best = d
+                bw = wmax
         gdie[i] = best
         if best >= 0:
             gn[i, 0] = nrm[best, i, 0]
@@ -258,8 +285,10 @@ def select_ghosts(nbr, count, found, gap, nrm, deff, vdie, reach, gdie, gn, ggap
             ggap[i] = gap[best, i]
             gvd[i, 0] = vdie[best, 0]
             gvd[i, 1] = vdie[best, 1]
+            gw[i] = bw
         else:
             ggap[i] = 0.0
+            gw[i] = 0.0
 
 
 @njit(cache=True)

@@ -53,7 +53,7 @@ def _bounded_inverse(a, b, d, lam_min):
 @njit(cache=True, parallel=True, fastmath=FAST)
 def velocity_gradient(x, v, m, rho, nbr, count, h, kind, correct, lam_min, grad,
                       art_factor, want_art, w_spacing, art_n, L, B,
-                      use_ghosts, gdie, gn, ggap, gvd, Lg):
+                      use_ghosts, gdie, gn, ggap, gvd, Lg, gw):
     """Pass 1: kernel gradients and the (optionally renormalised) velocity gradient.
 
     L_i = [sum_j V_j (v_j - v_i) (x) grad_i W_ij] . B_i, with B_i = I (no correction) or the
@@ -98,6 +98,9 @@ def velocity_gradient(x, v, m, rho, nbr, count, h, kind, correct, lam_min, grad,
     Lg : (N, 4) float array, out
         The images' part of L (for the energy bookkeeping: it feeds internal energy without
         a particle force).
+    gw : (N,) float array
+        Weight of each particle's image (its volume fraction, 0..1): images switch on
+        smoothly as the particle comes into contact (`contact.select_ghosts`).
     """
     n = x.shape[0]
     supp2 = 4.0 * h * h
@@ -161,7 +164,7 @@ def velocity_gradient(x, v, m, rho, nbr, count, h, kind, correct, lam_min, grad,
                     continue
                 r = math.sqrt(r2)
                 g = kernel_dw(r, h, kind) / r
-                vj = m[j] / rho[j]
+                vj = gw[j] * m[j] / rho[j]
                 wx = g * dx0
                 wy = g * dx1
                 rv0 = v[j, 0] - gvd[j, 0]
@@ -252,7 +255,7 @@ def stress_flux(stress, B, rho, T):
 @njit(cache=True, parallel=True, fastmath=FAST)
 def momentum(x, v, m, rho, T, L, nbr, count, grad, art_factor, R, want_art,
              alpha, beta, c, h, reconstruct, a_phys, a_num, kind, use_ghosts, gdie, gn, ggap,
-             fg, hourglass, X0, F, young):
+             fg, hourglass, X0, F, young, gw):
     """Pass 2: momentum equation, Monaghan viscosity and artificial stress.
 
     dv_i/dt = (1/rho_i) sum_j m_j (T_i + T_j) . grad_i W_ij                       (a_phys)
@@ -297,6 +300,7 @@ def momentum(x, v, m, rho, T, L, nbr, count, grad, art_factor, R, want_art,
         f_i = hourglass E V_i V_j W(|X_ij|) delta / |X_ij|^2 e_ij (symmetric pair force, part
         of a_num). It removes the zero-energy modes the corrected collocation admits.
     X0 : (N, 2) reference positions; F : (N, 4) deformation gradients; young : E, Pa.
+    gw : (N,) image weights (see `velocity_gradient`).
     """
     n = x.shape[0]
     supp2 = 4.0 * h * h
@@ -390,7 +394,7 @@ def momentum(x, v, m, rho, T, L, nbr, count, grad, art_factor, R, want_art,
                 s01 = a00 * q01 + a01 * q11
                 s10 = a10 * q00 + a11 * q01
                 s11 = a10 * q01 + a11 * q11
-                c0 = m[i] * m[j] * ri
+                c0 = m[i] * gw[j] * m[j] * ri
                 fg[gdie[j], i, 0] += c0 * ((tixx + s00) * wx + (tixy + s01) * wy)
                 fg[gdie[j], i, 1] += c0 * ((tiyx + s10) * wx + (tiyy + s11) * wy)
         a_phys[i, 0] = ax * ri

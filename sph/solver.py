@@ -175,6 +175,7 @@ class Body:
         self.gn = np.zeros((n, 2))
         self.ggap = np.zeros(n)
         self.gvd = np.zeros((n, 2))
+        self.gw = np.zeros(n)
         self.fg = np.zeros((1, n, 2))
         self.Lg = np.zeros((n, 4))
         self.max_neighbours = 64
@@ -233,7 +234,8 @@ class KinematicsStep(Step):
                                      p["kernel_correction"], p["correction_min_eigenvalue"],
                                      b.grad, b.art_factor, sim.want_art, sim.w_spacing,
                                      p["artificial_stress_exponent"], b.L, b.B,
-                                     sim.use_ghosts, b.gdie, b.gn, b.ggap, b.gvd, b.Lg)
+                                     sim.use_ghosts, b.gdie, b.gn, b.ggap, b.gvd, b.Lg,
+                                     b.gw)
 
 
 class StressStep(Step):
@@ -283,7 +285,8 @@ class MomentumStep(Step):
                             b.art_factor, b.R, sim.want_art, p["viscosity_alpha"],
                             p["viscosity_beta"], b.mat.c, b.h, p["viscosity_reconstruction"],
                             b.a_phys, b.a_num, sim.kernel, sim.use_ghosts, b.gdie, b.gn,
-                            b.ggap, b.fg, p["hourglass_control"], b.X0, b.F, b.mat.E)
+                            b.ggap, b.fg, p["hourglass_control"], b.X0, b.F, b.mat.E,
+                            b.gw)
             if sim.use_ghosts:
                 b.fc[:] = b.fg.sum(axis=0)
             else:
@@ -334,8 +337,9 @@ class DieGeometryStep(Step):
                                  self.found[k], self.gap[k], self.nrm[k], self.deff[k],
                                  self.candidates[k])
         if sim.use_ghosts:
-            contact.select_ghosts(b.nbr, b.count, self.found, self.gap, self.nrm, self.deff,
-                                  self.vdie, 2.0 * sim.h, b.gdie, b.gn, b.ggap, b.gvd)
+            contact.select_ghosts(b.x, b.F, sim.spacing, b.nbr, b.count, self.found,
+                                  self.gap, self.nrm, self.deff, self.vdie, 2.0 * sim.h,
+                                  b.gdie, b.gn, b.ggap, b.gvd, b.gw)
 
 
 class RigidContactStep(Step):
@@ -517,13 +521,22 @@ class Simulation:
 
     # -- measurements ------------------------------------------------------------------------
     def extents(self) -> tuple[float, float]:
-        """Width, height: centre extents plus one (stretched) spacing, as the body's faces."""
+        """Width, height: the extents of the particle body's faces. Each particle's face sits
+        its contact distance d_i (half a spacing, capped at its initial distance to the
+        outline) beyond its centre, a material layer that deforms with the particle: along
+        axis e the face is at x_i + d_i |F_i^T e| (the layer-thickness ratio, as for the
+        contact distance). Under homogeneous strain this is the initial half spacing stretched
+        with the body; on a bulging free surface it is the local stretch of the surface layer,
+        not the body's mean stretch (which overstated the disk's width change by
+        dx (ext/ext0 - 1), 4 % of h0 at 2.28 mm and 50 %)."""
         b = self.workpiece
-        ext = b.x.max(axis=0) - b.x.min(axis=0)
-        ext0 = b.X0.max(axis=0) - b.X0.min(axis=0)
-        stretch = np.where(ext0 > 0, ext / np.where(ext0 > 0, ext0, 1.0), 1.0)
-        full = ext + self.spacing * stretch
-        return float(full[0]), float(full[1])
+        F = b.F
+        out = []
+        for ax in (0, 1):
+            # |F^T e_ax|: e_x -> (F_xx, F_xy), e_y -> (F_yx, F_yy)
+            layer = self.dcon * np.hypot(F[:, 2 * ax], F[:, 2 * ax + 1])
+            out.append(float(np.max(b.x[:, ax] + layer) - np.min(b.x[:, ax] - layer)))
+        return out[0], out[1]
 
     def area(self) -> float:
         b = self.workpiece

@@ -167,3 +167,60 @@ def test_unstable_run_stops_with_a_diagnosis(tmp_path):
     h = pd.read_csv(tmp_path / "run" / "history.csv")
     assert (h.time <= t_fail).all()
     assert np.isfinite(h.select_dtypes("number").to_numpy()).all()
+
+
+def test_mirror_images_only_on_the_contact_patch():
+    """A lattice block (1 mm spacing) over a flat lower die, only its middle three columns
+    touching (bottom row at 0.4 mm, the rest of the bottom row at 1.2 mm > 1.5 d): the columns
+    above the touching particles get images of weight 1, the particles beside the contact
+    edge none (an image there pushes a particle off the die across an open gap); a touching
+    particle half-way through the switch-on window gives its column weight 1/2 (smoothstep)."""
+    from sph import kernels
+
+    dx = 1e-3
+    xs = np.arange(-5, 6) * dx
+    ys = 0.5e-3 + np.arange(5) * dx
+    x = np.array([[a, b] for b in ys for a in xs])
+    bottom = np.isclose(x[:, 1], ys[0])
+    middle = np.abs(x[:, 0]) < 1.5 * dx
+    x[bottom & ~middle, 1] = 1.2e-3
+    x[bottom & middle, 1] = 0.4e-3
+    centre_bottom = np.flatnonzero(bottom & (np.abs(x[:, 0]) < 0.5 * dx))[0]
+    x[centre_bottom, 1] = 0.625e-3  # u = (0.75 - 0.625) / 0.25 = 1/2 of the window
+    n = len(x)
+    F = np.tile([1.0, 0.0, 0.0, 1.0], (n, 1))
+    grid = contact.SegmentGrid(np.array([[-1.0, 0.0], [1.0, 0.0]]), "below", 1e-2, 1e-3)
+    found = np.zeros((1, n), bool)
+    gap, deff = np.zeros((1, n)), np.zeros((1, n))
+    nrm = np.zeros((1, n, 2))
+    g = grid
+    contact.die_geometry(x, F, np.full(n, 0.5e-3), g.seg, g.normal, g.origin, g.cell, g.nx,
+                         g.ny, g.start, g.items, g.x_range[0], g.x_range[1], 0.0, 0.0,
+                         found[0], gap[0], nrm[0], deff[0], np.arange(n))
+    nbr, count = kernels.build_neighbours(x, 3e-3, 64)
+    gdie = np.full(n, -1, np.int64)
+    gn, ggap, gvd, gw = np.zeros((n, 2)), np.zeros(n), np.zeros((n, 2)), np.zeros(n)
+    contact.select_ghosts(x, F, dx, nbr, count, found, gap, nrm, deff, np.zeros((1, 2)),
+                          3e-3, gdie, gn, ggap, gvd, gw)
+    low = x[:, 1] < 3e-3 + 0.5e-3  # within reach of the die
+    on_patch = np.abs(x[:, 0]) < 1.5 * dx
+    assert (gdie[low & on_patch] == 0).all()
+    assert (gdie[~on_patch] == -1).all()
+    side_cols = on_patch & (np.abs(x[:, 0]) > 0.5 * dx)
+    assert np.allclose(gw[low & side_cols], 1.0, atol=1e-15)
+    # the half-way particle, and the column above it, have weight 1/2
+    centre_col = low & (np.abs(x[:, 0]) < 0.5 * dx)
+    assert np.allclose(gw[centre_col], 0.5, atol=1e-12)
+
+
+def test_width_is_measured_at_the_particle_faces():
+    """Homogeneous deformation F = diag(2, 1/2) of a 10 x 10 lattice (2 mm): the faces sit
+    half a stretched spacing beyond the outermost centres, width = 2 w0 and height = h0 / 2
+    exactly (1e-12 relative)."""
+    _, problem = problem_of("homogeneous_compression", ["sph.spacing=2e-3"])
+    sim = sph.solver.Simulation(problem)
+    b = sim.workpiece
+    b.F[:] = [2.0, 0.0, 0.0, 0.5]
+    b.x[:] = b.X0 * np.array([2.0, 0.5])
+    w, hgt = sim.extents()
+    assert w == pytest.approx(0.04, rel=1e-12) and hgt == pytest.approx(0.01, rel=1e-12)

@@ -73,7 +73,7 @@ def velocity_gradient(x, v, h, correct):
     gdie = np.full(n, -1, np.int64)
     passes.velocity_gradient(x, v, m, rho, nbr, count, h, 0, correct, 0.05, grad, grad, False,
                              1.0, 4.0, L, B, False, gdie, np.zeros((n, 2)), np.zeros(n),
-                             np.zeros((n, 2)), np.zeros((n, 4)))
+                             np.zeros((n, 2)), np.zeros((n, 4)), np.zeros(n))
     return L
 
 

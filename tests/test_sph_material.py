@@ -126,7 +126,7 @@ def test_prestressed_block_rotated_rigidly_corotates():
         v = omega * np.column_stack([-x[:, 1], x[:, 0]])
         passes.velocity_gradient(x, v, m, rho, nbr, count, h, 0, True, 0.25, grad, grad,
                                  False, 1.0, 4.0, L, B, False, none, np.zeros((n, 2)),
-                                 np.zeros(n), np.zeros((n, 2)), np.zeros((n, 4)))
+                                 np.zeros(n), np.zeros((n, 2)), np.zeros((n, 4)), np.zeros(n))
         material.stress_update(stress, eqps, rho, m, L, F, dt, mat.G, mat.K, True,
                                *mat.hardening_args())
         if k + 1 in (steps // 2, steps):
