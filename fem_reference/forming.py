@@ -36,7 +36,9 @@ def check(problem: dict) -> None:
     boundary = np.asarray(problem["workpiece"]["boundary"], float)
     for die in problem["dies"]:
         from .meshing import polyline_distance
-        gap = polyline_distance(boundary, np.asarray(die["surface"], float)).min()
+        surface = np.asarray(die["surface"], float)
+        gap = min(polyline_distance(boundary, surface).min(),
+                  polyline_distance(surface, np.vstack([boundary, boundary[:1]])).min())
         if gap > 1e-6 * h0:
             raise InputError(f"dies.{die['name']}.profile",
                              f"the FEM reference needs every die touching the workpiece at "
@@ -181,6 +183,9 @@ def run(problem: dict, writer) -> dict:
         internal = float((model.w * mat.elastic_energy(material, model.state.be)).sum())
         penalty = info["penalty_energy"] if info else 0.0
         quality = model.quality()
+        F = model.deformation_gradient(model.u)
+        J = F[..., 0, 0] * F[..., 1, 1] - F[..., 0, 1] * F[..., 1, 0]
+        jmin = float((J.min(1) / J.mean(1)).min())
         row = dict(time=t, stroke=r * h0, reduction=r, force=force,
                    width=float(b[:, 0].max() - b[:, 0].min()),
                    height=float(b[:, 1].max() - b[:, 1].min()), area=model.area(),
@@ -194,8 +199,9 @@ def run(problem: dict, writer) -> dict:
                                                                    if stats.iterations else 0),
                    cutbacks=stats.cutbacks, min_angle_deg=float(quality.min()),
                    penetration_ratio=(info["penetration"] / h_c if info else 0.0),
-                   contact_half_width=half_width)
+                   contact_half_width=half_width, jacobian_ratio_min=jmin)
         acc["min_angle"] = min(acc["min_angle"], row["min_angle_deg"])
+        acc["jratio"] = min(acc.get("jratio", 1.0), jmin)
         acc["pen"] = max(acc["pen"], row["penetration_ratio"])
         writer.history(row)
         if probe is not None:
@@ -220,6 +226,17 @@ def run(problem: dict, writer) -> dict:
                 f"fem: increment {stats.increments}, reduction {r:.4f}: element {e} has a "
                 f"smallest angle of {q[e]:.2f} deg < fem.min_angle = {p['min_angle']:g} deg "
                 "(mesh too distorted: remeshing needed)")
+        F = model.deformation_gradient(model.u)
+        J = F[..., 0, 0] * F[..., 1, 1] - F[..., 0, 1] * F[..., 1, 0]
+        ratio = J.min(1) / J.mean(1)
+        e = int(np.argmin(ratio))
+        if ratio[e] < p["min_jacobian_ratio"]:
+            c = model.positions()[model.enodes[e, :3]].mean(0)
+            raise PhysicalFailure(
+                f"fem: increment {stats.increments}, reduction {r:.4f}: element {e} at "
+                f"({c[0]:.4g}, {c[1]:.4g}) m has a Jacobian ratio min/mean J = {ratio[e]:.3g} < "
+                f"fem.min_jacobian_ratio = {p['min_jacobian_ratio']:g} (element folding: "
+                "remeshing needed)")
         if info is not None and info["penetration"] > p["max_penetration"] * h_c:
             k = int(np.argmax(np.where(info["active"], -info["gap"], 0.0)))
             raise PhysicalFailure(
@@ -235,6 +252,9 @@ def run(problem: dict, writer) -> dict:
             slip = info.get("slip_work", 0.0)
             acc["friction"] += slip
         record(r, out)
+        writer.log(f"fem: increment {stats.increments} reduction {r:.5f}: {it} Newton "
+                   "iterations, relative residuals "
+                   + " ".join(f"{h:.2e}" for h in stats.residuals[-1]))
         writer.progress(r, f"inc {stats.increments} it {it} cut {stats.cutbacks}")
         if any(abs(r - s) < 1e-9 for s in snaps):
             snapshot(r)
@@ -252,8 +272,6 @@ def run(problem: dict, writer) -> dict:
     tm = stats.timers
     writer.log(f"fem: {stats.increments} increments, {sum(stats.iterations)} Newton "
                f"iterations, {stats.cutbacks} cutbacks, {wall:.1f} s")
-    for hist in stats.residuals[-3:]:
-        writer.log("fem: residual history " + " ".join(f"{h:.2e}" for h in hist))
     contact = model.contact_time
     other = max(wall - tm.assembly - tm.solve - t_build, 0.0)
     return dict(
@@ -261,7 +279,7 @@ def run(problem: dict, writer) -> dict:
         increments=stats.increments,
         newton_iterations_mean=float(np.mean(stats.iterations)) if stats.iterations else 0.0,
         cutbacks=stats.cutbacks, remeshes=0, max_penetration_ratio=acc["pen"],
-        min_angle_deg=acc["min_angle"],
+        min_angle_deg=acc["min_angle"], jacobian_ratio_min=acc.get("jratio", 1.0),
         physics_steps=dict(mesh=t_build / wall, assembly=max(tm.assembly - contact, 0) / wall,
                            contact=contact / wall, linear_solve=tm.solve / wall,
                            line_search_and_output=other / wall),

@@ -49,6 +49,9 @@ PARAMETERS = [
          doc="element quality threshold: the run fails (PhysicalFailure) when an element's "
              "smallest interior angle drops below it (the remeshing issue acts on it)",
          min=0.0, max=60.0),
+    dict(name="min_jacobian_ratio", kind="float", default=0.05, unit="",
+         doc="element quality threshold: the run fails when min/mean of J over an element's "
+             "quadrature points drops below it (a curved P2 element folding)", min=0.0, max=1.0),
     dict(name="gauge", kind="bool", default=True, unit="",
          doc="hold the mean horizontal translation and mean rotation of the workpiece at zero "
              "(they are free between frictionless dies)"),

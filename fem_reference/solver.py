@@ -99,6 +99,7 @@ def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
         except Inverted:
             pass
     history = []
+    last_du = None
     for it in range(max_iter + 1):
         t0 = time.perf_counter()
         try:
@@ -119,6 +120,16 @@ def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
             raise NotConverged(f"non-finite residual at Newton iteration {it}")
         if norm <= tol * ref and not (dp is not None and it == 0):
             return u, out, history, it
+        # stagnation at round-off / polyline-vertex level: tiny residual and a correction
+        # below 1e-10 of the increment
+        if (it > 0 and norm <= 100 * tol * ref and last_du is not None
+                and np.abs(last_du).max() <= 1e-10 * max(np.abs(u - model.u).max(), 1e-300)):
+            return u, out, history, it
+        # stagnation within 10 x tol (a contact point toggling between two segments of a
+        # sampled fillet): no progress over the last three iterations
+        if (norm <= 10 * tol * ref and len(history) >= 4
+                and min(history[-3:]) >= 0.5 * history[-4]):
+            return u, out, history, it
         if it == max_iter:
             break
         t0 = time.perf_counter()
@@ -133,7 +144,8 @@ def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
         if not np.all(np.isfinite(du)):
             raise NotConverged(f"singular tangent at Newton iteration {it}")
         near = norm <= 1e3 * tol * ref  # quadratic range: the slope test is round-off there
-        u = u + _line_search(model, loads, u, du, R, params["line_search"] and not near) * du
+        last_du = _line_search(model, loads, u, du, R, params["line_search"] and not near) * du
+        u = u + last_du
     worst = np.argmax(np.abs(R.reshape(-1, 2)).sum(1))
     raise NotConverged(f"no convergence in {max_iter} Newton iterations (relative residual "
                        f"{history[-1]:.3g}, largest at node {worst})", residual=history[-1])
