@@ -179,7 +179,7 @@ def compare_pair(report: CaseReport, pair, study: str, out: Path) -> None:
     if compare["exact"] == "homogeneous_compression":
         for run in pair:
             err = exact_force_error(run, start)
-            key = f"{run.solver}_exact_force_tolerance"
+            key = f"{prefix}{run.solver}_exact_force_tolerance"
             report.checks.append(Check(report.name, f"{tag} {run.solver} force vs exact",
                                        "max_abs relative", compare[key], err))
     figure_curves(sph, fem, h0, out / f"{prefix}curves.png", exact=compare["exact"])
