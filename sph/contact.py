@@ -331,7 +331,9 @@ def penalty_contact(v, m, found, gap, nrm, deff, vx, vy, k, zeta, mu, kt, dt, fr
     -------
     tuple
         (Fx, Fy) total force on the particles from this die (N/m), number in contact,
-        number sticking, index of a particle inside the die (-1 if none), its gap (m).
+        number sticking, the largest penetration d_i - gap of a touching particle (m: how far
+        the particle body's face is pressed past the die surface), index of a particle
+        inside the die (-1 if none), its gap (m).
     """
     n = v.shape[0]
     fx_tot = 0.0
@@ -340,6 +342,7 @@ def penalty_contact(v, m, found, gap, nrm, deff, vx, vy, k, zeta, mu, kt, dt, fr
     nstick = 0
     bad = -1
     bad_gap = 0.0
+    pen = 0.0
     for i in range(n):
         if not found[i]:
             if friction:
@@ -358,6 +361,8 @@ def penalty_contact(v, m, found, gap, nrm, deff, vx, vy, k, zeta, mu, kt, dt, fr
             if g < 0.0 and bad < 0:
                 bad = i
                 bad_gap = g
+            if deff[i] - g > pen:
+                pen = deff[i] - g
             fn = k * (deff[i] - g) - 2.0 * zeta * math.sqrt(k * m[i]) * vn
             if fn < 0.0:
                 fn = 0.0
@@ -393,7 +398,7 @@ def penalty_contact(v, m, found, gap, nrm, deff, vx, vy, k, zeta, mu, kt, dt, fr
         fc[i, 1] += fyi
         fx_tot += fxi
         fy_tot += fyi
-    return fx_tot, fy_tot, ncon, nstick, bad, bad_gap
+    return fx_tot, fy_tot, ncon, nstick, pen, bad, bad_gap
 
 
 @njit(cache=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import time
 
@@ -145,6 +146,28 @@ class Runner:
                                  f"dE={row['energy_error']:+.2%} dt={sim.dt_last:.3g}s")
         self.output_seconds += time.perf_counter() - t0
 
+    # ---------------------------------------------------------------------- checkpoints
+    RUNNER_SCALARS = ("warned", "quasi_static_violations", "max_energy_error",
+                      "max_kinetic_ratio")
+
+    def state(self, ev: int) -> dict:
+        """The run's state right after an output row (the writer stores the rows with it)."""
+        out = self.sim.state()
+        out["run_ev"] = ev
+        for k in self.RUNNER_SCALARS:
+            out[f"run_{k}"] = getattr(self, k)
+        out["run_last_row"] = np.array(json.dumps(self.rows[-1]))
+        return out
+
+    def restore(self, state: dict) -> int:
+        """Restore a checkpoint; returns the index of the next event."""
+        self.sim.restore(state)
+        for k in self.RUNNER_SCALARS:
+            v = state[f"run_{k}"]
+            setattr(self, k, type(getattr(self, k))(v.item() if hasattr(v, "item") else v))
+        self.rows = [json.loads(str(state["run_last_row"]))]
+        return int(state["run_ev"])
+
     # ---------------------------------------------------------------------- the loop
     def run(self) -> dict:
         sim = self.sim
@@ -157,6 +180,11 @@ class Runner:
         t_end = self.event_times[-1]
         tol = 1e-6 * max(sim.dt_estimate, 1e-30)
         sim.dt_last = 0.0
+        state = self.writer.resume_state() if hasattr(self.writer, "resume_state") else None
+        if state is not None:
+            ev = self.restore(state)
+            if self.writer is not None:
+                self.writer.log(f"sph: resumed at step {sim.step_index}, t = {sim.t:.6g} s")
         while True:
             sim.compute_rates()
             at_event = abs(sim.t - self.event_times[ev]) <= tol
@@ -185,6 +213,9 @@ class Runner:
                 raise PhysicalFailure(f"step {sim.step_index}: passed the end time {t_end}")
             sim.dt_prev = dt
             sim.step_index += 1
+            if at_event and self.writer is not None and hasattr(self.writer, "checkpoint_due") \
+                    and self.writer.checkpoint_due():
+                self.writer.save_checkpoint(self.state(ev))
         wall = time.perf_counter() - started
         last = self.rows[-1]
         steps = sim.physics_steps()
@@ -205,6 +236,9 @@ class Runner:
             energy_error_final=last["energy_error"], energy_error_max=self.max_energy_error,
             kinetic_ratio_max_after_ramp=self.max_kinetic_ratio,
             quasi_static_rows_violated=self.quasi_static_violations,
+            max_kinetic_ratio=self.max_kinetic_ratio,
+            quasi_static=self.quasi_static_violations == 0,
+            max_penetration=sim.max_penetration,
         )
 
 
@@ -220,6 +254,7 @@ def run(problem: dict, writer=None) -> dict:
     finally:
         numba.set_num_threads(before)
     extras["numba_threads"] = threads
+    extras["threads"] = threads
     if not math.isfinite(extras["final_force"]):
         raise PhysicalFailure("final force is not finite")
     return extras

@@ -33,9 +33,12 @@ PARALLEL_FROM = 4000  # particles; below this one thread is faster (fork/join co
 
 
 def choose_threads(n_particles: int) -> int:
-    """Threads for a run: SPH_NUM_THREADS if set; else 1 below PARALLEL_FROM particles, and
-    above it the cores the load average leaves idle (on a shared machine a second thread
-    that has to wait for a busy core makes every pass wait: measured 6x slower at N = 1e4)."""
+    """Threads for a run, a function of the run alone (so the same case gives the same
+    numbers: the parallel energy and power sums depend on the thread count):
+    SPH_NUM_THREADS if set, else 1 below PARALLEL_FROM particles (fork/join cost per pass),
+    else numba's thread count (NUMBA_NUM_THREADS, the machine's cores by default). Machine
+    load does not enter (it used to, via the load average, which broke reproducibility);
+    the thread count used is written into the summary as `threads`."""
     import os
 
     import numba
@@ -46,12 +49,7 @@ def choose_threads(n_particles: int) -> int:
         return max(1, min(top, int(env)))
     if n_particles < PARALLEL_FROM:
         return 1
-    try:
-        busy = os.getloadavg()[0]
-    except OSError:
-        busy = 0.0
-    idle = int((os.cpu_count() or 1) - busy + 0.5)
-    return max(1, min(top, idle))
+    return top
 
 
 # ----------------------------------------------------------------------------- set-up pieces
@@ -213,6 +211,13 @@ class Step:
     def __call__(self, sim):
         raise NotImplementedError
 
+    def state(self) -> dict:
+        """State this step carries from one step to the next (checkpoints)."""
+        return {}
+
+    def restore(self, state: dict) -> None:
+        pass
+
 
 class NeighbourStep(Step):
     name = "neighbours"
@@ -323,6 +328,21 @@ class DieGeometryStep(Step):
         self.candidates[k] = np.flatnonzero(inside).astype(np.int64)
         self.cand_u[k] = u.copy()
 
+    def state(self) -> dict:
+        out = {"cand_build": self.cand_build}
+        for k, (c, u) in enumerate(zip(self.candidates, self.cand_u, strict=True)):
+            if c is not None:
+                out[f"cand{k}"] = c
+                out[f"cand_u{k}"] = u
+        return out
+
+    def restore(self, state: dict) -> None:
+        self.cand_build = int(state["cand_build"])
+        for k in range(len(self.candidates)):
+            if f"cand{k}" in state:
+                self.candidates[k] = np.asarray(state[f"cand{k}"], dtype=np.int64)
+                self.cand_u[k] = np.asarray(state[f"cand_u{k}"], dtype=float)
+
     def __call__(self, sim):
         b = sim.workpiece
         rebuilt = b.rebuilds != self.cand_build
@@ -355,13 +375,20 @@ class RigidContactStep(Step):
         self.ft = {d.name: np.zeros((len(b.x), 2)) for d in sim.dies}
         self.no_ghost = np.zeros((len(b.x), 2))
 
+    def state(self) -> dict:
+        return {f"ft_{k}": v for k, v in self.ft.items()} if self.friction else {}
+
+    def restore(self, state: dict) -> None:
+        for k, v in state.items():
+            self.ft[k[3:]][...] = v
+
     def __call__(self, sim):
         b = sim.workpiece
         t = sim.t
         g = self.geo
         for k, d in enumerate(sim.dies):
             vd = g.vdie[k]
-            fx, fy, ncon, nstick, bad, gap = contact.penalty_contact(
+            fx, fy, ncon, nstick, pen, bad, gap = contact.penalty_contact(
                 b.v, b.m, g.found[k], g.gap[k], g.nrm[k], g.deff[k], vd[0], vd[1],
                 sim.k_contact, sim.params["contact_damping"], self.mu, sim.k_tangent,
                 max(sim.dt_prev, sim.dt_estimate), self.friction, self.ft[d.name], b.fc,
@@ -370,6 +397,7 @@ class RigidContactStep(Step):
             if sim.use_ghosts:
                 d.force += b.fg[k].sum(axis=0)
             d.n_contact, d.n_stick = ncon, nstick
+            sim.max_penetration = max(sim.max_penetration, pen)
             if bad >= 0:
                 raise PhysicalFailure(
                     f"step {sim.step_index}, t = {t:.6g} s: particle {bad} of "
@@ -434,8 +462,59 @@ class Simulation:
         self.numerical_work = 0.0
         self.kinetic_energy = 0.0
         self.vmax = 0.0
+        self.dt_last = 0.0
+        self.max_penetration = 0.0  # largest d_i - gap of a touching particle, m
         self.integrate_seconds = 0.0
         self.area0 = float(np.sum(self.workpiece.m / self.workpiece.rho))
+
+    # -- checkpoint state ------------------------------------------------------------------
+    SCALARS = ("t", "dt_prev", "dt_last", "step_index", "plastic_work", "ghost_power",
+               "elastic_energy", "external_work", "contact_work", "numerical_work",
+               "kinetic_energy", "vmax", "max_penetration")
+    BODY_ARRAYS = ("x", "v", "rho", "stress", "eqps", "F", "fc")
+
+    def state(self) -> dict:
+        """Everything the next step depends on, as a flat dict of arrays and scalars (the
+        neighbour table is rebuilt from the positions it was built at: the same table)."""
+        out = {f"sim_{k}": getattr(self, k) for k in self.SCALARS}
+        for bi, b in enumerate(self.bodies):
+            for k in self.BODY_ARRAYS:
+                out[f"b{bi}_{k}"] = getattr(b, k)
+            out[f"b{bi}_max_neighbours"] = b.max_neighbours
+            out[f"b{bi}_rebuilds"] = b.rebuilds
+            if b.x_built is not None:
+                out[f"b{bi}_x_built"] = b.x_built
+        for k, d in enumerate(self.dies):
+            out[f"die{k}_force"] = d.force
+            out[f"die{k}_n_contact"] = d.n_contact
+            out[f"die{k}_n_stick"] = d.n_stick
+        for step in self.steps:
+            for k, v in step.state().items():
+                out[f"step_{step.name}_{k}"] = v
+        return out
+
+    def restore(self, state: dict) -> None:
+        for k in self.SCALARS:
+            v = state[f"sim_{k}"]
+            setattr(self, k, int(v) if k == "step_index" else float(v))
+        for bi, b in enumerate(self.bodies):
+            for k in self.BODY_ARRAYS:
+                getattr(b, k)[...] = state[f"b{bi}_{k}"]
+            b.max_neighbours = int(state[f"b{bi}_max_neighbours"])
+            if f"b{bi}_x_built" in state:
+                x_now = b.x
+                b.x = np.ascontiguousarray(state[f"b{bi}_x_built"], dtype=float)
+                b.x_built = None
+                b.ensure_neighbours()
+                b.x = x_now
+            b.rebuilds = int(state[f"b{bi}_rebuilds"])
+        for k, d in enumerate(self.dies):
+            d.force[:] = state[f"die{k}_force"]
+            d.n_contact = int(state[f"die{k}_n_contact"])
+            d.n_stick = int(state[f"die{k}_n_stick"])
+        for step in self.steps:
+            prefix = f"step_{step.name}_"
+            step.restore({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
 
     # -- time step -----------------------------------------------------------------------
     def stability_bound(self, vmax: float) -> float:

@@ -92,7 +92,7 @@ def test_coulomb_friction_stick_and_slip():
     ft = np.zeros((1, 2))
     fc = np.zeros((1, 2))
     v = np.array([[1e-3, 0.0]])  # slow sliding: stick
-    fx, fy, ncon, nstick, bad, _ = contact.penalty_contact(v, np.array([m]), found, gap, nrm,
+    fx, fy, ncon, nstick, _, bad, _ = contact.penalty_contact(v, np.array([m]), found, gap, nrm,
                                                            deff, 0.0, 0.0, k, 0.0, mu, kt, dt,
                                                            True, ft, fc, np.zeros((1, 2)))
     fn = k * 0.2e-3
@@ -101,7 +101,7 @@ def test_coulomb_friction_stick_and_slip():
     v = np.array([[1e3, 0.0]])  # fast sliding: slip at the Coulomb cap
     for _ in range(3):
         fc[:] = 0.0
-        fx, fy, ncon, nstick, bad, _ = contact.penalty_contact(v, np.array([m]), found, gap,
+        fx, fy, ncon, nstick, _, bad, _ = contact.penalty_contact(v, np.array([m]), found, gap,
                                                                nrm, deff, 0.0, 0.0, k, 0.0,
                                                                mu, kt, dt, True, ft, fc,
                                                                np.zeros((1, 2)))
