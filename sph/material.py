@@ -241,3 +241,139 @@ def von_mises(stress):
         d = stress[i, 3] - p
         out[i] = math.sqrt(1.5 * (a * a + b * b + d * d + 2.0 * stress[i, 2] ** 2))
     return out
+
+
+@njit(cache=True, parallel=True)
+def stress_update_prandtl_reuss(stress, eqps, rho, m, L, F, dt, G, K, plastic, y0, law, hmod,
+                                sk, sn, se0, do_return, drift):
+    """The paper's "Dp matrix" update (method.md §3): forward-Euler Prandtl-Reuss tangent.
+
+    After the Jaumann rotation, with the strain increment de = D dt (d_zz = 0) and the full
+    deviator s (s_zz included):
+
+        d sigma = De : de - 9 G^2 (s : de) / (q^2 (3G + H')) s     (yielded and loading)
+        d eqps  = 3 G (s : de) / (q (3G + H'))
+
+    i.e. Dp = (4G^2/S0) s s^T with S0 = 4/9 q^2 (H' + 3G) (paper eq. 11-12), applied to all
+    four stress components. A particle that starts the step elastic and would end it above
+    the surface takes the elastic part of the increment first (the fraction that reaches the
+    surface, a quadratic in the fraction) and the tangent for the rest. Loading: at the
+    surface (q >= sigma_y (1 - 1e-9)) and s : de > 0; else elastic.
+
+    The forward tangent drifts off the yield surface; `drift[i]` is set to q/sigma_y(eqps) - 1
+    after the step for yielded particles (0 otherwise). With `do_return` the stress deviator
+    is scaled back onto the surface after the step (a radial correction; the drift is still
+    measured before it). Density, F, energies as `stress_update`.
+    """
+    n = stress.shape[0]
+    lam = K - 2.0 * G / 3.0
+    e_el = 0.0
+    w_p = 0.0
+    for i in prange(n):
+        exx = L[i, 0] * dt
+        eyy = L[i, 3] * dt
+        exy = 0.5 * (L[i, 1] + L[i, 2]) * dt
+        phi = -0.5 * (L[i, 1] - L[i, 2]) * dt
+        sxx, syy, sxy = rotate_stress(stress[i, 0], stress[i, 1], stress[i, 2], phi)
+        szz = stress[i, 3]
+        rho[i] *= math.exp(-(exx + eyy))
+        f0 = F[i, 0]
+        f1 = F[i, 1]
+        f2 = F[i, 2]
+        f3 = F[i, 3]
+        F[i, 0] = f0 + dt * (L[i, 0] * f0 + L[i, 1] * f2)
+        F[i, 1] = f1 + dt * (L[i, 0] * f1 + L[i, 1] * f3)
+        F[i, 2] = f2 + dt * (L[i, 2] * f0 + L[i, 3] * f2)
+        F[i, 3] = f3 + dt * (L[i, 2] * f1 + L[i, 3] * f3)
+        tr = lam * (exx + eyy)
+        # elastic increment
+        exx_s = tr + 2.0 * G * exx
+        eyy_s = tr + 2.0 * G * eyy
+        ezz_s = tr
+        exy_s = 2.0 * G * exy
+        drift[i] = 0.0
+        vol = m[i] / rho[i]
+        if plastic:
+            sy, hp = flow_stress(eqps[i], y0, law, hmod, sk, sn, se0)
+            p = (sxx + syy + szz) / 3.0
+            a = sxx - p
+            b = syy - p
+            d = szz - p
+            q2 = 1.5 * (a * a + b * b + d * d + 2.0 * sxy * sxy)
+            q = math.sqrt(q2)
+            frac = 1.0  # part of the increment taken with the tangent
+            if q < sy * (1.0 - 1e-9):
+                # elastic trial: does it cross the surface?
+                pe = (exx_s + eyy_s + ezz_s) / 3.0
+                da = exx_s - pe
+                db = eyy_s - pe
+                dd = ezz_s - pe
+                qa = 1.5 * (da * da + db * db + dd * dd + 2.0 * exy_s * exy_s)
+                qb = 3.0 * (a * da + b * db + d * dd + 2.0 * sxy * exy_s)
+                qc = q2 - sy * sy
+                if qa > 0.0 and qa + qb + qc > 0.0:
+                    alpha = (-qb + math.sqrt(max(qb * qb - 4.0 * qa * qc, 0.0))) / (2.0 * qa)
+                    alpha = min(max(alpha, 0.0), 1.0)
+                    sxx += alpha * exx_s
+                    syy += alpha * eyy_s
+                    szz += alpha * ezz_s
+                    sxy += alpha * exy_s
+                    frac = 1.0 - alpha
+                    p = (sxx + syy + szz) / 3.0
+                    a = sxx - p
+                    b = syy - p
+                    d = szz - p
+                    q2 = 1.5 * (a * a + b * b + d * d + 2.0 * sxy * sxy)
+                    q = math.sqrt(q2)
+                else:
+                    frac = 0.0
+                    sxx += exx_s
+                    syy += eyy_s
+                    szz += ezz_s
+                    sxy += exy_s
+            if frac > 0.0:
+                # s : de over the remaining increment (d_zz = 0; shear counted twice)
+                sde = frac * (a * exx + b * eyy + 2.0 * sxy * exy)
+                t0 = sxy
+                sxx += frac * exx_s
+                syy += frac * eyy_s
+                szz += frac * ezz_s
+                sxy += frac * exy_s
+                if sde > 0.0 and q > 0.0:
+                    coef = 9.0 * G * G * sde / (q2 * (3.0 * G + hp))
+                    sxx -= coef * a
+                    syy -= coef * b
+                    szz -= coef * d
+                    sxy -= coef * t0
+                    dg = 3.0 * G * sde / (q * (3.0 * G + hp))
+                    eqps[i] += dg
+                    w_p += vol * q * dg
+                    sy2, _ = flow_stress(eqps[i], y0, law, hmod, sk, sn, se0)
+                    p = (sxx + syy + szz) / 3.0
+                    a = sxx - p
+                    b = syy - p
+                    d = szz - p
+                    qn = math.sqrt(1.5 * (a * a + b * b + d * d + 2.0 * sxy * sxy))
+                    drift[i] = qn / sy2 - 1.0
+                    if do_return and qn > 0.0:
+                        f = sy2 / qn
+                        sxx = a * f + p
+                        syy = b * f + p
+                        szz = d * f + p
+                        sxy = sxy * f
+        else:
+            sxx += exx_s
+            syy += eyy_s
+            szz += ezz_s
+            sxy += exy_s
+        stress[i, 0] = sxx
+        stress[i, 1] = syy
+        stress[i, 2] = sxy
+        stress[i, 3] = szz
+        p = (sxx + syy + szz) / 3.0
+        a = sxx - p
+        b = syy - p
+        d = szz - p
+        e_el += vol * ((a * a + b * b + d * d + 2.0 * sxy * sxy) / (4.0 * G)
+                       + p * p / (2.0 * K))
+    return e_el, w_p

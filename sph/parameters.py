@@ -45,8 +45,12 @@ PARAMETERS = [
          doc="die velocity ramps in smoothly, v = V (1 - cos(pi t / T)) / 2, over this time",
          min=0.0),
     dict(name="update", kind="choice", default="radial_return", unit="",
-         doc="stress update: exact radial return on the Jaumann-rotated trial stress",
-         choices=["radial_return"]),
+         doc="stress update: exact radial return on the Jaumann-rotated trial stress, or the "
+             "paper's forward-Euler Prandtl-Reuss (Dp matrix) tangent",
+         choices=["radial_return", "prandtl_reuss"]),
+    dict(name="prandtl_reuss_return", kind="bool", default=False, unit="",
+         doc="with update = prandtl_reuss: scale the deviator back onto the yield surface after "
+             "each step (the drift is measured before it)"),
     dict(name="kernel_correction", kind="bool", default=True, unit="",
          doc="renormalise the velocity gradient (exact for linear fields, free surfaces too)"),
     dict(name="correction_min_eigenvalue", kind="float", default=0.25, unit="",

@@ -99,6 +99,9 @@ class Runner:
             eqps_mean=float(np.sum(b.eqps * b.m / b.rho) / area), dt=sim.dt_last,
             step=sim.step_index,
         )
+        if any(st.name == "prandtl_reuss_update" for st in sim.steps):
+            row["yield_drift_max"] = sim.drift_max
+            sim.drift_max = 0.0
         friction = any(st.name == "contact_friction" for st in sim.steps)
         for die in sim.dies:
             row[f"contact_{die.name}"] = die.n_contact
@@ -222,7 +225,7 @@ class Runner:
         steps.append(dict(name="output", seconds=round(self.output_seconds, 6),
                           share=round(self.output_seconds / max(wall, 1e-9), 4)))
         n = len(sim.workpiece.x)
-        return dict(
+        out = dict(
             n_particles=n, bodies={b.name: len(b.x) for b in sim.bodies},
             steps=sim.step_index + 1, physics_steps=steps,
             smoothing_length=sim.h, spacing=sim.spacing,
@@ -240,6 +243,9 @@ class Runner:
             quasi_static=self.quasi_static_violations == 0,
             max_penetration=sim.max_penetration,
         )
+        if any(st.name == "prandtl_reuss_update" for st in sim.steps):
+            out["yield_drift_max"] = sim.drift_max_run
+        return out
 
 
 def run(problem: dict, writer=None) -> dict:

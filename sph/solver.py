@@ -244,20 +244,39 @@ class KinematicsStep(Step):
 
 
 class StressStep(Step):
-    """Jaumann rotation, elastic predictor and (plastic bodies) the radial return."""
+    """Jaumann rotation, elastic predictor and (plastic bodies) the radial return, or the
+    paper's Prandtl-Reuss tangent (`sph.update = "prandtl_reuss"`) with its drift off the
+    yield surface measured every step (`sim.drift_max`: max |q / sigma_y - 1| since the last
+    output row; `sim.drift_max_run`: over the run)."""
 
-    def __init__(self, plastic: bool):
+    def __init__(self, plastic: bool, update: str = "radial_return", pr_return: bool = False):
         super().__init__()
         self.plastic = plastic
-        self.name = "elastoplastic_update" if plastic else "elastic_update"
+        self.prandtl_reuss = plastic and update == "prandtl_reuss"
+        self.pr_return = bool(pr_return)
+        if self.prandtl_reuss:
+            self.name = "prandtl_reuss_update"
+        else:
+            self.name = "elastoplastic_update" if plastic else "elastic_update"
 
     def __call__(self, sim):
         e_el = 0.0
         for b in sim.bodies:
             mt = b.mat
-            e, wp = material.stress_update(b.stress, b.eqps, b.rho, b.m, b.L, b.F, sim.dt_prev,
-                                           mt.G, mt.K, self.plastic and mt.plastic,
-                                           *mt.hardening_args())
+            if self.prandtl_reuss and mt.plastic:
+                if not hasattr(b, "drift"):
+                    b.drift = np.zeros(len(b.x))
+                e, wp = material.stress_update_prandtl_reuss(
+                    b.stress, b.eqps, b.rho, b.m, b.L, b.F, sim.dt_prev, mt.G, mt.K, True,
+                    *mt.hardening_args(), self.pr_return, b.drift)
+                dmax = float(np.max(np.abs(b.drift))) if len(b.drift) else 0.0
+                sim.drift_max = max(sim.drift_max, dmax)
+                sim.drift_max_run = max(sim.drift_max_run, dmax)
+            else:
+                e, wp = material.stress_update(b.stress, b.eqps, b.rho, b.m, b.L, b.F,
+                                               sim.dt_prev, mt.G, mt.K,
+                                               self.plastic and mt.plastic,
+                                               *mt.hardening_args())
             e_el += e
             sim.plastic_work += wp
         sim.elastic_energy = e_el
@@ -444,7 +463,8 @@ class Simulation:
         self.v_die_max = max(float(np.linalg.norm(d.V)) for d in self.dies)
         self.use_ghosts = bool(p["wall_ghosts"])
         geometry = DieGeometryStep(self)
-        self.steps = [NeighbourStep(), geometry, KinematicsStep(), StressStep(mat.plastic)]
+        self.steps = [NeighbourStep(), geometry, KinematicsStep(),
+                      StressStep(mat.plastic, p["update"], p["prandtl_reuss_return"])]
         if self.want_art:
             self.steps.append(ArtificialStressStep())
         self.steps.append(MomentumStep())
@@ -464,13 +484,15 @@ class Simulation:
         self.vmax = 0.0
         self.dt_last = 0.0
         self.max_penetration = 0.0  # largest d_i - gap of a touching particle, m
+        self.drift_max = 0.0  # Prandtl-Reuss: max |q / sigma_y - 1| since the last row
+        self.drift_max_run = 0.0
         self.integrate_seconds = 0.0
         self.area0 = float(np.sum(self.workpiece.m / self.workpiece.rho))
 
     # -- checkpoint state ------------------------------------------------------------------
     SCALARS = ("t", "dt_prev", "dt_last", "step_index", "plastic_work", "ghost_power",
                "elastic_energy", "external_work", "contact_work", "numerical_work",
-               "kinetic_energy", "vmax", "max_penetration")
+               "kinetic_energy", "vmax", "max_penetration", "drift_max", "drift_max_run")
     BODY_ARRAYS = ("x", "v", "rho", "stress", "eqps", "F", "fc")
 
     def state(self) -> dict:
