@@ -74,8 +74,8 @@ def homogeneous_pr(tmp_path_factory):
 
 def test_homogeneous_compression_with_prandtl_reuss(homogeneous_pr):
     """Frictionless compression to 50 % at 1 mm (as the core test) with the Dp-matrix update:
-    force within 3 % of the exact path (max-norm of the relative error over rows past 1 %), the drift is in the
-    history and the summary and stays under 1 % at the automatic step."""
+    force within 3 % of the exact path (max-norm of the relative error over rows past 1 %),
+    the drift is in the history and the summary and stays under 1 % at the automatic step."""
     problem, extras, h = homogeneous_pr
     rows = h[h.reduction >= 0.01]
     exact = homogeneous_compression(problem["workpiece"]["material"], problem["loading"]["h0"],
