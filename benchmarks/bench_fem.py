@@ -59,19 +59,19 @@ def main() -> None:
     parser.add_argument("--out", default=str(ROOT / "reports" / "bench" / "fem.json"))
     args = parser.parse_args()
     runs = []
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     for size in [float(s) for s in args.sizes.split(",")]:
         result = one(size, args.reduction)
         print(json.dumps(result), flush=True)
         runs.append(result)
-    default = next((r for r in runs if r["mesh_size"] == 1e-3), None)
-    report = dict(case="disk_compression", reduction=args.reduction,
-                  cpu_count=os.cpu_count(), runs=runs,
-                  target="default mesh (1 mm) to 50 % in under 60 s",
-                  target_met=bool(default and default["status"] == "completed"
-                                  and default["wall_s"] < 60.0))
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2) + "\n")
+        default = next((r for r in runs if r["mesh_size"] == 1e-3), None)
+        report = dict(case="disk_compression", reduction=args.reduction,
+                      cpu_count=os.cpu_count(), runs=runs,
+                      target="default mesh (1 mm) to 50 % in under 60 s",
+                      target_met=bool(default and default["status"] == "completed"
+                                      and default["wall_s"] < 60.0))
+        out.write_text(json.dumps(report, indent=2) + "\n")  # after every run
     print(f"wrote {out}")
 
 

@@ -85,6 +85,7 @@ class RigidContact:
         blocks[active] += self.kn * w[active, None, None] * np.einsum("ni,nj->nij",
                                                                       nrm[active], nrm[active])
         ft = np.zeros(len(x))
+        slip_work = 0.0
         stick = np.zeros(len(x), bool)
         slip_sign = np.zeros(len(x))
         if self.mu > 0.0:
@@ -100,6 +101,7 @@ class RigidContact:
             slip_sign = np.sign(trial)
             ft = np.where(stick, trial, np.where(slide, slip_sign * limit, 0.0))
             force += ft[:, None] * tan
+            slip_work = float(-(ft * slip).sum())  # friction work of this increment (>= 0)
             blocks[stick] += self.kt * w[stick, None, None] * np.einsum("ni,nj->nij",
                                                                         tan[stick], tan[stick])
             blocks[slide] += (self.mu * self.kn * w[slide] * slip_sign[slide])[:, None, None] \
@@ -126,7 +128,8 @@ class RigidContact:
                     die_force=die_force, die_disp={k: np.array(v, float)
                                                    for k, v in die_disp.items()},
                     penetration=float(pen.max(initial=0.0)), force=force, x=x,
-                    penalty_energy=float((0.5 * self.kn * w * pen**2).sum()))
+                    penalty_energy=float((0.5 * self.kn * w * pen**2).sum()),
+                    slip_work=slip_work)
         return f, K, info
 
     def points(self, x_nodes):
