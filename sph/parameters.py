@@ -51,6 +51,21 @@ PARAMETERS = [
     dict(name="prandtl_reuss_return", kind="bool", default=False, unit="",
          doc="with update = prandtl_reuss: scale the deviator back onto the yield surface after "
              "each step (the drift is measured before it)"),
+    dict(name="volume_projection", kind="bool", default=False, unit="",
+         doc="the paper's plastic volume projection: pressure-Poisson projection of the "
+             "yielded particles' velocity after each kick (P' = 0 on free surfaces)"),
+    dict(name="projection_tolerance", kind="float", default=1e-8, unit="",
+         doc="relative residual of the PPE solve (BiCGSTAB with ILU)", min=0.0,
+         min_exclusive=True, max=1e-2),
+    dict(name="projection_eta", kind="float", default=0.1, unit="h",
+         doc="eta of the Cummins-Rudman / Shao-Lo Laplacian, in smoothing lengths", min=0.0,
+         min_exclusive=True, max=1.0),
+    dict(name="projection_min_support", kind="float", default=1.9, unit="",
+         doc="PPE unknowns only where div r >= this (2 = full kernel support); P' = 0 on the "
+             "rest (free surface and the layer where the kernel is truncated)", min=1.0,
+         max=2.0),
+    dict(name="projection_max_iterations", kind="int", default=500, unit="",
+         doc="iteration cap of the PPE solve", min=1),
     dict(name="kernel_correction", kind="bool", default=True, unit="",
          doc="renormalise the velocity gradient (exact for linear fields, free surfaces too)"),
     dict(name="correction_min_eigenvalue", kind="float", default=0.25, unit="",

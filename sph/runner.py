@@ -99,6 +99,13 @@ class Runner:
             eqps_mean=float(np.sum(b.eqps * b.m / b.rho) / area), dt=sim.dt_last,
             step=sim.step_index,
         )
+        for st in sim.post_kick:
+            if st.name == "volume_projection":
+                row["ppe_solves"] = len(st.iterations)
+                row["ppe_iterations_max"] = max(st.iterations, default=0)
+                row["ppe_residual_max"] = max(st.residuals, default=0.0)
+                row["ppe_unknowns"] = st.unknowns
+                st.iterations, st.residuals = [], []
         if any(st.name == "prandtl_reuss_update" for st in sim.steps):
             row["yield_drift_max"] = sim.drift_max
             sim.drift_max = 0.0
@@ -245,6 +252,11 @@ class Runner:
         )
         if any(st.name == "prandtl_reuss_update" for st in sim.steps):
             out["yield_drift_max"] = sim.drift_max_run
+        for st in sim.post_kick:
+            if st.name == "volume_projection":
+                out.update(ppe_solves=st.solves, ppe_residual_max=st.residual_max,
+                           ppe_iterations_mean=st.iterations_total / max(st.solves, 1),
+                           ppe_not_converged=st.not_converged)
         return out
 
 

@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from . import contact, integrate, kernels, lattice, material, passes
+from . import contact, integrate, kernels, lattice, material, passes, projection
 from .errors import InputError, PhysicalFailure
 from .parameters import COURANT_LIMIT
 
@@ -424,6 +424,76 @@ class RigidContactStep(Step):
                     f"'{d.name}' (signed gap {gap:.3g} m below its surface)")
 
 
+class VolumeProjectionStep(Step):
+    """The paper's plastic volume projection (`sph.volume_projection`, module `projection`),
+    after the kick: the yielded interior particles' velocity is made divergence-free; the
+    kinetic energy it removes is booked as numerical work. P' = 0 (not an unknown) on every
+    particle whose kernel support is truncated, div r < `projection_min_support` (1.9): with
+    the free-surface test alone (div r < 1.5, particles with die images exempt) the
+    near-surface unknowns, where the Laplacian and the gradient of the correction do not
+    match, drove the homogeneous case unstable (energy error -34 % at 5 % reduction, 2 mm).
+    Iterations and residual of every solve are kept (`iterations`, `residuals` since the last output row; run totals)."""
+
+    name = "volume_projection"
+
+    def __init__(self, sim):
+        super().__init__()
+        p = sim.params
+        self.tol = float(p["projection_tolerance"])
+        self.eta = float(p["projection_eta"])
+        self.maxiter = int(p["projection_max_iterations"])
+        self.min_support = float(p["projection_min_support"])
+        self.iterations = []
+        self.residuals = []
+        self.unknowns = 0
+        self.solves = 0
+        self.iterations_total = 0
+        self.residual_max = 0.0
+        self.not_converged = 0
+
+    def yielded(self, b) -> np.ndarray:
+        mt = b.mat
+        if not mt.plastic:
+            return np.zeros(len(b.x), dtype=bool)
+        e = b.eqps
+        if mt.law == 0:
+            sy = np.full(len(e), mt.y0)
+        elif mt.law == 1:
+            sy = mt.y0 + mt.hmod * e
+        else:
+            sy = mt.sk * (mt.se0 + e) ** mt.sn
+        return (e > 0.0) & (material.von_mises(b.stress) >= sy * (1.0 - 1e-6))
+
+    def __call__(self, sim):
+        dt = sim.dt_last
+        if dt <= 0.0:
+            return
+        for b in sim.bodies:
+            yielded = self.yielded(b)
+            if not yielded.any():
+                continue
+            divr = projection.free_surface(b.x, b.m, b.rho, b.nbr, b.count, b.h, sim.kernel)
+            free = divr < self.min_support
+            dv, its, res, nu = projection.project(b, sim.kernel, yielded, free, dt, self.eta,
+                                                  self.tol, self.maxiter)
+            if nu == 0:
+                continue
+            ke0 = 0.5 * float(np.sum(b.m * (b.v ** 2).sum(axis=1)))
+            b.v += dv
+            b.x += dt * dv
+            ke1 = 0.5 * float(np.sum(b.m * (b.v ** 2).sum(axis=1)))
+            sim.numerical_work += ke0 - ke1
+            sim.kinetic_energy += ke1 - ke0
+            self.iterations.append(its)
+            self.residuals.append(res)
+            self.unknowns = nu
+            self.solves += 1
+            self.iterations_total += its
+            self.residual_max = max(self.residual_max, res)
+            if not res <= self.tol * 10.0:
+                self.not_converged += 1
+
+
 # ---------------------------------------------------------------------------- the simulation
 class Simulation:
     """One SPH run of a problem dict (docs/contracts.md)."""
@@ -469,6 +539,10 @@ class Simulation:
             self.steps.append(ArtificialStressStep())
         self.steps.append(MomentumStep())
         self.steps.append(RigidContactStep(self, problem["contact"]["friction"], geometry))
+        # steps after the kick (built only when the scene asks for them)
+        self.post_kick = []
+        if p["volume_projection"] and mat.plastic:
+            self.post_kick.append(VolumeProjectionStep(self))
         # state of the time loop
         self.t = 0.0
         self.dt_prev = 0.0
@@ -600,6 +674,10 @@ class Simulation:
         self.kinetic_energy = ke
         self.vmax = vmax
         self.integrate_seconds += time.perf_counter() - t0
+        for step in self.post_kick:
+            t1 = time.perf_counter()
+            step(self)
+            step.seconds += time.perf_counter() - t1
 
     def energy_error(self) -> float:
         """(W_ext - KE - E_el - W_p - W_contact - W_num) / max(W_ext, floor)."""
@@ -644,7 +722,7 @@ class Simulation:
         return float(np.sum(b.m / b.rho))
 
     def physics_steps(self) -> list[dict]:
-        entries = [(s.name, s.seconds) for s in self.steps]
+        entries = [(s.name, s.seconds) for s in self.steps + self.post_kick]
         entries.append(("integrate", self.integrate_seconds))
         total = sum(sec for _, sec in entries) or 1.0
         return [dict(name=n, seconds=round(sec, 6), share=round(sec / total, 4))
