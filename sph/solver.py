@@ -432,7 +432,8 @@ class VolumeProjectionStep(Step):
     the free-surface test alone (div r < 1.5, particles with die images exempt) the
     near-surface unknowns, where the Laplacian and the gradient of the correction do not
     match, drove the homogeneous case unstable (energy error -34 % at 5 % reduction, 2 mm).
-    Iterations and residual of every solve are kept (`iterations`, `residuals` since the last output row; run totals)."""
+    Iterations and residual of every solve are kept (`iterations`, `residuals` since the
+    last output row; run totals)."""
 
     name = "volume_projection"
 
