@@ -6,12 +6,12 @@ cases (SPH paper-method issue, item 5).
 
 Each variant is the case's SPH run with one switch changed from the default (kernel
 correction off, artificial stress off, Prandtl-Reuss instead of the radial return, the mirror
-images off). Per run: bulge (width change / h0 and the first marker's x displacement / h0 at
-the final reduction), force at the final reduction, eqps max, area drift, |energy error| max,
+images off, the plastic volume projection on). Per run: bulge (width change / h0 and the
+first marker's x displacement / h0 at the final reduction), force at the final reduction, eqps max, area drift, |energy error| max,
 run time; against the exact answer (homogeneous compression: force and width) and against a
 FEM run directory when one is given (disk: width change, marker and force differences).
-Variants that the solver does not provide yet (the plastic volume projection, elastic die
-bodies) are listed with status "not available" rather than left out.
+Variants that the solver does not provide yet (elastic die bodies) are listed with status
+"not available" rather than left out.
 Writes `ablation.csv` and `ablation.md` under --out (the run directories under --runs, a
 temporary directory by default).
 """
@@ -37,9 +37,9 @@ VARIANTS = [
     ("Prandtl-Reuss update", ["sph.update=prandtl_reuss"]),
     ("Prandtl-Reuss + return", ["sph.update=prandtl_reuss", "sph.prandtl_reuss_return=true"]),
     ("mirror images off", ["sph.wall_ghosts=false"]),
+    ("volume projection on", ["sph.volume_projection=true"]),
 ]
 MISSING = [
-    ("volume projection on", "sph.volume_projection is not implemented yet"),
     ("elastic steel dies", "model = \"elastic\" dies are not implemented yet"),
 ]
 CASES = ("homogeneous_compression", "disk_compression")
