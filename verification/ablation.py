@@ -8,7 +8,8 @@ Each variant is the case's SPH run with one switch changed from the default (ker
 correction off, artificial stress off, Prandtl-Reuss instead of the radial return, the mirror
 images off, the plastic volume projection on). Per run: bulge (width change / h0 and the
 first marker's x displacement / h0 at the final reduction), force at the final reduction,
-eqps max, area drift, |energy error| max, run time; against the exact answer (homogeneous compression: force and width) and against a
+eqps max, area drift, |energy error| max, run time; against the exact answer (homogeneous
+compression: force and width) and against a
 FEM run directory when one is given (disk: width change, marker and force differences).
 Variants that the solver does not provide yet (elastic die bodies) are listed with status
 "not available" rather than left out.
