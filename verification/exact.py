@@ -4,6 +4,11 @@ Homogeneous frictionless plane-strain compression: every material point follows 
 single point driven with logarithmic strain increments d_yy = ln(h_{n+1}/h_n), d_zz = 0 and
 d_xx chosen so that sigma_xx = 0 (free lateral faces), through its own radial return, is the
 exact answer. Force per unit thickness = -sigma_yy * w, w = w0 exp(sum d_xx).
+
+The stress integrated here is that of a hypoelastic (Jaumann) material driven by logarithmic
+strain increments, which for this proportional path equals the Kirchhoff stress of a Hencky
+material; a solver reporting Cauchy stress tau / J of a Hencky material sits 1/J above it
+(0.14 % at 50 % with nu = 0.3, elastic volume change only).
 """
 
 from __future__ import annotations
