@@ -72,9 +72,9 @@ def stability_variants(case: Case) -> list[tuple[Variant, tuple]]:
                  "completes; |energy error| <= 5 %", SOLVERS, "complete"),
          (f"materials.{material}.poisson_ratio=0.49",)),
         (Variant("elastic_dies", "steel dies as elastic particle bodies, dt at the stability "
-                 "bound (cfl = 1)", "completes; no particle crosses into a die",
-                 ("sph",), "complete"),
-         elastic_dies + ("sph.cfl=1.0",)),
+                 "bound (cfl = 0.5, the largest the SPH accepts)",
+                 "completes; no particle crosses into a die", ("sph",), "complete"),
+         elastic_dies + ("sph.cfl=0.5",)),
         (Variant("dt_above_bound", "fixed time step 10x above the stability bound",
                  "refused at start with the bound named, no output", ("sph",), "refused"),
          ("sph.time_step=1e-5",)),
