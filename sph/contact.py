@@ -412,3 +412,125 @@ def inside_any(x, dcon, seg, normal, origin, cell, nx, ny, start, items, xlo, xh
         if found:
             out[i] = gap
     return out
+
+
+@njit(cache=True)
+def body_contact(xw, vw, mw, Fw, dw, xs, vs, Fs, sidx, n0, ds, k, zeta, mu, kt, dt, friction,
+                 ft, fcw, fcs, reach):
+    """Penalty contact of the workpiece with a particle die body (same laws as a rigid die).
+
+    Each workpiece particle i meets its nearest surface particle j of the die body (within
+    `reach`); the die surface there is the plane through x_j - d_j n_j, n_j = F_j^-T n0_j
+    (normalised, out of the die), d_j = ds_j |F_j^T n_j|; the gap g = (x_i - x_j) . n_j - d_j.
+    Normal force f_n = max(0, k (d_i - g) - 2 zeta sqrt(k m_i) v_n) with v_n the relative normal
+    velocity, Coulomb stick spring capped at mu f_n; f on i, -f on j (momentum conserved).
+
+    Returns
+    -------
+    tuple
+        (Fx, Fy) total force on the workpiece from the die, number in contact, number sticking,
+        largest penetration d_i - g (m), a workpiece particle whose centre crossed the die
+        surface (-1 if none), its gap (m).
+    """
+    n = xw.shape[0]
+    ns = sidx.shape[0]
+    nrm = np.empty((ns, 2))
+    dj = np.empty(ns)
+    for s in range(ns):
+        j = sidx[s]
+        a = n0[s, 0]
+        b = n0[s, 1]
+        det = Fs[j, 0] * Fs[j, 3] - Fs[j, 1] * Fs[j, 2]
+        px = (Fs[j, 3] * a - Fs[j, 2] * b) / det
+        py = (-Fs[j, 1] * a + Fs[j, 0] * b) / det
+        ln = math.sqrt(px * px + py * py)
+        px /= ln
+        py /= ln
+        nrm[s, 0] = px
+        nrm[s, 1] = py
+        gx = Fs[j, 0] * px + Fs[j, 2] * py
+        gy = Fs[j, 1] * px + Fs[j, 3] * py
+        dj[s] = ds[s] * math.sqrt(gx * gx + gy * gy)
+    fx_tot = 0.0
+    fy_tot = 0.0
+    ncon = 0
+    nstick = 0
+    bad = -1
+    bad_gap = 0.0
+    pen = 0.0
+    r2 = reach * reach
+    for i in range(n):
+        best = r2
+        sb = -1
+        for s in range(ns):
+            j = sidx[s]
+            ex = xw[i, 0] - xs[j, 0]
+            if ex > reach or ex < -reach:
+                continue
+            ey = xw[i, 1] - xs[j, 1]
+            if ey > reach or ey < -reach:
+                continue
+            d2 = ex * ex + ey * ey
+            if d2 < best:
+                best = d2
+                sb = s
+        if sb < 0:
+            if friction:
+                ft[i, 0] = 0.0
+                ft[i, 1] = 0.0
+            continue
+        j = sidx[sb]
+        nxv = nrm[sb, 0]
+        nyv = nrm[sb, 1]
+        g = (xw[i, 0] - xs[j, 0]) * nxv + (xw[i, 1] - xs[j, 1]) * nyv - dj[sb]
+        gx = Fw[i, 0] * nxv + Fw[i, 2] * nyv
+        gy = Fw[i, 1] * nxv + Fw[i, 3] * nyv
+        di = dw[i] * math.sqrt(gx * gx + gy * gy)
+        touching = g < di
+        rvx = vw[i, 0] - vs[j, 0]
+        rvy = vw[i, 1] - vs[j, 1]
+        vn = rvx * nxv + rvy * nyv
+        fn = 0.0
+        if touching:
+            if g < 0.0 and bad < 0:
+                bad = i
+                bad_gap = g
+            if di - g > pen:
+                pen = di - g
+            fn = k * (di - g) - 2.0 * zeta * math.sqrt(k * mw[i]) * vn
+            if fn < 0.0:
+                fn = 0.0
+            ncon += 1
+        fxi = fn * nxv
+        fyi = fn * nyv
+        if friction:
+            if fn <= 0.0:
+                ft[i, 0] = 0.0
+                ft[i, 1] = 0.0
+            else:
+                tx = ft[i, 0] - kt * (rvx - vn * nxv) * dt
+                ty = ft[i, 1] - kt * (rvy - vn * nyv) * dt
+                tn = tx * nxv + ty * nyv
+                tx -= tn * nxv
+                ty -= tn * nyv
+                mag = math.sqrt(tx * tx + ty * ty)
+                cap = mu * fn
+                if mag > cap:
+                    if mag > 0.0:
+                        tx *= cap / mag
+                        ty *= cap / mag
+                else:
+                    nstick += 1
+                ft[i, 0] = tx
+                ft[i, 1] = ty
+                fxi += tx
+                fyi += ty
+        if fxi == 0.0 and fyi == 0.0:
+            continue
+        fcw[i, 0] += fxi
+        fcw[i, 1] += fyi
+        fcs[j, 0] -= fxi
+        fcs[j, 1] -= fyi
+        fx_tot += fxi
+        fy_tot += fyi
+    return fx_tot, fy_tot, ncon, nstick, pen, bad, bad_gap

@@ -109,8 +109,9 @@ class Runner:
         if any(st.name == "prandtl_reuss_update" for st in sim.steps):
             row["yield_drift_max"] = sim.drift_max
             sim.drift_max = 0.0
-        friction = any(st.name == "contact_friction" for st in sim.steps)
-        for die in sim.dies:
+        friction = any(st.name in ("contact_friction", "body_contact_friction")
+                       for st in sim.steps)
+        for die in sim.all_dies:
             row[f"contact_{die.name}"] = die.n_contact
             if friction:
                 row[f"stick_{die.name}"] = die.n_stick

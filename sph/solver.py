@@ -142,6 +142,60 @@ class RigidDie:
                 g.x_range[0], g.x_range[1])
 
 
+class ElasticDie:
+    """An elastic particle die (`model = "elastic"`, issue 5): a particle body of its own
+    material on the contracts lattice of `dies[i].body`, elastic only, with its own neighbour
+    table. Its back rows (particles farther than thickness - spacing from the surface) are
+    driven at the die velocity with the solver's ramp; its surface rows (within one spacing of
+    the surface polyline) carry the contact with the workpiece. `force` is the force on the
+    workpiece (the negative of the sum of contact forces on the die), as for a rigid die."""
+
+    def __init__(self, d: dict, ramp: Ramp, spacing: float, h: float, skin: float):
+        self.name = d["name"]
+        self.side = d["side"]
+        self.V = np.asarray(d["velocity"], dtype=float)
+        self.ramp = ramp
+        poly = np.asarray(d["body"], dtype=float)
+        pts = elastic_die_particles(d, spacing)
+        self.body = Body(d["name"], pts, Material(d["material"]), spacing, h, skin)
+        surface = np.asarray(d["surface"], dtype=float)
+        dist = contact.polyline_distance(pts, surface)
+        thickness = float(d["thickness"])
+        back = dist > thickness - spacing
+        self.back = np.flatnonzero(back).astype(np.int64)
+        self.surface_idx = np.flatnonzero((dist < spacing) & ~back).astype(np.int64)
+        grid = contact.SegmentGrid(surface, self.side, 2.0 * spacing, spacing)
+        default = np.array([0.0, -1.0]) if self.side == "above" else np.array([0.0, 1.0])
+        n0 = np.tile(default, (len(self.surface_idx), 1))
+        for s, j in enumerate(self.surface_idx):
+            f, g, a, b = contact.closest_on_surface(pts[j, 0], pts[j, 1], *grid_args(grid))
+            if f:
+                n0[s] = (a, b)
+        self.n0 = np.ascontiguousarray(n0)
+        self.dcon = np.minimum(0.5 * spacing,
+                               lattice.outline_distance(pts[self.surface_idx], poly))
+        self.force = np.zeros(2)
+        self.n_contact = 0
+        self.n_stick = 0
+        self.drive_force = np.zeros(2)  # force of the drive on the back rows, last step
+
+    def displacement(self, t):
+        return self.V * self.ramp.integral(t)
+
+    def velocity(self, t):
+        return self.V * self.ramp.factor(t)
+
+
+def grid_args(g):
+    return (g.seg, g.normal, g.origin, g.cell, g.nx, g.ny, g.start, g.items,
+            g.x_range[0], g.x_range[1])
+
+
+def elastic_die_particles(d: dict, spacing: float) -> np.ndarray:
+    """The particles of an elastic die: the contracts lattice on `dies[i].body`."""
+    return lattice.lattice(np.asarray(d["body"], dtype=float), spacing)
+
+
 class Body:
     """One particle body: state arrays, its neighbour table and per-entry pass factors."""
 
@@ -424,6 +478,47 @@ class RigidContactStep(Step):
                     f"'{d.name}' (signed gap {gap:.3g} m below its surface)")
 
 
+class BodyContactStep(Step):
+    """Workpiece against every elastic particle die (`contact.body_contact`): the rigid dies'
+    penalty normal law and Coulomb stick spring, between a workpiece particle and the die
+    body's nearest surface particle; equal and opposite forces on the two bodies. A workpiece
+    particle whose centre crosses the die body's surface stops the run."""
+
+    def __init__(self, sim, friction: float):
+        super().__init__()
+        self.mu = float(friction)
+        self.friction = self.mu > 0.0
+        self.name = "body_contact_friction" if self.friction else "body_contact"
+        n = len(sim.workpiece.x)
+        self.ft = {d.name: np.zeros((n, 2)) for d in sim.elastic_dies}
+
+    def state(self) -> dict:
+        return {f"ft_{k}": v for k, v in self.ft.items()} if self.friction else {}
+
+    def restore(self, state: dict) -> None:
+        for k, v in state.items():
+            self.ft[k[3:]][...] = v
+
+    def __call__(self, sim):
+        w = sim.workpiece
+        reach = 2.0 * sim.spacing
+        for d in sim.elastic_dies:
+            b = d.body
+            fx, fy, ncon, nstick, pen, bad, gap = contact.body_contact(
+                w.x, w.v, w.m, w.F, sim.dcon, b.x, b.v, b.F, d.surface_idx, d.n0, d.dcon,
+                sim.k_contact, sim.params["contact_damping"], self.mu, sim.k_tangent,
+                max(sim.dt_prev, sim.dt_estimate), self.friction, self.ft[d.name], w.fc,
+                b.fc, reach)
+            d.force[:] = (fx, fy)
+            d.n_contact, d.n_stick = ncon, nstick
+            sim.max_penetration = max(sim.max_penetration, pen)
+            if bad >= 0:
+                raise PhysicalFailure(
+                    f"step {sim.step_index}, t = {sim.t:.6g} s: particle {bad} of "
+                    f"'{w.name}' at ({w.x[bad, 0]:.6g}, {w.x[bad, 1]:.6g}) m is inside the "
+                    f"elastic die '{d.name}' (signed gap {gap:.3g} m below its surface)")
+
+
 class VolumeProjectionStep(Step):
     """The paper's plastic volume projection (`sph.volume_projection`, module `projection`),
     after the kick: the yielded interior particles' velocity is made divergence-free; the
@@ -512,7 +607,10 @@ class Simulation:
         pts = lattice.lattice(np.asarray(wp["boundary"]), self.spacing)
         self.workpiece = Body("workpiece", pts, mat, self.spacing, self.h,
                               p["neighbour_skin"] * self.spacing)
-        self.bodies = [self.workpiece]
+        skin = p["neighbour_skin"] * self.spacing
+        self.elastic_dies = [ElasticDie(d, Ramp(p["ramp_time"]), self.spacing, self.h, skin)
+                             for d in problem["dies"] if d["model"] == "elastic"]
+        self.bodies = [self.workpiece] + [d.body for d in self.elastic_dies]
         import numba
 
         numba.set_num_threads(choose_threads(sum(len(b.x) for b in self.bodies)))
@@ -528,10 +626,14 @@ class Simulation:
         self.closing = float(loading["closing_speed"])
         self.ramp = Ramp(p["ramp_time"])
         reach = self.spacing * (1.0 + p["contact_distance"])
-        self.dies = [RigidDie(d, self.ramp, reach, self.spacing) for d in problem["dies"]]
-        self.force_die = next(d for d in self.dies if d.name == loading["force_die"])
+        self.dies = [RigidDie(d, self.ramp, reach, self.spacing) for d in problem["dies"]
+                     if d["model"] == "rigid"]
+        for d in self.elastic_dies:
+            d.ramp = self.ramp
+        self.all_dies = self.dies + self.elastic_dies
+        self.force_die = next(d for d in self.all_dies if d.name == loading["force_die"])
         self.want_art = bool(p["artificial_stress"])
-        self.v_die_max = max(float(np.linalg.norm(d.V)) for d in self.dies)
+        self.v_die_max = max(float(np.linalg.norm(d.V)) for d in self.all_dies)
         self.use_ghosts = bool(p["wall_ghosts"])
         geometry = DieGeometryStep(self)
         self.steps = [NeighbourStep(), geometry, KinematicsStep(),
@@ -540,6 +642,8 @@ class Simulation:
             self.steps.append(ArtificialStressStep())
         self.steps.append(MomentumStep())
         self.steps.append(RigidContactStep(self, problem["contact"]["friction"], geometry))
+        if self.elastic_dies:
+            self.steps.append(BodyContactStep(self, problem["contact"]["friction"]))
         # steps after the kick (built only when the scene asks for them)
         self.post_kick = []
         if p["volume_projection"] and mat.plastic:
@@ -650,6 +754,17 @@ class Simulation:
         p_con = 0.0
         p_num = 0.0
         vmax = 0.0
+        w_drive = 0.0
+        for d in self.elastic_dies:
+            # back rows driven at the ramped die velocity: the drive force is what makes
+            # v^{n+1/2} = V f(t^n + dt/2); its work enters the external work
+            b, idx = d.body, d.back
+            vp = d.V * self.ramp.factor(self.t + 0.5 * dt)
+            need = (b.m[idx, None] * ((vp[None, :] - b.v[idx]) / dt_kick - b.a_phys[idx]
+                                      - b.a_num[idx]) - b.fc[idx])
+            b.fc[idx] += need
+            d.drive_force = need.sum(axis=0)
+            w_drive += float(np.sum(need * (b.v[idx] + vp[None, :]))) * 0.5 * dt_kick
         for b in self.bodies:
             pc, pn, k, vm, bad, imax = integrate.kick_drift(b.x, b.v, b.m, b.a_phys, b.a_num,
                                                             b.fc, b.stress, dt_kick, dt)
@@ -669,6 +784,7 @@ class Simulation:
             p_num += pn
             vmax = max(vmax, vm)
         w_ext = sum(float(d.force @ d.velocity(self.t)) for d in self.dies) * dt_kick
+        w_ext += w_drive
         self.external_work += w_ext
         self.contact_work += w_ext - (p_con + self.ghost_power) * dt_kick
         self.numerical_work -= p_num * dt_kick  # energy the numerical terms dissipate
@@ -734,10 +850,27 @@ def check(problem: dict) -> None:
     """Raise InputError for values the SPH solver cannot run (before any output exists)."""
     p = problem["sph"]
     for d in problem["dies"]:
-        if d["model"] != "rigid":
+        if d["model"] not in ("rigid", "elastic"):
             raise InputError(f"dies.{d['name']}.model",
-                             f"\"{d['model']}\" dies (particle bodies) are not in the SPH core "
-                             "yet: use model = \"rigid\"")
+                             f"\"{d['model']}\": use \"rigid\" or \"elastic\"")
+        if d["model"] == "elastic":
+            key = f"dies.{d['name']}"
+            if d.get("material") is None or d.get("body") is None or not d.get("thickness"):
+                raise InputError(f"{key}.model", "an elastic die needs a material and a "
+                                 "thickness (its particle body)")
+            mat = d["material"]
+            if mat.get("plastic") or mat.get("yield_stress") is not None:
+                raise InputError(f"{key}.material", "elastic dies are elastic only: give "
+                                 "their material no yield_stress")
+            pts = elastic_die_particles(d, p["spacing"])
+            dist = contact.polyline_distance(pts, np.asarray(d["surface"], dtype=float))
+            back = dist > float(d["thickness"]) - p["spacing"]
+            if len(pts) < 4 or back.all() or not ((dist < p["spacing"]) & ~back).any():
+                raise InputError("sph.spacing",
+                                 f"{p['spacing']:g} m gives elastic die '{d['name']}' "
+                                 f"({d['thickness']:g} m thick) {len(pts)} particles and no "
+                                 "free surface row in front of its driven back rows: use a "
+                                 "smaller spacing or a thicker die")
     wp = problem["workpiece"]
     pts = lattice.lattice(np.asarray(wp["boundary"]), p["spacing"])
     extent = pts.max(axis=0) - pts.min(axis=0) if len(pts) else np.zeros(2)
@@ -755,11 +888,21 @@ def check(problem: dict) -> None:
 
 
 def _bound_only(problem: dict) -> float:
+    """The stability bound of `Simulation.stability_bound` at rest, from the problem alone:
+    c and K + 4G/3 of the stiffest body (elastic dies included), the lightest particle."""
     p = problem["sph"]
-    mat = Material(problem["workpiece"]["material"])
+    mats = [Material(problem["workpiece"]["material"])]
+    mats += [Material(d["material"]) for d in problem["dies"] if d["model"] == "elastic"]
     h = p["smoothing_ratio"] * p["spacing"]
     vmax = max(float(np.linalg.norm(d["velocity"])) for d in problem["dies"])
-    courant = COURANT_LIMIT * h / (mat.c + vmax)
-    m = mat.rho0 * p["spacing"] ** 2
-    k = p["contact_stiffness"] * mat.M
-    return min(courant, COURANT_LIMIT * 2.0 * math.sqrt(m / (k + mat.M)))
+    c = max(mt.c for mt in mats)
+    M = max(mt.M for mt in mats)
+    courant = COURANT_LIMIT * h / (c + vmax)
+    m = min(mt.rho0 for mt in mats) * p["spacing"] ** 2
+    k = p["contact_stiffness"] * M
+    return min(courant, COURANT_LIMIT * 2.0 * math.sqrt(m / (k + M)))
+
+
+def stability_bound(problem: dict) -> float:
+    """Largest accepted fixed sph.time_step for the problem (s)."""
+    return _bound_only(problem)
