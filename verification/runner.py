@@ -98,11 +98,14 @@ def execute(spec: RunSpec, directory: str) -> dict:
 
 def run_all(specs: list[RunSpec], root: Path, scheduler: str | None = None,
             workers: int | None = None, progress: bool = True) -> dict[RunSpec, dict]:
-    """Run every spec not already finished under `root`; returns spec -> summary."""
+    """Run every spec not already finished under `root`; returns spec -> summary (with its
+    run `directory`)."""
     root = Path(root)
     results, todo = {}, []
+    directories = {}
     for spec in dict.fromkeys(specs):
-        directory = spec.directory(root)
+        # Computed once: the key hashes the code, which must not move under a running sweep.
+        directory = directories[spec] = spec.directory(root)
         summary = read_summary(directory)
         if summary and summary.get("status") in FINISHED:
             results[spec] = summary
@@ -110,8 +113,14 @@ def run_all(specs: list[RunSpec], root: Path, scheduler: str | None = None,
             todo.append((spec, directory))
     if progress:
         print(f"verify: {len(results)} runs cached, {len(todo)} to run", file=sys.stderr)
-    if not todo:
-        return results
+    if todo:
+        run_pending(todo, results, scheduler, workers, progress)
+    for spec, summary in results.items():
+        summary["directory"] = str(directories[spec])
+    return results
+
+
+def run_pending(todo, results, scheduler, workers, progress) -> None:
     from dask.distributed import Client, LocalCluster, as_completed
     from tqdm import tqdm
 
@@ -152,7 +161,6 @@ def run_all(specs: list[RunSpec], root: Path, scheduler: str | None = None,
         client.close()
         if cluster is not None:
             cluster.close()
-    return results
 
 
 def expected_cost(spec: RunSpec) -> float:

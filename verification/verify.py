@@ -32,7 +32,7 @@ def index_entries(specs, root: Path, results: dict) -> list[dict]:
     """What the report reads: each run's case, solver, study and directory."""
     return [dict(case=s.case, solver=s.solver, label=s.label, study=s.study,
                  sets=list(s.sets), meta=[list(m) for m in s.meta],
-                 directory=str(s.directory(root)), status=results[s].get("status"))
+                 directory=results[s]["directory"], status=results[s].get("status"))
             for s in specs]
 
 
