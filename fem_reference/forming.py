@@ -192,8 +192,12 @@ def run(problem: dict, writer) -> dict:
                    eqps_max=float(model.state.eqps.max()), kinetic_energy=0.0,
                    internal_energy=internal, plastic_work=acc["plastic"],
                    external_work=acc["external"],
-                   energy_error=acc["external"] - internal - acc["plastic"] - acc["friction"]
-                   - penalty,
+                   # relative, dimensionless (the contract): (W_ext - stored - dissipated)
+                   # / max(W_ext, tiny)
+                   energy_error=(acc["external"] - internal - acc["plastic"] - acc["friction"]
+                                 - penalty) / max(abs(acc["external"]), 1e-300),
+                   energy_residual=acc["external"] - internal - acc["plastic"]
+                   - acc["friction"] - penalty,
                    friction_work=acc["friction"], contact_energy=penalty,
                    increments=stats.increments, newton_iterations=(stats.iterations[-1]
                                                                    if stats.iterations else 0),
@@ -203,6 +207,7 @@ def run(problem: dict, writer) -> dict:
         acc["min_angle"] = min(acc["min_angle"], row["min_angle_deg"])
         acc["jratio"] = min(acc.get("jratio", 1.0), jmin)
         acc["pen"] = max(acc["pen"], row["penetration_ratio"])
+        acc["pen_m"] = max(acc.get("pen_m", 0.0), info["penetration"] if info else 0.0)
         writer.history(row)
         if probe is not None:
             writer.markers(t, r, load["markers"] + (probe @ model.u.reshape(-1, 2)))
@@ -279,6 +284,7 @@ def run(problem: dict, writer) -> dict:
         increments=stats.increments,
         newton_iterations_mean=float(np.mean(stats.iterations)) if stats.iterations else 0.0,
         cutbacks=stats.cutbacks, remeshes=0, max_penetration_ratio=acc["pen"],
+        max_penetration=acc.get("pen_m", 0.0),
         min_angle_deg=acc["min_angle"], jacobian_ratio_min=acc.get("jratio", 1.0),
         physics_steps=dict(mesh=t_build / wall, assembly=max(tm.assembly - contact, 0) / wall,
                            contact=contact / wall, linear_solve=tm.solve / wall,

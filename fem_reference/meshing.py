@@ -93,7 +93,9 @@ def mesh_outline(polygon: np.ndarray, size, algorithm: int = 6):
     lc = size(boundary)
     started = gmsh.isInitialized()
     if not started:
-        gmsh.initialize(readConfigFiles=False)
+        # interruptible=False: no SIGINT handler (installing one raises outside the main
+        # thread)
+        gmsh.initialize(readConfigFiles=False, interruptible=False)
     try:
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.model.add("workpiece")

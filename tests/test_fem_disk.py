@@ -51,6 +51,21 @@ def test_plastic_disk_first_tenth(tmp_path):
     force = np.array([r["force"] for r in rows])
     assert (np.diff(force) > 0).all()
     assert extras["max_penetration_ratio"] < 0.01
+    # the contract's extras: penetration in metres (the ratio times the element size)
+    h = problem["fem"]["mesh_size"]
+    assert extras["max_penetration"] == pytest.approx(extras["max_penetration_ratio"] * h,
+                                                      rel=1e-12)
+    assert extras["remeshes"] == 0 and extras["increments"] == len(rows) - 1
+    assert extras["n_nodes"] > 0 and extras["n_elements"] > 0
+    assert extras["newton_iterations_mean"] >= 1 and extras["cutbacks"] >= 0
+    # energy balance, dimensionless as the contract says: (W_ext - U - W_p) / W_ext; at 10 %
+    # within the harness's 5 % (absolute value of the final row). (The first increment's
+    # row is not: the trapezoidal external work of a force rising like d^p, p < 1, from
+    # first contact is low by 0.5 - 1 / (1 + p) of itself whatever the step; see bench.)
+    for r in rows[1:]:
+        assert r["energy_error"] == pytest.approx(r["energy_residual"] / r["external_work"],
+                                                  rel=1e-12)
+    assert abs(rows[-1]["energy_error"]) <= 0.05
     last = [r for r in writer.marker_rows if r[1] == rows[-1]["reduction"]]
     x45, xm45 = last[1][3], last[2][3]
     assert x45 == pytest.approx(xm45, rel=1e-2)
