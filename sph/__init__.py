@@ -18,6 +18,12 @@ __all__ = ["check", "run", "particles", "InputError", "PhysicalFailure"]
 
 
 def particles(problem: dict) -> dict:
-    """Initial particles per body name: {"workpiece": (N, 2) array} (rigid dies have none)."""
+    """Initial particles per body name: {"workpiece": (N, 2) array, and each elastic die's
+    name: its particle body} (rigid dies have none)."""
     wp = problem["workpiece"]
-    return {"workpiece": _lattice.lattice(np.asarray(wp["boundary"]), problem["sph"]["spacing"])}
+    dx = problem["sph"]["spacing"]
+    out = {"workpiece": _lattice.lattice(np.asarray(wp["boundary"]), dx)}
+    for d in problem["dies"]:
+        if d.get("model") == "elastic" and d.get("body") is not None:
+            out[d["name"]] = _lattice.lattice(np.asarray(d["body"], dtype=float), dx)
+    return out

@@ -534,3 +534,51 @@ def body_contact(xw, vw, mw, Fw, dw, xs, vs, Fs, sidx, n0, ds, k, zeta, mu, kt, 
         fx_tot += fxi
         fy_tot += fyi
     return fx_tot, fy_tot, ncon, nstick, pen, bad, bad_gap
+
+
+@njit(cache=True)
+def body_geometry(xw, Fw, dw, xs, Fs, sidx, n0, ds, reach, found, gap, nrm, deff, partner):
+    """Gaps, normals and contact distances of the workpiece particles to a particle die body
+    (the surface of `body_contact`: the nearest surface particle's plane), for the mirror
+    images (`select_ghosts`); `partner` is that surface particle (-1 when none in reach)."""
+    n = xw.shape[0]
+    ns = sidx.shape[0]
+    r2 = reach * reach
+    for i in range(n):
+        best = r2
+        sb = -1
+        for s in range(ns):
+            j = sidx[s]
+            ex = xw[i, 0] - xs[j, 0]
+            ey = xw[i, 1] - xs[j, 1]
+            if ex > reach or ex < -reach or ey > reach or ey < -reach:
+                continue
+            d2 = ex * ex + ey * ey
+            if d2 < best:
+                best = d2
+                sb = s
+        if sb < 0:
+            found[i] = False
+            partner[i] = -1
+            deff[i] = 0.0
+            continue
+        j = sidx[sb]
+        a = n0[sb, 0]
+        b = n0[sb, 1]
+        det = Fs[j, 0] * Fs[j, 3] - Fs[j, 1] * Fs[j, 2]
+        px = (Fs[j, 3] * a - Fs[j, 2] * b) / det
+        py = (-Fs[j, 1] * a + Fs[j, 0] * b) / det
+        ln = math.sqrt(px * px + py * py)
+        px /= ln
+        py /= ln
+        gx = Fs[j, 0] * px + Fs[j, 2] * py
+        gy = Fs[j, 1] * px + Fs[j, 3] * py
+        dj = ds[sb] * math.sqrt(gx * gx + gy * gy)
+        found[i] = True
+        partner[i] = j
+        gap[i] = (xw[i, 0] - xs[j, 0]) * px + (xw[i, 1] - xs[j, 1]) * py - dj
+        nrm[i, 0] = px
+        nrm[i, 1] = py
+        gx = Fw[i, 0] * px + Fw[i, 2] * py
+        gy = Fw[i, 1] * px + Fw[i, 3] * py
+        deff[i] = dw[i] * math.sqrt(gx * gx + gy * gy)

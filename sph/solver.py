@@ -378,7 +378,8 @@ class DieGeometryStep(Step):
 
     def __init__(self, sim):
         super().__init__()
-        n, nd = len(sim.workpiece.x), len(sim.dies)
+        n, nd = len(sim.workpiece.x), len(sim.dies) + len(sim.elastic_dies)
+        self.partner = [np.full(n, -1, np.int64) for _ in sim.elastic_dies]
         self.found = np.zeros((nd, n), dtype=np.bool_)
         self.gap = np.zeros((nd, n))
         self.nrm = np.zeros((nd, n, 2))
@@ -429,6 +430,14 @@ class DieGeometryStep(Step):
             contact.die_geometry(b.x, b.F, sim.dcon, *d.grid_args(), u[0], u[1],
                                  self.found[k], self.gap[k], self.nrm[k], self.deff[k],
                                  self.candidates[k])
+        nr = len(sim.dies)
+        for e, d in enumerate(sim.elastic_dies):
+            k = nr + e
+            db = d.body
+            self.vdie[k] = db.v[d.surface_idx].mean(axis=0)
+            contact.body_geometry(b.x, b.F, sim.dcon, db.x, db.F, d.surface_idx, d.n0, d.dcon,
+                                  2.0 * sim.spacing, self.found[k], self.gap[k], self.nrm[k],
+                                  self.deff[k], self.partner[e])
         if sim.use_ghosts:
             contact.select_ghosts(b.x, b.F, sim.spacing, b.nbr, b.count, self.found,
                                   self.gap, self.nrm, self.deff, self.vdie, 2.0 * sim.h,
@@ -484,8 +493,9 @@ class BodyContactStep(Step):
     body's nearest surface particle; equal and opposite forces on the two bodies. A workpiece
     particle whose centre crosses the die body's surface stops the run."""
 
-    def __init__(self, sim, friction: float):
+    def __init__(self, sim, friction: float, geometry: DieGeometryStep):
         super().__init__()
+        self.geo = geometry
         self.mu = float(friction)
         self.friction = self.mu > 0.0
         self.name = "body_contact_friction" if self.friction else "body_contact"
@@ -502,7 +512,7 @@ class BodyContactStep(Step):
     def __call__(self, sim):
         w = sim.workpiece
         reach = 2.0 * sim.spacing
-        for d in sim.elastic_dies:
+        for e, d in enumerate(sim.elastic_dies):
             b = d.body
             fx, fy, ncon, nstick, pen, bad, gap = contact.body_contact(
                 w.x, w.v, w.m, w.F, sim.dcon, b.x, b.v, b.F, d.surface_idx, d.n0, d.dcon,
@@ -510,6 +520,14 @@ class BodyContactStep(Step):
                 max(sim.dt_prev, sim.dt_estimate), self.friction, self.ft[d.name], w.fc,
                 b.fc, reach)
             d.force[:] = (fx, fy)
+            if sim.use_ghosts:
+                # the workpiece's mirror images against this die: their force on the
+                # workpiece is the die's reaction too, carried by the partner particles
+                fg = w.fg[len(sim.dies) + e]
+                part = self.geo.partner[e]
+                on = (part >= 0) & (fg[:, 0] != 0.0) | (part >= 0) & (fg[:, 1] != 0.0)
+                np.subtract.at(b.fc, part[on], fg[on])
+                d.force += fg.sum(axis=0)
             d.n_contact, d.n_stick = ncon, nstick
             sim.max_penetration = max(sim.max_penetration, pen)
             if bad >= 0:
@@ -643,7 +661,7 @@ class Simulation:
         self.steps.append(MomentumStep())
         self.steps.append(RigidContactStep(self, problem["contact"]["friction"], geometry))
         if self.elastic_dies:
-            self.steps.append(BodyContactStep(self, problem["contact"]["friction"]))
+            self.steps.append(BodyContactStep(self, problem["contact"]["friction"], geometry))
         # steps after the kick (built only when the scene asks for them)
         self.post_kick = []
         if p["volume_projection"] and mat.plastic:

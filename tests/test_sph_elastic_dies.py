@@ -1,0 +1,128 @@
+"""Elastic particle dies (issue 5, items 3-4): two elastic blocks pressed together against the
+1D elastic answer; the disk between elastic steel plates at the coarse spacing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import sph
+from sph.runner import Runner
+from verification.case import load_case
+
+STEEL = ["materials.steel.youngs_modulus=206e9", "materials.steel.poisson_ratio=0.3",
+         "materials.steel.density=7800.0"]
+
+
+def blocks_problem(spacing):
+    """An elastic aluminium block (20 x 20 mm) on a rigid frictionless die, pressed by an
+    elastic steel block (20 x 10 mm, the upper die's body) driven through its back row, to a
+    stroke of 40 um at 0.1 m/s closing speed (quasi-static: kinetic / internal < 1e-4)."""
+    ov = ["dies.upper.model=elastic", *STEEL, "dies.upper.material=steel",
+          "dies.upper.thickness=0.01", "dies.upper.profile=[[-0.01, 0.01], [0.01, 0.01]]",
+          "dies.upper.velocity=[0.0, -0.05]", "dies.lower.velocity=[0.0, 0.05]",
+          "loading.reduction=0.002", "loading.snapshots=[0.002]", f"sph.spacing={spacing}",
+          "sph.ramp_time=1e-4"]
+    problem = load_case("homogeneous_compression", ov).problem()
+    problem["workpiece"]["material"].update(yield_stress=None, plastic=False,
+                                            hardening="none")
+    return problem
+
+
+@pytest.fixture(scope="module")
+def blocks():
+    problem = blocks_problem(1e-3)
+    sph.check(problem)
+    runner = Runner(problem)
+    extras = runner.run()
+    return problem, runner, extras
+
+
+def one_d_answer(sim):
+    """Uniaxial plane-strain stress (sigma_xx = 0, eps_zz = 0) in two blocks in series: the
+    workpiece (height H) and the steel block from its driven back row's centres to its face
+    (thickness - dx/2). (The mirror images carry the contact load, so the penalty layers
+    stay unloaded: max_penetration is asserted below a thousandth of the stroke.)"""
+    w, d = sim.workpiece.mat, sim.elastic_dies[0].body.mat
+    ew = w.E / (1.0 - w.nu ** 2)
+    ed = d.E / (1.0 - d.nu ** 2)
+    dx = sim.spacing
+    compliance = 0.02 / ew + (0.01 - 0.5 * dx) / ed
+    return sim.stroke(sim.t) / compliance
+
+
+def test_blocks_contact_force_and_pressure_match_1d(blocks):
+    """Die force (sum of contact forces on the steel block, history's `force`) within 3 % of
+    sigma_1D * width (relative, final row); interface pressure (mean -sigma_yy of the
+    workpiece's row touching the die) within 3 % of sigma_1D (relative)."""
+    problem, runner, extras = blocks
+    sim = runner.sim
+    sigma = one_d_answer(sim)
+    force = runner.rows[-1]["force"]
+    assert abs(force / (sigma * 0.02) - 1.0) < 0.03, (force, sigma * 0.02)
+    w = sim.workpiece
+    top = w.x[:, 1] > w.x[:, 1].max() - 0.5 * sim.spacing
+    pressure = -float(w.stress[top, 1].mean())
+    assert abs(pressure / sigma - 1.0) < 0.03, (pressure, sigma)
+    # the force is the contact force: the drive holds the steel block against it (static)
+    die = sim.elastic_dies[0]
+    assert abs(-die.drive_force[1] / force - 1.0) < 0.01, (die.drive_force, force)
+
+
+def test_blocks_no_particle_in_the_other_body_and_energy(blocks):
+    """No workpiece particle centre above the lowest steel particle centre, no steel particle
+    centre below the highest workpiece one (max over particles, m); energy error (relative to
+    the external work) under 2 % at every history row (max-norm)."""
+    problem, runner, extras = blocks
+    sim = runner.sim
+    w, d = sim.workpiece, sim.elastic_dies[0].body
+    assert w.x[:, 1].max() < d.x[:, 1].min()
+    gap = d.x[:, 1].min() - w.x[:, 1].max()
+    assert gap > 0.5 * sim.spacing, gap  # the particle faces (half spacings) barely overlap
+    assert max(abs(r["energy_error"]) for r in runner.rows) < 0.02
+    assert extras["max_penetration"] < 1e-3 * sim.stroke(sim.t)
+    assert extras["max_kinetic_ratio"] < 1e-3
+
+
+def test_stability_bound_uses_the_stiffest_body():
+    """The fixed time step bound with a steel die is the steel's: c = sqrt((K + 4G/3)/rho)
+    of steel in COURANT_LIMIT h / (c + v) (relative 1e-12), below the aluminium-only bound."""
+    problem = blocks_problem(1e-3)
+    steel = sph.solver.Material(problem["dies"][0]["material"])
+    al = sph.solver.Material(problem["workpiece"]["material"])
+    h = problem["sph"]["smoothing_ratio"] * 1e-3
+    courant = sph.parameters.COURANT_LIMIT * h / (steel.c + 0.05)
+    bound = sph.solver.stability_bound(problem)
+    assert bound <= courant * (1 + 1e-12)
+    assert steel.c > al.c
+    problem["sph"]["time_step"] = 1.01 * courant
+    with pytest.raises(sph.InputError):
+        sph.check(problem)
+
+
+def test_disk_with_elastic_plates_reaches_50_percent_coarse():
+    """The disk between elastic steel plates (both plates `model = "elastic"`) at the coarse
+    spacing (2.28 mm) runs to 50 % without a stop; each plate is a particle body of its own
+    (the contracts lattice), the force is positive and the energy error under 5 %."""
+    case = load_case("disk_compression", ["dies.upper.model=elastic",
+                                          "dies.lower.model=elastic", "sph.spacing=2.28e-3"])
+    problem = case.problem()
+    sph.check(problem)
+    runner = Runner(problem)
+    extras = runner.run()
+    assert extras["final_reduction"] == pytest.approx(0.5)
+    bodies = extras["bodies"]
+    assert set(bodies) == {"workpiece", "upper", "lower"}
+    assert bodies["upper"] == bodies["lower"] > 0
+    assert runner.rows[-1]["force"] > 0.0
+    assert max(abs(r["energy_error"]) for r in runner.rows) < 0.05
+
+
+def test_paper_plates_have_324_particles():
+    """The disk's plates at the default 1.14 mm spacing give the paper's 324 particles each."""
+    problem = load_case("disk_compression", ["dies.upper.model=elastic",
+                                             "dies.lower.model=elastic"]).problem()
+    sph.check(problem)
+    sim = sph.solver.Simulation(problem)
+    assert [len(d.body.x) for d in sim.elastic_dies] == [324, 324]
+    assert np.all([len(d.back) == 81 for d in sim.elastic_dies])
