@@ -130,18 +130,29 @@ def return_map(material: dict, q_trial, eqps_n):
     lo = np.zeros_like(q)
     hi = q / (3.0 * shear)
     x = np.zeros_like(q)
+    # iterate only on the points not yet converged (each point's own iteration is unchanged;
+    # the whole batch no longer waits on its slowest point)
+    todo = np.arange(len(q))
     for _ in range(LOCAL_MAX_ITER):
-        sy, slope = yield_stress(material, e + x)
-        f = q - 3.0 * shear * x - sy
-        if np.all(np.abs(f) <= LOCAL_TOL * q):
+        xt = x[todo]
+        qt = q[todo]
+        sy, slope = yield_stress(material, e[todo] + xt)
+        f = qt - 3.0 * shear * xt - sy
+        done = np.abs(f) <= LOCAL_TOL * qt
+        if done.all():
+            todo = todo[:0]
             break
-        lo = np.where(f > 0, x, lo)
-        hi = np.where(f < 0, x, hi)
-        step = x + f / (3.0 * shear + slope)
-        outside = (step <= lo) | (step >= hi)
-        x = np.where(outside, 0.5 * (lo + hi), step)
+        keep = ~done
+        todo, xt, qt, f, slope = todo[keep], xt[keep], qt[keep], f[keep], slope[keep]
+        lo[todo] = np.where(f > 0, xt, lo[todo])
+        hi[todo] = np.where(f < 0, xt, hi[todo])
+        step = xt + f / (3.0 * shear + slope)
+        outside = (step <= lo[todo]) | (step >= hi[todo])
+        x[todo] = np.where(outside, 0.5 * (lo[todo] + hi[todo]), step)
     else:
-        if not np.all(np.abs(f) <= 1e-9 * q):
+        sy, _ = yield_stress(material, e[todo] + x[todo])
+        f = q[todo] - 3.0 * shear * x[todo] - sy
+        if not np.all(np.abs(f) <= 1e-9 * q[todo]):
             raise FloatingPointError("local return-map Newton did not converge")
     dg[plastic] = x
     if np.iscomplexobj(q_trial):
