@@ -126,3 +126,39 @@ def test_paper_plates_have_324_particles():
     sim = sph.solver.Simulation(problem)
     assert [len(d.body.x) for d in sim.elastic_dies] == [324, 324]
     assert np.all([len(d.back) == 81 for d in sim.elastic_dies])
+
+
+def test_body_contact_law_and_crossing_detection():
+    """One workpiece particle against a row of die surface particles (normal -y): the normal
+    force is k (d_i - g) (relative 1e-12, no relative velocity), equal and opposite on the
+    die's nearest surface particle (momentum, abs 1e-6 N/m), and a particle whose centre is
+    past the die surface is reported (its index), as the run then stops."""
+    from sph import contact
+
+    dx, k = 1e-3, 1e11
+    xs = np.column_stack([np.arange(-3, 4) * dx, np.full(7, 1e-3)])
+    sidx = np.arange(7, dtype=np.int64)
+    n0 = np.tile([0.0, -1.0], (7, 1))
+    ds = np.full(7, 0.5 * dx)
+    eye = np.tile([1.0, 0.0, 0.0, 1.0], (7, 1))
+    for y, crossed in ((0.1e-3, False), (0.6e-3, True)):
+        xw = np.array([[0.2 * dx, y]])
+        fcw, fcs = np.zeros((1, 2)), np.zeros((7, 2))
+        out = contact.body_contact(xw, np.zeros((1, 2)), np.ones(1), eye[:1], np.full(1, 0.5 * dx),
+                                   xs, np.zeros((7, 2)), eye, sidx, n0, ds, k, 0.3, 0.0, 0.0,
+                                   1e-8, False, np.zeros((1, 2)), fcw, fcs, 2 * dx)
+        g = (xs[3, 1] - y) - 0.5 * dx
+        assert out[1] == pytest.approx(-k * (0.5 * dx - g), rel=1e-12)
+        assert np.abs(fcs.sum(axis=0) + fcw[0]).max() < 1e-6
+        assert abs(fcs[3, 1] + fcw[0, 1]) < 1e-6  # the nearest surface particle carries it
+        assert (out[5] == 0) is crossed
+
+
+def test_plastic_die_material_is_refused():
+    """An elastic die is elastic only: a die material with a yield stress is an InputError
+    naming dies.upper.material."""
+    problem = blocks_problem(2e-3)
+    problem["dies"][0]["material"]["yield_stress"] = 400e6
+    with pytest.raises(sph.InputError) as err:
+        sph.check(problem)
+    assert err.value.key == "dies.upper.material"
