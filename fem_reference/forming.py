@@ -264,11 +264,74 @@ def run(problem: dict, writer) -> dict:
         if any(abs(r - s) < 1e-9 for s in snaps):
             snapshot(r)
 
+    controller = {}
+    start = 0.0
+
+    def save_checkpoint(r):
+        c = model.contact
+        st = model.state
+        state = dict(reduction=r, X=model.X, u=model.u, be=st.be, eqps=st.eqps,
+                     fbar_inv=st.fbar_inv, tau=st.tau, jbar=st.jbar,
+                     step=controller["step"], last_step=controller["last_step"],
+                     last_du=controller["last_du"], increments=stats.increments,
+                     iterations=np.asarray(stats.iterations, dtype=np.int64),
+                     cutbacks=stats.cutbacks, external=acc["external"],
+                     plastic=acc["plastic"], friction=acc["friction"],
+                     min_angle=acc["min_angle"], pen=acc["pen"], pen_m=acc.get("pen_m", 0.0),
+                     jratio=acc.get("jratio", 1.0))
+        for k in velocity:
+            state[f"die_force_{k}"] = acc["die_force"][k]
+            state[f"die_disp_{k}"] = acc["die_disp"][k]
+        if c is not None:
+            state.update(contact_ft=c.ft, contact_die_of=c.die_of)
+            for k, v in c.die_disp.items():
+                state[f"contact_die_disp_{k}"] = v
+        writer.save_checkpoint(state)
+
+    def restore(state):
+        if not np.array_equal(np.asarray(state["X"]), model.X):
+            raise RuntimeError("fem: the checkpoint's mesh differs from the regenerated mesh")
+        st = model.state
+        model.u = np.array(state["u"], float)
+        st.be, st.eqps = np.array(state["be"]), np.array(state["eqps"])
+        st.fbar_inv, st.tau = np.array(state["fbar_inv"]), np.array(state["tau"])
+        st.jbar = np.array(state["jbar"])
+        controller.update(step=float(state["step"]), last_step=float(state["last_step"]),
+                          last_du=np.array(state["last_du"], float))
+        stats.increments = int(state["increments"])
+        stats.iterations = [int(i) for i in np.asarray(state["iterations"])]
+        stats.cutbacks = int(state["cutbacks"])
+        for k in ("external", "plastic", "friction", "min_angle", "pen", "pen_m", "jratio"):
+            acc[k] = float(state[k])
+        for k in velocity:
+            acc["die_force"][k] = np.array(state[f"die_force_{k}"], float)
+            acc["die_disp"][k] = np.array(state[f"die_disp_{k}"], float)
+        c = model.contact
+        if c is not None:
+            c.ft = np.array(state["contact_ft"], float)
+            c.die_of = np.array(state["contact_die_of"], int)
+            for k in c.die_disp:
+                c.die_disp[k] = np.array(state[f"contact_die_disp_{k}"], float)
+        return float(state["reduction"])
+
     snaps = [float(s) for s in load["snapshots"]] + [target]
-    record(0.0, None)
-    snapshot(0.0)
+    resumed = writer.resume_state() if hasattr(writer, "resume_state") else None
+    if resumed is not None:
+        start = restore(resumed)
+        writer.log(f"fem: resumed at reduction {start:.5f}, increment {stats.increments}")
+    else:
+        record(0.0, None)
+        snapshot(0.0)
+    on_step = on_converged
+
+    def on_converged_and_checkpoint(r, out, it):
+        on_step(r, out, it)
+        if hasattr(writer, "checkpoint_due") and writer.checkpoint_due() and r < target:
+            save_checkpoint(r)
+
     try:
-        advance(model, 0.0, target, load_at, p, stats, on_converged, stops=snaps)
+        advance(model, start, target, load_at, p, stats, on_converged_and_checkpoint,
+                stops=snaps, controller=controller)
     except NotConverged as exc:
         el = f", element {exc.element}" if exc.element is not None else ""
         raise PhysicalFailure(f"fem: {exc.args[0]}{el} (reduction {getattr(exc, 'lam', 0):.5f})"

@@ -152,18 +152,24 @@ def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
 
 
 def advance(model: Model, start: float, stop: float, load_at, params: dict, stats: Stats,
-            on_converged=None, step: float | None = None, stops=()):
+            on_converged=None, step: float | None = None, stops=(), controller=None):
     """Step the load parameter from start to stop with cutback on failure.
 
     load_at(lam) -> Loads. Steps grow by 1.5 after easy increments up to params
     "max_increment" and halve on failure down to "min_increment", at most "max_cutbacks"
     halvings in a row. Every value in `stops` is hit exactly. on_converged(lam, out, it)
     is called after each commit. Returns the step size to use next.
+
+    controller: an optional dict holding the controller state (step, last_du, last_step), read
+    at the start (a resumed run) and updated before each on_converged call (a checkpoint).
     """
     lam = start
     step = step or params["increment"]
     stops = sorted([s for s in stops if start < s < stop]) + [stop]
     last_du, last_step = None, None
+    if controller:
+        step = controller.get("step", step)
+        last_du, last_step = controller.get("last_du"), controller.get("last_step")
     cuts = 0
     while lam < stop - 1e-12 * max(1.0, abs(stop)):
         target = min(s for s in stops if s > lam + 1e-12 * max(1.0, abs(stop)))
@@ -196,12 +202,14 @@ def advance(model: Model, start: float, stop: float, load_at, params: dict, stat
         stats.increments += 1
         stats.iterations.append(it)
         stats.residuals.append(hist)
-        if on_converged is not None:
-            on_converged(lam, out, it)
         # Newton costs about the same per increment whatever its size here, so grow the step
         # back after a cutback unless the increment was hard
         if it <= params.get("easy_iterations", 12):
             step = min(1.5 * trial_step, params["max_increment"])
         else:
             step = trial_step
+        if controller is not None:
+            controller.update(step=step, last_du=last_du, last_step=last_step)
+        if on_converged is not None:
+            on_converged(lam, out, it)
     return step

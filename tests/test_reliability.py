@@ -92,3 +92,34 @@ def test_sigkill_then_resume_equals_uninterrupted(solver, tmp_path):
     resumed = cli("run", *case, "--out", str(out), "--resume", *sets(solver))
     assert resumed.returncode == 0, resumed.stderr
     assert_same_outputs(tmp_path / "whole", out)
+
+
+# ---------------------------------------------------------------- FEM (fem_reference owner)
+def test_fem_sigkill_then_resume_equals_uninterrupted(tmp_path):
+    """FEM disk (4 mm mesh, to 20 %, checkpoint after every increment) killed with SIGKILL
+    after 5 history rows, then --resume: history.csv equal as text and every VTU field equal
+    element for element (bit for bit: single-threaded numpy and SuperLU, same order)."""
+    case = ["disk_compression", "--solver", "fem", "--quiet"]
+    extra = sets("fem", ["loading.reduction=0.2", "loading.snapshots=[0.1, 0.2]"])
+    whole = cli("run", *case, "--out", str(tmp_path / "whole"), *extra)
+    assert whole.returncode == 0, whole.stderr
+    env = dict(os.environ, WORKBENCH_CHECKPOINT_S="0")
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "verification", "run", *case, "--out",
+                             str(out), *extra], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        if (out / "checkpoint.npz").exists() and (out / "history.csv").exists():
+            if len(pd.read_csv(out / "history.csv")) >= 5:
+                break
+        if proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run finished before it could be killed: make it longer"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    resumed = cli("run", *case, "--out", str(out), "--resume", *extra)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "fem: resumed at reduction" in (out / "log.txt").read_text()
+    assert_same_outputs(tmp_path / "whole", out)
