@@ -162,3 +162,17 @@ def test_plastic_die_material_is_refused():
     with pytest.raises(sph.InputError) as err:
         sph.check(problem)
     assert err.value.key == "dies.upper.material"
+
+
+@pytest.mark.slow
+def test_paper_setting_disk_reaches_50_percent_coarse_rung():
+    """The paper's setting (disk_compression_paper: elastic steel plates at 1 m/s) on its
+    coarse rung (2.28 mm) runs to 50 % without a stop; energy error (relative to the
+    external work) under 5 % at every row (max-norm)."""
+    problem = load_case("disk_compression_paper", ["sph.spacing=2.28e-3"]).problem()
+    sph.check(problem)
+    runner = Runner(problem)
+    extras = runner.run()
+    assert extras["final_reduction"] == pytest.approx(0.5)
+    assert runner.rows[-1]["force"] > 0.0
+    assert max(abs(r["energy_error"]) for r in runner.rows) < 0.05
