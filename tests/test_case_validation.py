@@ -111,8 +111,9 @@ def test_bad_override_names_the_key(capsys, tmp_path):
 def test_unknown_case_lists_shipped_ones(capsys):
     assert main(["show", "no_such_case"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err == ("error: no_such_case: no such case file (shipped cases: die_forging, "
-                   "disk_compression, homogeneous_compression)")
+    shipped = ", ".join(sorted(p.stem for p in CASES_DIR.glob("*.toml")))
+    assert "disk_compression" in shipped and "die_forging" in shipped
+    assert err == f"error: no_such_case: no such case file (shipped cases: {shipped})"
 
 
 def test_empty_override_removes_a_key():
