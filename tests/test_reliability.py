@@ -62,8 +62,8 @@ def test_same_case_same_numbers(solver, tmp_path):
     assert (tmp_path / "a" / "resolved_case.toml").exists()
 
 
-# fem left out for now: its run finishes before a checkpoint exists (no checkpoints written
-# by fem_reference yet), so it cannot be killed part way.
+# The FEM's homogeneous run is too short to be killed part way: its SIGKILL test uses a longer
+# disk run (test_fem_sigkill_then_resume_equals_uninterrupted below).
 @pytest.mark.parametrize("solver", ["sph"])
 def test_sigkill_then_resume_equals_uninterrupted(solver, tmp_path):
     """Killed part way with SIGKILL, then --resume: the same history and fields, bit for bit
