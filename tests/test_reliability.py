@@ -123,3 +123,20 @@ def test_fem_sigkill_then_resume_equals_uninterrupted(tmp_path):
     assert resumed.returncode == 0, resumed.stderr
     assert "fem: resumed at reduction" in (out / "log.txt").read_text()
     assert_same_outputs(tmp_path / "whole", out)
+
+
+def test_fem_newton_failure_through_the_command_line(tmp_path):
+    """Newton failure after the last cutback: exit 3, the diagnosis printed and in
+    summary.json (status "failed", increment and reduction named), no history row after the
+    last converged one."""
+    out = tmp_path / "run"
+    done = cli("run", "homogeneous_compression", "--solver", "fem", "--quiet", "--out", str(out),
+               *sets("fem", ["fem.increment=0.1", "fem.max_increment=0.1",
+                             "fem.max_cutbacks=0", "fem.newton_max_iter=2"]))
+    assert done.returncode == 3, done.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed"
+    assert "increment 1" in summary["reason"] and "reduction" in summary["reason"]
+    assert summary["reason"] in done.stderr
+    history = pd.read_csv(out / "history.csv")
+    assert history["reduction"].tolist() == [0.0]
