@@ -132,9 +132,6 @@ def pair_of(entries, case, study):
 
 def compare_pair(report: CaseReport, pair, study: str, out: Path) -> None:
     sph, fem = pair
-    case = sph.case
-    compare = case["compare"]
-    h0 = sph_h0(sph)
     prefix = "" if study == "default" else "coarse_"
     tol = (lambda key: compare[f"coarse_{key}"]) if study == "coarse" else (
         lambda key: compare[key])
@@ -142,16 +139,19 @@ def compare_pair(report: CaseReport, pair, study: str, out: Path) -> None:
     rows = []
     status = {r.solver: r.summary.get("status") for r in pair}
     for run in pair:
+        # A refused run has a summary only: no resolved case, no history.
+        wrote = (run.directory / "history.csv").exists()
+        history = run.history if wrote else None
         rows.append(dict(solver=run.solver, status=status[run.solver],
                          reason=run.summary.get("reason", ""),
-                         resolution=run.spacing,
+                         resolution=run.spacing if wrote else math.nan,
                          size=run.summary.get("n_particles") or run.summary.get("n_nodes"),
                          wall_time_s=run.summary.get("wall_time_s"),
-                         reduction_reached=float(run.history["reduction"].max())
-                         if run.completed or len(run.history) else math.nan,
-                         max_energy_error=float(np.abs(run.history["energy_error"]).max())
-                         if len(run.history) else math.nan,
-                         area_drift=area_drift(run)))
+                         reduction_reached=float(history["reduction"].max())
+                         if wrote and len(history) else math.nan,
+                         max_energy_error=float(np.abs(history["energy_error"]).max())
+                         if wrote and len(history) else math.nan,
+                         area_drift=area_drift(run) if wrote else math.nan))
     table = pd.DataFrame(rows)
     report.tables[f"{prefix}runs"] = table
     html_parts = [f"<p>Both solvers at the {study} resolution.</p>", table_html(table)]
@@ -162,6 +162,9 @@ def compare_pair(report: CaseReport, pair, study: str, out: Path) -> None:
                                            0.0, math.inf, run.summary.get("reason", "")))
         report.sections.append((f"Comparison ({study})", "".join(html_parts)))
         return
+    case = sph.case
+    compare = case["compare"]
+    h0 = sph_h0(sph)
     target = case["loading"]["reduction"]
     if compare["require_target"]:
         for run in pair:
