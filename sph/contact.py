@@ -291,6 +291,26 @@ def select_ghosts(x, F, spacing, nbr, count, found, gap, nrm, deff, vdie, reach,
             gw[i] = 0.0
 
 
+@njit(cache=True, inline="always")
+def coulomb_return(ftx, fty, rvx, rvy, vn, nxv, nyv, kt, dt, cap):
+    """Stick-spring trial traction, kept tangential and returned onto |f_t| <= cap.
+
+    Returns the new traction and whether the point sticks (trial inside the cone).
+    """
+    tx = ftx - kt * (rvx - vn * nxv) * dt
+    ty = fty - kt * (rvy - vn * nyv) * dt
+    tn = tx * nxv + ty * nyv
+    tx -= tn * nxv
+    ty -= tn * nyv
+    mag = math.sqrt(tx * tx + ty * ty)
+    if mag > cap:
+        if mag > 0.0:
+            tx *= cap / mag
+            ty *= cap / mag
+        return tx, ty, False
+    return tx, ty, True
+
+
 @njit(cache=True)
 def penalty_contact(v, m, found, gap, nrm, deff, vx, vy, k, zeta, mu, kt, dt, friction, ft,
                     fc, fg):
@@ -375,18 +395,9 @@ def penalty_contact(v, m, found, gap, nrm, deff, vx, vy, k, zeta, mu, kt, dt, fr
                 ft[i, 0] = 0.0
                 ft[i, 1] = 0.0
             else:
-                tx = ft[i, 0] - kt * (rvx - vn * nxv) * dt
-                ty = ft[i, 1] - kt * (rvy - vn * nyv) * dt
-                tn = tx * nxv + ty * nyv
-                tx -= tn * nxv
-                ty -= tn * nyv
-                mag = math.sqrt(tx * tx + ty * ty)
-                cap = mu * load
-                if mag > cap:
-                    if mag > 0.0:
-                        tx *= cap / mag
-                        ty *= cap / mag
-                elif touching:
+                tx, ty, stuck = coulomb_return(ft[i, 0], ft[i, 1], rvx, rvy, vn, nxv, nyv,
+                                               kt, dt, mu * load)
+                if stuck and touching:
                     nstick += 1
                 ft[i, 0] = tx
                 ft[i, 1] = ty
@@ -508,18 +519,9 @@ def body_contact(xw, vw, mw, Fw, dw, xs, vs, Fs, sidx, n0, ds, k, zeta, mu, kt, 
                 ft[i, 0] = 0.0
                 ft[i, 1] = 0.0
             else:
-                tx = ft[i, 0] - kt * (rvx - vn * nxv) * dt
-                ty = ft[i, 1] - kt * (rvy - vn * nyv) * dt
-                tn = tx * nxv + ty * nyv
-                tx -= tn * nxv
-                ty -= tn * nyv
-                mag = math.sqrt(tx * tx + ty * ty)
-                cap = mu * fn
-                if mag > cap:
-                    if mag > 0.0:
-                        tx *= cap / mag
-                        ty *= cap / mag
-                else:
+                tx, ty, stuck = coulomb_return(ft[i, 0], ft[i, 1], rvx, rvy, vn, nxv, nyv,
+                                               kt, dt, mu * fn)
+                if stuck:
                     nstick += 1
                 ft[i, 0] = tx
                 ft[i, 1] = ty
