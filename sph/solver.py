@@ -444,7 +444,18 @@ class DieGeometryStep(Step):
                                   b.gdie, b.gn, b.ggap, b.gvd, b.gw)
 
 
-class RigidContactStep(Step):
+class FrictionStateMixin:
+    """Checkpoint state of a contact step: its stick tractions per die (`self.ft`)."""
+
+    def state(self) -> dict:
+        return {f"ft_{k}": v for k, v in self.ft.items()} if self.friction else {}
+
+    def restore(self, state: dict) -> None:
+        for k, v in state.items():
+            self.ft[k[3:]][...] = v
+
+
+class RigidContactStep(FrictionStateMixin, Step):
     """Workpiece against every rigid die: penalty normal force, Coulomb friction."""
 
     def __init__(self, sim, friction: float, geometry: DieGeometryStep):
@@ -456,13 +467,6 @@ class RigidContactStep(Step):
         b = sim.workpiece
         self.ft = {d.name: np.zeros((len(b.x), 2)) for d in sim.dies}
         self.no_ghost = np.zeros((len(b.x), 2))
-
-    def state(self) -> dict:
-        return {f"ft_{k}": v for k, v in self.ft.items()} if self.friction else {}
-
-    def restore(self, state: dict) -> None:
-        for k, v in state.items():
-            self.ft[k[3:]][...] = v
 
     def __call__(self, sim):
         b = sim.workpiece
@@ -487,7 +491,7 @@ class RigidContactStep(Step):
                     f"'{d.name}' (signed gap {gap:.3g} m below its surface)")
 
 
-class BodyContactStep(Step):
+class BodyContactStep(FrictionStateMixin, Step):
     """Workpiece against every elastic particle die (`contact.body_contact`): the rigid dies'
     penalty normal law and Coulomb stick spring, between a workpiece particle and the die
     body's nearest surface particle; equal and opposite forces on the two bodies. A workpiece
@@ -501,13 +505,6 @@ class BodyContactStep(Step):
         self.name = "body_contact_friction" if self.friction else "body_contact"
         n = len(sim.workpiece.x)
         self.ft = {d.name: np.zeros((n, 2)) for d in sim.elastic_dies}
-
-    def state(self) -> dict:
-        return {f"ft_{k}": v for k, v in self.ft.items()} if self.friction else {}
-
-    def restore(self, state: dict) -> None:
-        for k, v in state.items():
-            self.ft[k[3:]][...] = v
 
     def __call__(self, sim):
         w = sim.workpiece
