@@ -232,7 +232,6 @@ def area_drift(run) -> float:
 
 
 def exact_force_error(run, start: float) -> float:
-    from .case import load_case  # noqa: F401  (resolved case read from the run dir)
     from .exact import homogeneous_compression
 
     case = run.case
