@@ -102,21 +102,27 @@ def run_all(specs: list[RunSpec], root: Path, scheduler: str | None = None,
     run `directory`)."""
     root = Path(root)
     results, todo = {}, []
-    directories = {}
+    directories, first_of, shared = {}, {}, {}
     for spec in dict.fromkeys(specs):
         # Computed once: the key hashes the code, which must not move under a running sweep.
-        directory = directories[spec] = spec.directory(root)
-        summary = read_summary(directory)
+        # Specs that resolve to the same case (the coarse rung and the ladder rung at the
+        # coarse factor) share the directory of the first one: one run serves both.
+        key = (spec.case, spec.solver, spec.key(root))
+        first = shared[spec] = first_of.setdefault(key, spec)
+        directories[spec] = directories.get(first) or first.directory(root)
+        if first is not spec:
+            continue
+        summary = read_summary(directories[spec])
         if summary and summary.get("status") in FINISHED:
             results[spec] = summary
         else:
-            todo.append((spec, directory))
+            todo.append((spec, directories[spec]))
     if progress:
         print(f"verify: {len(results)} runs cached, {len(todo)} to run", file=sys.stderr)
     if todo:
         run_pending(todo, results, scheduler, workers, progress)
-    for spec, summary in results.items():
-        summary["directory"] = str(directories[spec])
+    for spec, first in shared.items():
+        results[spec] = dict(results[first], directory=str(directories[spec]))
     return results
 
 
