@@ -22,3 +22,33 @@ def test_specs_that_resolve_to_the_same_case_run_once(tmp_path, monkeypatch):
     assert results[coarse]["directory"] == results[rung]["directory"]
     assert results[other]["directory"] != results[coarse]["directory"]
     assert results[rung]["status"] == "completed"
+
+
+def test_every_fem_run_of_verify_is_one_the_fem_accepts():
+    """The FEM has rigid dies only: a case with elastic particle dies is compared against the
+    FEM with those dies rigid, and `fem_reference.check` accepts every FEM run of the sweep."""
+    import fem_reference
+    from verification.case import load_case
+    from verification.studies import specs_for
+    from verification.verify import shipped_cases
+
+    seen_elastic = False
+    for name in shipped_cases():
+        seen_elastic |= any(d["model"] == "elastic"
+                            for d in load_case(name).resolved["dies"])
+        for spec in specs_for(name, quick=False):
+            if spec.solver != "fem":
+                continue
+            case = load_case(spec.case, list(spec.sets))
+            assert all(d["model"] == "rigid" for d in case.resolved["dies"]), spec
+            fem_reference.check(case.problem())
+    assert seen_elastic, "no shipped case has elastic dies: this test checks nothing"
+
+
+def test_report_names_dies_the_solvers_model_differently():
+    from verification.report import die_model_note
+
+    sph = dict(dies=[dict(name="upper", model="elastic"), dict(name="lower", model="rigid")])
+    fem = dict(dies=[dict(name="upper", model="rigid"), dict(name="lower", model="rigid")])
+    assert "upper" in die_model_note(sph, fem) and "lower" not in die_model_note(sph, fem)
+    assert die_model_note(fem, fem) == ""

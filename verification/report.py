@@ -165,6 +165,9 @@ def compare_pair(report: CaseReport, pair, study: str, out: Path) -> None:
     case = sph.case
     compare = case["compare"]
     h0 = sph_h0(sph)
+    note = die_model_note(sph.case, fem.case)
+    if note:
+        html_parts.insert(1, f"<p><b>Note:</b> {html.escape(note)}</p>")
     target = case["loading"]["reduction"]
     if compare["require_target"]:
         for run in pair:
@@ -215,6 +218,17 @@ def compare_pair(report: CaseReport, pair, study: str, out: Path) -> None:
                                    "hausdorff / spacing", tol("hausdorff_tolerance"),
                                    float(fields["hausdorff_spacings"].iloc[-1])))
     report.sections.append((f"Comparison ({study})", "".join(html_parts)))
+
+
+def die_model_note(sph_case: dict, fem_case: dict) -> str:
+    """Say where the two solvers model a die differently (the FEM has rigid dies only)."""
+    fem_models = {d["name"]: d.get("model") for d in fem_case["dies"]}
+    differ = [d["name"] for d in sph_case["dies"] if d.get("model") != fem_models.get(d["name"])]
+    if not differ:
+        return ""
+    return (f"die(s) {', '.join(differ)} are elastic particle bodies in SPH and rigid in the "
+            "FEM reference (rigid dies only): the difference includes the dies' elastic "
+            "compliance.")
 
 
 def sph_h0(run) -> float:

@@ -17,16 +17,27 @@ def resolution_sets(case: Case, solver: str, factor: float) -> tuple:
     return (f"fem.mesh_size={case.resolved['fem']['mesh_size'] * factor!r}",)
 
 
+def reference_sets(case: Case, solver: str) -> tuple:
+    """The FEM reference models rigid dies only (its issue's scope): a case whose dies are
+    elastic particle bodies in SPH is compared against the FEM with the same dies rigid, and
+    the report says so."""
+    if solver != "fem":
+        return ()
+    return tuple(f"dies.{d['name']}.model=rigid" for d in case.resolved["dies"]
+                 if d.get("model") == "elastic")
+
+
 def default_specs(name: str, sets=()) -> list[RunSpec]:
-    return [RunSpec(name, s, tuple(sets), "default", "default", (("scale", 1.0),))
-            for s in SOLVERS]
+    case = load_case(name, list(sets))
+    return [RunSpec(name, s, tuple(sets) + reference_sets(case, s), "default", "default",
+                    (("scale", 1.0),)) for s in SOLVERS]
 
 
 def coarse_specs(name: str, sets=()) -> list[RunSpec]:
     case = load_case(name, list(sets))
     f = case.resolved["compare"]["coarse_factor"]
-    return [RunSpec(name, s, tuple(sets) + resolution_sets(case, s, f), "coarse", "coarse",
-                    (("scale", f),)) for s in SOLVERS]
+    return [RunSpec(name, s, tuple(sets) + reference_sets(case, s) + resolution_sets(case, s, f),
+                    "coarse", "coarse", (("scale", f),)) for s in SOLVERS]
 
 
 def ladder_specs(name: str, sets=()) -> list[RunSpec]:
@@ -37,7 +48,8 @@ def ladder_specs(name: str, sets=()) -> list[RunSpec]:
             label = "default" if f == 1.0 else f"ladder{f:g}"
             study = "default" if f == 1.0 else "ladder"
             extra = () if f == 1.0 else resolution_sets(case, s, f)
-            specs.append(RunSpec(name, s, tuple(sets) + extra, label, study, (("scale", f),)))
+            specs.append(RunSpec(name, s, tuple(sets) + reference_sets(case, s) + extra, label,
+                                 study, (("scale", f),)))
     return specs
 
 
@@ -103,7 +115,8 @@ def stability_specs(name: str, sets=()) -> list[RunSpec]:
         for s in variant.solvers:
             # very_coarse sets its own resolution; the others run at the coarse rung
             res = () if variant.name == "very_coarse" else resolution_sets(case, s, f)
-            specs.append(RunSpec(name, s, tuple(sets) + res + extra, f"stab_{variant.name}",
+            specs.append(RunSpec(name, s, tuple(sets) + reference_sets(case, s) + res + extra,
+                                 f"stab_{variant.name}",
                                  "stability", (("scale", f), ("variant", variant.name))))
     return specs
 
