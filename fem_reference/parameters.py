@@ -47,11 +47,25 @@ PARAMETERS = [
              "element size", min=0.0, min_exclusive=True),
     dict(name="min_angle", kind="float", default=5.0, unit="deg",
          doc="element quality threshold: the run fails (PhysicalFailure) when an element's "
-             "smallest interior angle drops below it (the remeshing issue acts on it)",
+             "smallest interior angle drops below it and no remesh is left (max_remeshes)",
          min=0.0, max=60.0),
     dict(name="min_jacobian_ratio", kind="float", default=0.05, unit="",
          doc="element quality threshold: the run fails when min/mean of J over an element's "
-             "quadrature points drops below it (a curved P2 element folding)", min=0.0, max=1.0),
+             "quadrature points drops below it (a curved P2 element folding) and no remesh "
+             "is left", min=0.0, max=1.0),
+    dict(name="max_remeshes", kind="int", default=20, unit="",
+         doc="remeshes allowed in a run (0 = never remesh: a distorted mesh or a Newton "
+             "stall after the last cutback fails the run)", min=0, max=1000),
+    dict(name="remesh_min_angle", kind="float", default=10.0, unit="deg",
+         doc="remesh when an element's smallest interior angle (of its vertex triangle) "
+             "drops below this (must be >= min_angle)", min=0.0, max=60.0),
+    dict(name="remesh_min_jacobian_ratio", kind="float", default=0.3, unit="",
+         doc="remesh when min/mean of J over an element's quadrature points (relative to "
+             "the last mesh) drops below this (must be >= min_jacobian_ratio)",
+         min=0.0, max=1.0),
+    dict(name="remesh_at", kind="float", default=0.0, unit="",
+         doc="also remesh once at this reduction whatever the mesh quality (0 = never; checks "
+             "what a remesh alone changes)", min=0.0, max=1.0),
     dict(name="gauge", kind="bool", default=True, unit="",
          doc="hold the mean horizontal translation and mean rotation of the workpiece at zero "
              "(they are free between frictionless dies)"),

@@ -1,0 +1,351 @@
+"""Remeshing of the deformed workpiece (issue 6): outline, new mesh, state transfer.
+
+The solver is total Lagrangian from the last meshed configuration. A remesh takes the current
+(deformed) configuration as the new reference: the outline of the deformed P2 mesh (vertices,
+mid-side nodes and points in between, so curved edges stay curved) is meshed again with gmsh
+(meshing.py) at the case's size function, the new displacement is zero (F = I), and the state
+at the old quadrature points is moved to the new ones: recovered to the old nodes (element
+least-squares fits averaged at the nodes, Model.nodal_average) and evaluated at the new
+quadrature points with scikit-fem's probe construction (the old deformed mesh's isoparametric
+map inverted at each point), clamped into the nearest old element for points just outside
+the old mesh (nearest-point fallback: the new outline differs from the old one by a small
+fraction of the element size).
+
+Stress after a remesh. The model computes sigma = tau(be) / J_bar with J_bar the volume ratio
+to its reference mesh; the Hencky return keeps det be = J_bar^2, so with the original mesh
+sqrt(det be) is the volume ratio to the stress-free body. After a remesh the volume ratio to
+the original body is j0 * J_bar (j0 = sqrt(det be) at the remesh, per quadrature point). The
+new model's quadrature weights are therefore the original-body volumes dV / j0: with them
+int (J / J_bar) tau F^-T : Grad du dV / j0 = int sigma : grad du dv exactly, and the stored
+energy and dissipation (per original volume, like tau) keep their meaning. The true current
+area is then sum(basis.dx * J) (current_area below), not Model.area.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from .meshing import mesh_outline
+
+# boundary points sampled on each quadratic edge (the end point belongs to the next edge)
+EDGE_SAMPLES = 8
+
+
+def outline(model, u=None) -> np.ndarray:
+    """The deformed boundary as one CCW polygon: each P2 boundary edge sampled at
+    EDGE_SAMPLES points along its quadratic curve (end nodes and mid-side node included).
+
+    Raises RuntimeError when the boundary is not one closed loop (a body torn in two)."""
+    from .model import _edge_shape
+
+    x = model.positions(u)
+    edges = model.boundary_edges  # oriented with the body on the left: a CCW traversal
+    after = {int(e[0]): k for k, e in enumerate(edges)}
+    order, k = [], 0
+    for _ in range(len(edges)):
+        order.append(k)
+        k = after.get(int(edges[k, 2]))
+        if k is None:
+            raise RuntimeError("remesh: the deformed boundary is not a closed chain of edges")
+        if k == 0:
+            break
+    if len(order) != len(edges):
+        raise RuntimeError(f"remesh: the boundary has several loops ({len(order)} of "
+                           f"{len(edges)} edges in the first)")
+    xi = np.arange(EDGE_SAMPLES) / EDGE_SAMPLES
+    N, _ = _edge_shape(xi)
+    pts = np.einsum("qa,bak->bqk", N, x[edges[order]])
+    return pts.reshape(-1, 2)
+
+
+def polygon_area(poly: np.ndarray) -> float:
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def current_area(model, u=None) -> float:
+    """Current area of the body: sum of the true reference weights times J."""
+    F = model.deformation_gradient(model.u if u is None else u)
+    J = F[..., 0, 0] * F[..., 1, 1] - F[..., 0, 1] * F[..., 1, 0]
+    return float((model.basis.dx * J).sum())
+
+
+def p2_shape(xi):
+    """P2 triangle shape functions and reference gradients at (n, 2) reference points, in
+    scikit-fem's ElementTriP2 order (vertices, then mid-sides 01, 12, 02)."""
+    r, s = xi[:, 0], xi[:, 1]
+    t = 1 - r - s
+    N = np.column_stack([t * (2 * t - 1), r * (2 * r - 1), s * (2 * s - 1), 4 * r * t,
+                         4 * r * s, 4 * s * t])
+    dr = np.column_stack([1 - 4 * t, 4 * r - 1, 0 * r, 4 * (t - r), 4 * s, -4 * s])
+    ds = np.column_stack([1 - 4 * t, 0 * r, 4 * s - 1, -4 * r, 4 * r, 4 * (t - s)])
+    return N, np.stack([dr, ds], axis=-1)
+
+
+def inverse_map(xe: np.ndarray, points: np.ndarray, iterations: int = 25):
+    """Reference coordinates (n, 2) of points (n, 2) in curved P2 elements with node
+    positions xe (n, 6, 2), by Newton on the isoparametric map (no clipping: a point
+    outside keeps its outside coordinates; NaN where the map is singular there)."""
+    xi = np.full((len(points), 2), 1.0 / 3.0)
+    with np.errstate(all="ignore"):
+        for _ in range(iterations):
+            N, dN = p2_shape(xi)
+            r = points - np.einsum("na,nak->nk", N, xe)
+            jac = np.einsum("nak,nal->nkl", xe, dN)  # dx_k / dxi_l
+            det = jac[:, 0, 0] * jac[:, 1, 1] - jac[:, 0, 1] * jac[:, 1, 0]
+            step = np.column_stack([jac[:, 1, 1] * r[:, 0] - jac[:, 0, 1] * r[:, 1],
+                                    jac[:, 0, 0] * r[:, 1] - jac[:, 1, 0] * r[:, 0]]) / det[:, None]
+            xi = xi + step
+            if np.all(np.abs(step) < 1e-13) or not np.all(np.isfinite(step)):
+                break
+    return xi
+
+
+def probes(x_nodes: np.ndarray, enodes: np.ndarray, t: np.ndarray, points: np.ndarray,
+           boundary_edges: np.ndarray | None = None, candidates: int = 64):
+    """Sparse (n, N) matrix evaluating a P2 nodal field at points (n, 2) of a curved P2
+    mesh (node positions x_nodes (N, 2), element nodes enodes (E, 6), vertex triangles t).
+
+    What scikit-fem's Basis.probes does (invert the isoparametric map in the element that
+    holds the point, evaluate the element's basis there), with two changes it needs here:
+    the element search is limited to the `candidates` nearest element centroids, tried in
+    order until one holds the point (probes
+    falls back to all elements for the whole batch once a point is outside, an n x E array,
+    and its MappingIsoparametric.invF raises when Newton does not converge in an element far
+    from the point), and a nearest-point fallback: a point outside the mesh is evaluated at
+    the nearest point of the boundary curve (boundary_edges (B, 3), sampled finely along each
+    quadratic edge), or, without boundary_edges, at its reference coordinates clamped into
+    the candidate it lies closest to. Returns (matrix, outside mask)."""
+    pts = np.asarray(points, float)
+    cells, ref, outside = _locate(x_nodes, enodes, t, pts, candidates)
+    if outside.any() and boundary_edges is not None:
+        moved = nearest_on_boundary(x_nodes, boundary_edges, pts[outside])
+        c2, r2, _ = _locate(x_nodes, enodes, t, moved, candidates)
+        cells[outside], ref[outside] = c2, r2
+    ref = _clamp_to_triangle(ref)
+    N, _ = p2_shape(ref)
+    cols = enodes[cells]  # (n, 6)
+    rows = np.broadcast_to(np.arange(len(pts))[:, None], cols.shape)
+    matrix = sp.coo_matrix((N.ravel(), (rows.ravel(), cols.ravel())),
+                           shape=(len(pts), len(x_nodes))).tocsr()
+    return matrix, outside
+
+
+def nearest_on_boundary(x_nodes, boundary_edges, points, samples: int = 16):
+    """The nearest point of the P2 boundary curve (each edge as `samples` chords) to each
+    point."""
+    from .model import _edge_shape
+
+    N, _ = _edge_shape(np.linspace(0.0, 1.0, samples + 1))
+    curve = np.einsum("qa,bak->bqk", N, x_nodes[boundary_edges])  # (B, samples + 1, 2)
+    p0 = curve[:, :-1].reshape(-1, 2)
+    seg = curve[:, 1:].reshape(-1, 2) - p0
+    l2 = np.maximum((seg * seg).sum(1), 1e-300)
+    out = np.empty_like(points)
+    for i, x in enumerate(points):  # only the few points outside the old mesh
+        s = np.clip(((x - p0) * seg).sum(1) / l2, 0.0, 1.0)
+        foot = p0 + s[:, None] * seg
+        out[i] = foot[np.argmin(((foot - x) ** 2).sum(1))]
+    return out
+
+
+def _locate(x_nodes, enodes, t, pts, candidates):
+    """(element, reference coordinates, outside mask) of points: among the `candidates`
+    nearest element centroids, the first element holding the point, else the one its
+    reference coordinates leave by the least. (Elements of a mesh stretched 2-3 x lie far
+    from their centroids' nearest neighbours: 8 candidates missed 1.5 % of the points of
+    the 4 mm disk at 58 %.)"""
+    from scipy.spatial import cKDTree
+
+    n = len(pts)
+    centroids = x_nodes[t].mean(axis=1)
+    k = min(candidates, len(t))
+    _, cand = cKDTree(centroids).query(pts, k)
+    cand = cand.reshape(n, k)
+    best = np.full(n, np.inf)
+    cells = cand[:, 0].copy()
+    ref = np.zeros((n, 2))
+    todo = np.arange(n)
+    for j in range(k):
+        xi = inverse_map(x_nodes[enodes[cand[todo, j]]], pts[todo])
+        out = np.max([-xi[:, 0], -xi[:, 1], xi[:, 0] + xi[:, 1] - 1, np.zeros(len(todo))],
+                     axis=0)
+        out = np.where(np.isfinite(out), out, np.inf)
+        take = out < best[todo]
+        hit = todo[take]
+        best[hit], cells[hit], ref[hit] = out[take], cand[hit, j], xi[take]
+        todo = todo[best[todo] > 1e-12]
+        if len(todo) == 0:
+            break
+    return cells, ref, best > 1e-9
+
+
+def _clamp_to_triangle(ref):
+    """Reference coordinates (n, 2) moved into the unit triangle (r, s >= 0, r + s <= 1)."""
+    ref = np.where(np.isfinite(ref), ref, 1.0 / 3.0)
+    r, s = np.maximum(ref[:, 0], 0.0), np.maximum(ref[:, 1], 0.0)
+    over = r + s > 1.0
+    total = np.where(over, r + s, 1.0)
+    return np.column_stack([np.where(over, r / total, r), np.where(over, s / total, s)])
+
+
+def transfer_matrix(old_model, new_model):
+    """Probe matrix from the old model's nodes to the new model's quadrature points (in the
+    old deformed configuration = the new reference), and the outside mask."""
+    xq = np.asarray(new_model.basis.global_coordinates()).reshape(2, -1).T  # (E' Q', 2)
+    return probes(old_model.positions(), old_model.enodes, old_model.mesh.t.T, xq,
+                  old_model.boundary_edges)
+
+
+def l2_projection(model, values):
+    """Quadrature-point values (E, Q, ...) to nodal values of the continuous P2 field
+    closest to them in L2 over the mesh (its consistent mass matrix, one factorisation for
+    every component)."""
+    import scipy.sparse.linalg as spla
+
+    b = model.basis
+    N = np.stack([np.asarray(b.basis[a][0]) for a in range(6)], axis=-1)  # (E, Q, 6)
+    dx = b.dx
+    me = np.einsum("eq,eqa,eqb->eab", dx, N, N)
+    rows = np.repeat(model.enodes, 6, axis=1).ravel()
+    cols = np.tile(model.enodes, (1, 6)).ravel()
+    M = sp.csc_matrix((me.ravel(), (rows, cols)), shape=(model.nn, model.nn))
+    v = np.asarray(values, float)
+    flat = v.reshape(model.ne, model.nq, -1)
+    rhs = np.zeros((model.nn, flat.shape[-1]))
+    np.add.at(rhs, model.enodes, np.einsum("eq,eqa,eqc->eac", dx, N, flat))
+    return spla.splu(M).solve(rhs).reshape((model.nn,) + v.shape[2:])
+
+
+RECOVERY = "l2"  # "l2" (L2 projection) or "average" (element fits averaged at the nodes)
+
+
+def recover(model, values, method=None):
+    """Quadrature-point values to the model's nodes, by `method` (default RECOVERY)."""
+    method = method or RECOVERY
+    if method == "l2":
+        return l2_projection(model, values)
+    return model.nodal_average(values)
+
+
+def transfer_fields(old_model, new_model, fields: dict, matrix=None, method=None) -> dict:
+    """Quadrature-point arrays (E, Q, ...) of the old model -> (E', Q', ...) of the new one:
+    recovery to the old nodes (recover), then the probe matrix."""
+    if matrix is None:
+        matrix, _ = transfer_matrix(old_model, new_model)
+    out = {}
+    for name, value in fields.items():
+        value = np.asarray(value, float)
+        nodal = recover(old_model, value, method).reshape(old_model.nn, -1)
+        out[name] = (matrix @ nodal).reshape((new_model.ne, new_model.nq) + value.shape[2:])
+    return out
+
+
+def elastic_log_strain(be):
+    """Elastic Hencky strain 1/2 ln be, (..., 4) = (xx, yy, xy, zz)."""
+    from .material import log_sym2
+
+    exx, eyy, exy = log_sym2(be[..., 0], be[..., 1], be[..., 2])
+    return 0.5 * np.stack([exx, eyy, exy, np.log(be[..., 3])], axis=-1)
+
+
+def elastic_left_cauchy_green(eps):
+    """be = exp(2 eps) for (..., 4) = (xx, yy, xy, zz); positive definite for any eps."""
+    from .material import exp_sym2
+
+    bxx, byy, bxy = exp_sym2(2 * eps[..., 0], 2 * eps[..., 1], 2 * eps[..., 2])
+    return np.stack([bxx, byy, bxy, np.exp(2 * eps[..., 3])], axis=-1)
+
+
+def _deviator(eps):
+    vol = eps[..., 0] + eps[..., 1] + eps[..., 3]
+    dev = eps.copy()
+    dev[..., [0, 1, 3]] -= vol[..., None] / 3.0
+    return vol, dev
+
+
+def _mises_of_strain(material, dev):
+    from .material import elastic_moduli
+
+    shear, _ = elastic_moduli(material)
+    return np.sqrt(6.0 * shear**2 * (dev[..., 0] ** 2 + dev[..., 1] ** 2 + dev[..., 3] ** 2
+                                     + 2.0 * dev[..., 2] ** 2))
+
+
+def transfer_state(old_model, new_model, method=None, restore_yield=True):
+    """Move the committed state of old_model onto new_model (whose reference is old_model's
+    current configuration). Returns (j0, share of new points outside the old mesh).
+
+    Carried: the elastic log strain 1/2 ln be (linear in the Kirchhoff stress, so this moves
+    the stress; exp of any recovered strain is a valid be), eqps (clipped at 0), and the
+    yield ratio q / sigma_y. Recovery averages tensors of differing directions, which
+    shrinks the deviatoric stress where the field varies fast: a plastic zone comes out
+    inside the yield surface and unloads elastically (the force drops). With restore_yield
+    the deviatoric strain is rescaled to the carried yield ratio times sigma_y(eqps) at each
+    new point (direction and pressure as recovered)."""
+    from .material import elastic_moduli, yield_stress
+    from .model import State
+
+    matrix, outside = transfer_matrix(old_model, new_model)
+    s = old_model.state
+    material = old_model.material
+    eps = elastic_log_strain(s.be)
+    fields = dict(eps=eps, eqps=s.eqps)
+    restore_yield = restore_yield and old_model.plastic
+    if restore_yield:
+        _, dev = _deviator(eps)
+        fields["ratio"] = np.minimum(_mises_of_strain(material, dev)
+                                     / yield_stress(material, s.eqps)[0], 1.0)
+    moved = transfer_fields(old_model, new_model, fields, matrix, method)
+    eps, eqps = moved["eps"], np.maximum(moved["eqps"], 0.0)
+    vol, dev = _deviator(eps)
+    if restore_yield:
+        q = _mises_of_strain(material, dev)
+        target = np.clip(moved["ratio"], 0.0, 1.0) * yield_stress(material, eqps)[0]
+        scale = np.where(q > 0, target / np.where(q > 0, q, 1.0), 1.0)
+        dev = dev * scale[..., None]
+        eps = dev.copy()
+        eps[..., [0, 1, 3]] += vol[..., None] / 3.0
+    state = State.initial(new_model.ne, new_model.nq)
+    state.be = elastic_left_cauchy_green(eps)
+    state.eqps = eqps
+    # Kirchhoff stress of the new state, for output until the re-equilibration commits
+    shear, bulk = elastic_moduli(material)
+    state.tau = 2.0 * shear * dev
+    state.tau[..., [0, 1, 3]] += (bulk * vol)[..., None]
+    new_model.state = state
+    j0 = np.exp(vol)  # sqrt(det be)
+    # original-body volumes as quadrature weights (see the module docstring)
+    new_model.w = new_model.basis.dx / j0
+    new_model.volume = new_model.w.sum(1)
+    return j0, float(outside.mean())
+
+
+def transfer_contact(old_model, new_model) -> None:
+    """Friction state of each new contact point from the nearest old one: the committed
+    tangential traction (force / reference length) and the die it touched; the committed die
+    positions as they were."""
+    from scipy.spatial import cKDTree
+
+    old, new = old_model.contact, new_model.contact
+    if old is None or new is None:
+        return
+    for name, d in old.die_disp.items():
+        new.die_disp[name] = np.array(d, float)
+    xo = old.points(old_model.positions())
+    xn = new.points(new_model.positions())
+    _, j = cKDTree(xo).query(xn)
+    new.ft = old.ft[j] / old.weights[j] * new.weights
+    new.die_of = old.die_of[j].copy()
+
+
+def remesh_mesh(model, size):
+    """A new P2 mesh of model's deformed outline, and the relative area change against the
+    deformed old mesh."""
+    mesh = mesh_outline(outline(model), size)
+    from skfem import Basis, ElementTriP2
+
+    new_area = float(Basis(mesh, ElementTriP2(), intorder=4).dx.sum())
+    old_area = current_area(model)
+    return mesh, (new_area - old_area) / old_area

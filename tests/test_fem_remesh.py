@@ -1,0 +1,178 @@
+"""FEM remeshing (issue 6): state transfer between unrelated meshes, forced remesh of the
+homogeneous compression against the unremeshed run and the exact path, checkpoint/resume
+after a remesh, the disk to 70 % and the shipped forging case to 70 %."""
+
+import sys
+from pathlib import Path
+
+import meshio
+import numpy as np
+import pytest
+
+import fem_reference
+from fem_reference import remesh
+from fem_reference.meshing import mesh_outline
+from fem_reference.model import Model
+from fem_reference.problems import arc, perfectly_plastic
+from verification.case import load_case
+from verification.rundir import RunWriter
+
+sys.path.insert(0, str(Path(__file__).parent))
+from exact import homogeneous_compression  # noqa: E402
+
+
+def run_case(directory, name, overrides=(), writer_kw=None):
+    case = load_case(name, list(overrides))
+    problem = case.problem()
+    writer = RunWriter(directory, "fem", case.resolved_toml(), quiet=True, **(writer_kw or {}))
+    extras = fem_reference.run(problem, writer)
+    writer.finish("completed", extra=extras)
+    return problem, writer, extras
+
+
+# ------------------------------------------------------------------------- state transfer
+def smooth(x):
+    return np.sin(300 * x[..., 0]) * np.cos(200 * x[..., 1]) + 100 * x[..., 0]
+
+
+def disk_model(h, algorithm):
+    circle = arc((0.0, 0.0), 0.01, 0.0, 2 * np.pi, 400)[:-1]
+    mesh = mesh_outline(circle, lambda p: np.full(len(np.atleast_2d(p)), h), algorithm)
+    return Model(mesh, perfectly_plastic())
+
+
+@pytest.mark.parametrize("method, order", [("l2", 3.0), ("average", 2.0)])
+def test_transfer_of_a_smooth_field_converges_at_the_expected_order(method, order):
+    """A smooth field given at the quadrature points of one disk mesh (Delaunay, size h) is
+    moved to the quadrature points of an unrelated one (frontal, size 0.77 h): recovered to
+    the old nodes, then interpolated (P2) at the new points. The L2 error against the field
+    itself falls at the recovery's order: h^3 for the L2 projection onto P2 (the default),
+    h^2 for the element linear fits averaged at the nodes (exact for linear fields only);
+    fitted over h = 2, 1, 0.5 mm, within 0.2 of it. On the finest pair the error is under
+    0.1 % of the field's range (about 4)."""
+    hs, errors = [2e-3, 1e-3, 5e-4], []
+    for h in hs:
+        old, new = disk_model(h, 6), disk_model(0.77 * h, 5)
+        xo = np.moveaxis(np.asarray(old.basis.global_coordinates()), 0, -1)
+        xn = np.moveaxis(np.asarray(new.basis.global_coordinates()), 0, -1)
+        moved = remesh.transfer_fields(old, new, {"f": smooth(xo)}, method=method)["f"]
+        w = new.basis.dx
+        errors.append(float(np.sqrt((w * (moved - smooth(xn)) ** 2).sum() / w.sum())))
+    rate = np.polyfit(np.log(hs), np.log(errors), 1)[0]
+    assert rate == pytest.approx(order, abs=0.2), (rate, errors)
+    assert errors[-1] < 1e-3 * 4.0
+
+
+def test_linear_field_transfers_exactly_and_outside_points_fall_back():
+    """On straight-sided elements (a square; the recovery fits in reference coordinates, so
+    curved boundary elements are not exact for it) a linear field is reproduced to
+    round-off at every new quadrature point, none of which is outside the old mesh; a point
+    0.5 mm outside gets the value at the nearest point of the old boundary (reference
+    coordinates clamped into its nearest element)."""
+    square = np.array([[0.0, 0.0], [0.02, 0.0], [0.02, 0.02], [0.0, 0.02]])
+
+    def model(h, algorithm):
+        size = lambda p: np.full(len(np.atleast_2d(p)), h)  # noqa: E731
+        return Model(mesh_outline(square, size, algorithm), perfectly_plastic())
+
+    old, new = model(2e-3, 6), model(1.5e-3, 5)
+    lin = lambda x: 3.0 + 200.0 * x[..., 0] - 50.0 * x[..., 1]  # noqa: E731
+    xo = np.moveaxis(np.asarray(old.basis.global_coordinates()), 0, -1)
+    xn = np.moveaxis(np.asarray(new.basis.global_coordinates()), 0, -1)
+    matrix, outside = remesh.transfer_matrix(old, new)
+    moved = remesh.transfer_fields(old, new, {"f": lin(xo)}, matrix)["f"]  # L2 projection
+    assert not outside.any()
+    assert np.abs(moved - lin(xn)).max() < 1e-10
+    far = np.array([[0.0205, 0.013]])
+    M, outside = remesh.probes(old.positions(), old.enodes, old.mesh.t.T, far,
+                               old.boundary_edges)
+    assert outside[0]
+    assert (M @ lin(old.X))[0] == pytest.approx(lin(np.array([0.02, 0.013])), abs=1e-9)
+
+
+def test_outline_of_the_deformed_mesh_is_closed_and_keeps_the_area():
+    """The outline (each P2 boundary edge sampled at 8 points) of a 2 mm mesh of a 10 mm
+    disk encloses the mesh's area to 1e-4 (the chords of the curved edges lose ~3e-5),
+    counter-clockwise."""
+    model = disk_model(2e-3, 6)
+    poly = remesh.outline(model)
+    assert remesh.polygon_area(poly) == pytest.approx(remesh.current_area(model), rel=1e-4)
+    assert remesh.polygon_area(poly) > 0
+
+
+# ------------------------------------------------------------ homogeneous compression
+def test_forced_remesh_of_the_homogeneous_compression(tmp_path):
+    """Frictionless compression to 50 %, remeshed at 25 % (fem.remesh_at): one remesh, area
+    change under 1e-6, force jump under 1e-4; at 50 % the force within 0.2 % of the
+    unremeshed run, and at every row after the remesh within 0.2 % of the exact path (eqps
+    within 0.5 %, area within 0.1 %); the corner marker (a material point, remapped) follows
+    the exact width to 0.1 %; the snapshots at 25 % and 50 % each on the mesh of their time;
+    energy_error under 2 % from the first row (power-law die work)."""
+    problem, plain, _ = run_case(tmp_path / "plain", "homogeneous_compression")
+    _, writer, extras = run_case(tmp_path / "remeshed", "homogeneous_compression",
+                                 ["fem.remesh_at=0.25"])
+    assert extras["remeshes"] == 1 and len(extras["remesh_log"]) == 1
+    log = extras["remesh_log"][0]
+    assert log["reduction"] == pytest.approx(0.25)
+    assert abs(log["area_change"]) < 1e-6
+    assert abs(log["force_jump"]) < 1e-4
+    assert extras["n_elements"] == log["elements_new"] != log["elements_old"]
+    assert writer.rows[-1]["reduction"] == pytest.approx(0.5)
+    assert writer.rows[-1]["force"] == pytest.approx(plain.rows[-1]["force"], rel=2e-3)
+    rows = [r for r in writer.rows if r["reduction"] > 0.25 + 1e-9]
+    assert all(r["remeshes"] == 1 for r in rows)
+    load = problem["loading"]
+    r = np.array([row["reduction"] for row in rows])
+    ex = homogeneous_compression(problem["workpiece"]["material"], load["h0"], load["width0"], r)
+    force = np.array([row["force"] for row in rows])
+    eqps = np.array([row["eqps_max"] for row in rows])
+    area = np.array([row["area"] for row in rows])
+    assert np.abs(force / ex["force"] - 1).max() <= 2e-3
+    assert np.abs(eqps / ex["eqps"] - 1).max() <= 5e-3
+    assert np.abs(area / (ex["width"] * load["h0"] * (1 - r)) - 1).max() <= 1e-3
+    corner = writer.marker_rows[-3]  # marker 0 = (w0/2, h0/2) at the final row
+    assert corner[3] == pytest.approx(ex["width"][-1] / 2, rel=1e-3)
+    assert corner[4] == pytest.approx(load["h0"] * 0.25, rel=1e-3)
+    cells = {}
+    for red, name, _ in writer.snapshots:
+        cells[red] = len(meshio.read(tmp_path / "remeshed" / "fields" / name).cells[0].data)
+    assert cells[0.25] == log["elements_old"] and cells[0.5] == log["elements_new"]
+    assert max(abs(row["energy_error"]) for row in writer.rows[1:]) < 0.02
+
+
+def test_resume_after_a_remesh_equals_the_uninterrupted_run(tmp_path):
+    """Homogeneous compression (4 mm mesh) remeshed at 20 %, a checkpoint after every
+    increment, interrupted two rows after the remesh and resumed: the history equals the
+    uninterrupted run's row for row (the checkpoint holds the new mesh, its weights, the
+    markers' reference positions and the remesh log)."""
+    over = ["fem.mesh_size=4e-3", "fem.remesh_at=0.2", "loading.reduction=0.4",
+            "loading.snapshots=[0.4]"]
+    _, whole, extras = run_case(tmp_path / "whole", "homogeneous_compression", over)
+    assert extras["remeshes"] == 1
+
+    class Stop(Exception):
+        pass
+
+    case = load_case("homogeneous_compression", over)
+    writer = RunWriter(tmp_path / "cut", "fem", case.resolved_toml(), quiet=True,
+                       checkpoint_interval_s=0.0)
+    history = writer.history
+
+    def interrupt(row):
+        history(row)
+        if row["reduction"] > 0.2 and row["remeshes"] == 1 and sum(
+                r["reduction"] > 0.2 for r in writer.rows) >= 3:
+            raise Stop
+
+    writer.history = interrupt
+    with pytest.raises(Stop):
+        fem_reference.run(case.problem(), writer)
+    resumed = RunWriter(tmp_path / "cut", "fem", case.resolved_toml(), quiet=True, resume=True)
+    extras2 = fem_reference.run(case.problem(), resumed)
+    assert extras2["remeshes"] == 1
+    for a, b in zip(extras2["remesh_log"], extras["remesh_log"], strict=True):
+        assert {k: v for k, v in a.items() if k != "wall_s"} == {
+            k: v for k, v in b.items() if k != "wall_s"}
+    assert len(resumed.rows) == len(whole.rows)
+    for a, b in zip(resumed.rows, whole.rows, strict=True):
+        assert a == b
