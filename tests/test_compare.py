@@ -38,13 +38,10 @@ def test_coarse_runs_complete(coarse):
         assert results[spec]["status"] == "completed", (spec, results[spec].get("reason"))
 
 
-# Checks that fail today, each a measured shortfall of the SPH solver reported in the
-# closing notes. Strict: once one passes, this test fails, so the entry gets removed.
-KNOWN_SHORTFALLS = {
-    ("homogeneous_compression", "[coarse] bulge SPH - FEM"):
-        "SPH side faces barrel under frictionless compression (mid-side marker moves out "
-        "further than the corner), 4.7 % of h0 at 10 particles across",
-}
+# Checks that fail today (verification/shortfalls.toml, shown in the report): strict, so
+# once one passes, test_known_shortfalls fails and the entry gets removed.
+KNOWN_SHORTFALLS = {key: reason for key, reason in report.known_shortfalls().items()
+                    if key[0] in COARSE_CASES and key[1].startswith("[coarse]")}
 
 
 @pytest.mark.parametrize("case", COARSE_CASES)

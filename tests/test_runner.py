@@ -52,3 +52,24 @@ def test_report_names_dies_the_solvers_model_differently():
     fem = dict(dies=[dict(name="upper", model="rigid"), dict(name="lower", model="rigid")])
     assert "upper" in die_model_note(sph, fem) and "lower" not in die_model_note(sph, fem)
     assert die_model_note(fem, fem) == ""
+
+
+def test_failing_checks_say_whether_they_are_known_shortfalls(monkeypatch):
+    from verification import report
+
+    monkeypatch.setattr(report, "known_shortfalls",
+                        lambda: {("disk", "[coarse] force"): "the plate contact is stiff"})
+    known = report.Check("disk", "[coarse] force", "max_abs relative", 0.1, 0.2)
+    unknown = report.Check("disk", "[coarse] bulge", "max_abs / h0", 0.04, 0.05, "detail")
+    fine = report.Check("disk", "[coarse] eqps", "rel_l2", 0.3, 0.1)
+    report.explain_failures([known, unknown, fine])
+    assert known.note == "known shortfall: the plate contact is stiff"
+    assert unknown.note == "NOT a known shortfall; detail"
+    assert fine.note == ""
+
+
+def test_shortfalls_file_reads():
+    from verification import report
+
+    for (case, check), reason in report.known_shortfalls().items():
+        assert case and check.startswith("[") and reason

@@ -48,6 +48,28 @@ class StaleRunError(RuntimeError):
     pass
 
 
+SHORTFALLS_FILE = Path(__file__).with_name("shortfalls.toml")
+
+
+def known_shortfalls() -> dict[tuple[str, str], str]:
+    """(case, check name) -> why it fails, from verification/shortfalls.toml."""
+    import tomllib
+
+    data = tomllib.loads(SHORTFALLS_FILE.read_text())
+    return {(e["case"], e["check"]): e["reason"] for e in data.get("shortfall", [])}
+
+
+def explain_failures(checks) -> None:
+    """A failing check that is a known shortfall says why; one that is not says so too."""
+    known = known_shortfalls()
+    for c in checks:
+        if c.passed:
+            continue
+        reason = known.get((c.case, c.name))
+        prefix = f"known shortfall: {reason}" if reason else "NOT a known shortfall"
+        c.note = f"{prefix}; {c.note}" if c.note else prefix
+
+
 def load_index(root: Path) -> list[dict]:
     path = Path(root) / INDEX
     if not path.exists():
@@ -114,6 +136,7 @@ def build(root: Path, reports: Path, allow_stale: bool = False,
                 compare_pair(report, pair, study, out)
         ladder_section(report, entries, case, out)
         stability_section(report, entries, case)
+        explain_failures(report.checks)
         write_case_html(report, out)
         all_checks += report.checks
         case_reports.append(report)
