@@ -26,7 +26,9 @@ class RigidContact:
         self.N, dN = _edge_shape(xi)  # (3 points, 3 nodes)
         jac = np.hypot(*np.einsum("qa,bak->kbq", dN, X[self.edges]))
         self.weights = (jac * wq[None]).ravel()  # (B * 3,) reference length of each point
-        self.nodes = np.arange(len(self.weights))  # contact points
+        # the mesh node nearest each contact point (Gauss points 0, 1, 2 of an edge lie
+        # nearest its end 0, middle and end 1 nodes): what a diagnosis names
+        self.nodes = self.edges.reshape(-1).copy()
         self.dies = [dict(name=d["name"], side=d["side"],
                           surface=np.asarray(d["surface"], float)) for d in dies]
         self.mu = float(friction)
@@ -39,8 +41,8 @@ class RigidContact:
         self.die_disp = {d["name"]: np.zeros(2) for d in self.dies}
 
     def gaps(self, x, die_disp):
-        """Signed gap, normal, tangent and die index of every contact node (nearest die)."""
-        n = len(self.nodes)
+        """Signed gap, normal, tangent and die index of each point x (nearest die)."""
+        n = len(x)
         best = np.full(n, np.inf)
         gap = np.full(n, np.inf)
         normal = np.zeros((n, 2))
