@@ -416,7 +416,8 @@ def run(problem: dict, writer) -> dict:
         old = model
         loads = load_at(r)
         last = writer.rows[-1]
-        mesh_new, darea = remesh.remesh_mesh(old, remesh_size(problem, loads.die_displacement))
+        mesh_new, darea = remesh.remesh_mesh(old, remesh_size(problem, loads.die_displacement),
+                                             problem["dies"], loads.die_displacement)
         new = build_model(problem, mesh_new)
         j0_new, outside = remesh.transfer_state(old, new)
         remesh.transfer_contact(old, new)
@@ -499,7 +500,7 @@ def run(problem: dict, writer) -> dict:
             state[f"die_force_{k}"] = acc["die_force"][k]
             state[f"die_disp_{k}"] = acc["die_disp"][k]
         if c is not None:
-            state.update(contact_ft=c.ft, contact_die_of=c.die_of)
+            state.update(contact_ft=c.ft, contact_die_of=c.die_of, contact_weights=c.weights)
             for k, v in c.die_disp.items():
                 state[f"contact_die_disp_{k}"] = v
         writer.save_checkpoint(state)
@@ -544,6 +545,7 @@ def run(problem: dict, writer) -> dict:
             acc["die_disp"][k] = np.array(state[f"die_disp_{k}"], float)
         c = model.contact
         if c is not None:
+            c.weights = np.array(state["contact_weights"], float)
             c.ft = np.array(state["contact_ft"], float)
             c.die_of = np.array(state["contact_die_of"], int)
             for k in c.die_disp:

@@ -219,6 +219,7 @@ def l2_projection(model, values):
 
 
 RECOVERY = "l2"  # "l2" (L2 projection) or "average" (element fits averaged at the nodes)
+MAX_YIELD_RESCALE = 1.5  # largest factor restore_yield applies to a recovered deviator
 
 
 def recover(model, values, method=None):
@@ -303,7 +304,10 @@ def transfer_state(old_model, new_model, method=None, restore_yield=True):
     if restore_yield:
         q = _mises_of_strain(material, dev)
         target = np.clip(moved["ratio"], 0.0, 1.0) * yield_stress(material, eqps)[0]
-        scale = np.where(q > 0, target / np.where(q > 0, q, 1.0), 1.0)
+        # only undo the shrinkage of averaging (bounded): where the recovered deviator nearly
+        # vanishes (directions cancelling) its direction means nothing to scale up
+        scale = np.clip(np.where(q > 0, target / np.where(q > 0, q, 1.0), 1.0), 0.0,
+                        MAX_YIELD_RESCALE)
         dev = dev * scale[..., None]
         eps = dev.copy()
         eps[..., [0, 1, 3]] += vol[..., None] / 3.0
@@ -322,10 +326,28 @@ def transfer_state(old_model, new_model, method=None, restore_yield=True):
     return j0, float(outside.mean())
 
 
+def contact_stretch(model) -> np.ndarray:
+    """Reference length / current length of the boundary at each contact point."""
+    from .model import _edge_shape, _gauss3
+
+    xi, _ = _gauss3()
+    _, dN = _edge_shape(xi)
+    edges = model.contact.edges
+    ref = np.hypot(*np.einsum("qa,bak->kbq", dN, model.X[edges]))
+    cur = np.hypot(*np.einsum("qa,bak->kbq", dN, model.positions()[edges]))
+    return (ref / cur).ravel()
+
+
 def transfer_contact(old_model, new_model) -> None:
-    """Friction state of each new contact point from the nearest old one: the committed
-    tangential traction (force / reference length) and the die it touched; the committed die
-    positions as they were."""
+    """Contact state of each new contact point from the nearest old one.
+
+    The penalty acts per unit reference length (RigidContact.weights); a remesh makes the
+    current length the reference, so a stretched contact face would come back stiffer by its
+    stretch (1.3-2.5 x under the dies at 50-70 %), its penetration and force out of balance
+    (relative residual ~0.75 on the 4 mm disk at 58 %). So the new weights carry the old
+    reference length per current length, and the penalty per current length is unchanged.
+    Also carried: the committed tangential traction (per unit weight), the die each point
+    touched and the committed die positions."""
     from scipy.spatial import cKDTree
 
     old, new = old_model.contact, new_model.contact
@@ -336,16 +358,68 @@ def transfer_contact(old_model, new_model) -> None:
     xo = old.points(old_model.positions())
     xn = new.points(new_model.positions())
     _, j = cKDTree(xo).query(xn)
+    new.weights = new.weights * contact_stretch(old_model)[j]
     new.ft = old.ft[j] / old.weights[j] * new.weights
     new.die_of = old.die_of[j].copy()
 
 
-def remesh_mesh(model, size):
-    """A new P2 mesh of model's deformed outline, and the relative area change against the
-    deformed old mesh."""
-    mesh = mesh_outline(outline(model), size)
+def clip_to_dies(points: np.ndarray, dies: list, die_disp: dict, model=None) -> np.ndarray:
+    """Outline points deeper inside a rigid die than any contact point of `model` on it moved
+    up to that deepest penetration (onto the surface without a model or contact).
+
+    Contact acts at the Gauss points of the boundary edges: between them and at the edge
+    ends, a P2 edge folding onto a die can dip into it by ~1 % of the element size (4e-5 m
+    on the 4 mm disk at 58 %, where the contact points penetrate by 1e-6 - 4e-6 m). A new
+    mesh of that outline puts contact points there: 10 x the penetration and a contact force
+    out of balance by a factor 2. Points no deeper than the contact points are left alone:
+    the die force is stiff in the penetration (1e-6 m over the 17 mm height of that disk is
+    4 % of its force; moving the corner of the compressed block by its 5e-7 m penetration
+    changed the force by 0.14 %)."""
+    x = np.array(points, float)
+    reference = None
+    if model is not None and model.contact is not None:
+        c = model.contact
+        xc = c.points(model.positions())
+        gap_c, _, _, which_c = c.gaps(xc, die_disp)
+        reference = (xc, np.minimum(gap_c, 0.0), which_c)
+    for k, die in enumerate(dies):
+        surf = np.asarray(die["surface"], float) + np.asarray(die_disp.get(die["name"],
+                                                                          (0.0, 0.0)))
+        p0, t = surf[:-1], np.diff(surf, axis=0)
+        length = np.hypot(*t.T)
+        that = t / length[:, None]
+        nrm = np.column_stack([that[:, 1], -that[:, 0]])  # out of an "above" die
+        if die["side"] == "below":
+            nrm = -nrm
+        rel = x[:, None, :] - p0[None]
+        s = np.clip((rel * t[None]).sum(-1) / length**2, 0.0, 1.0)
+        d = rel - s[..., None] * t[None]
+        j = (d * d).sum(-1).argmin(1)
+        i = np.arange(len(x))
+        inside = (x[:, 0] >= surf[0, 0]) & (x[:, 0] <= surf[-1, 0])
+        gap = (d[i, j] * nrm[j]).sum(1)
+        deep = np.flatnonzero(inside & (gap < 0.0))
+        if len(deep) == 0:
+            continue
+        allowed = 0.0
+        if reference is not None and np.any(reference[2] == k):
+            allowed = float(reference[1][reference[2] == k].min())
+        move = gap[deep] < allowed
+        deep = deep[move]
+        foot = p0[j[deep]] + s[deep, j[deep]][:, None] * t[j[deep]]
+        x[deep] = foot + allowed * nrm[j[deep]]
+    return x
+
+
+def remesh_mesh(model, size, dies=None, die_disp=None):
+    """A new P2 mesh of model's deformed outline (clipped to the dies when given), and the
+    relative area change against the deformed old mesh."""
     from skfem import Basis, ElementTriP2
 
+    poly = outline(model)
+    if dies:
+        poly = clip_to_dies(poly, dies, die_disp or {}, model)
+    mesh = mesh_outline(poly, size)
     new_area = float(Basis(mesh, ElementTriP2(), intorder=4).dx.sum())
     old_area = current_area(model)
     return mesh, (new_area - old_area) / old_area
