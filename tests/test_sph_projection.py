@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import pytest
 
+import sph
 from sph import kernels, passes, projection
 from tests.exact import homogeneous_compression
-from tests.test_sph_compression import run_case
 
 DX = 1e-3
 H = 1.5 * DX
@@ -80,21 +81,124 @@ def test_compressive_field_loses_its_divergence_inside():
     assert np.all(dv[free] == 0.0)
 
 
-@pytest.mark.slow
-def test_homogeneous_compression_with_the_projection(tmp_path):
-    """Frictionless compression to 50 % at 1 mm with the projection on (84 s): the PPE solve
-    converged on every step (relative residual <= 10 x the 1e-8 tolerance, none flagged), area
-    change under 0.5 % on every row (max-norm), force within 3 % of the exact path (rows past
-    1 %). (Measured area change -0.167 % with it and -0.166 % without: that is the elastic
-    volume change p/K of the pressure, 0.17 % at 50 %, which the projection of the plastic
-    flow is not meant to remove.)"""
-    problem, extras, h = run_case("homogeneous_compression",
-                                  ["sph.spacing=1e-3", "sph.volume_projection=true"], tmp_path)
-    assert extras["ppe_solves"] > 1000 and extras["ppe_not_converged"] == 0
-    assert extras["ppe_residual_max"] <= 1e-7
-    assert np.abs(h.area_change).max() < 0.005
-    rows = h[h.reduction >= 0.01]
+def outline_area_rate(x, v):
+    """d/dt of the area of the convex hull of the particle centres (the lattice's outline)
+    under the velocity v, by the shoelace formula on the hull moved by eps v."""
+    from scipy.spatial import ConvexHull
+
+    hull = ConvexHull(x).vertices
+
+    def area(p):
+        return 0.5 * np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1])
+
+    eps = 1e-9
+    return (area(x[hull] + eps * v[hull]) - area(x[hull])) / eps
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "the particles that bound the body lie in the P' = 0 layer (div r < 1.9, two rows) and "
+    "are not corrected, so the projection cannot change the outline's motion: the divergence "
+    "it removes from the unknowns (their sum V div -1.35e-3 -> -0.76e-3 m^2/s) reappears in "
+    "the layer (-0.45e-3 -> -1.26e-3); measured outline area rate -1.682e-3 m^2/s before and "
+    "after. Correcting every particle with P' = 0 only on the outermost row still leaves "
+    "-1.587e-3 (6 % less): the Shao-Lo Laplacian and the uncorrected SPH gradient do not "
+    "match at the truncated surface support"))
+def test_projection_reduces_the_outline_area_rate():
+    """The paper's claim (method.md §5): the projection keeps the workpiece area. For
+    v = -x (area rate -2 A0 in the continuum) one projection must at least halve the area
+    rate of the body's outline (convex hull of the centres, relative)."""
+    lat = Lattice(lambda x: -x)
+    (dv, its, res, nu), _ = lat.project()
+    before = outline_area_rate(lat.x, lat.v)
+    after = outline_area_rate(lat.x, lat.v + dv)
+    print(f"outline area rate {before:.4e} -> {after:.4e} m^2/s")
+    assert before < 0.0
+    assert abs(after) <= 0.5 * abs(before)
+
+
+def yielded_interior(sim):
+    """Mask of the particles the projection would take as unknowns (yielded, div r >= the
+    solver's `projection_min_support`), from the same definitions as the solver's step."""
+    from sph.solver import VolumeProjectionStep
+
+    b = sim.workpiece
+    step = VolumeProjectionStep(sim)
+    divr = projection.free_surface(b.x, b.m, b.rho, b.nbr, b.count, b.h, sim.kernel)
+    return step.yielded(b) & (divr >= step.min_support)
+
+
+def homogeneous_run(projection_on: bool):
+    """Homogeneous compression at 1 mm to 50 %: history rows and, per row, the density
+    scatter (std / mean of rho) among the yielded interior particles."""
+    from sph.runner import Runner
+    from verification.case import load_case
+
+    case = load_case("homogeneous_compression", [
+        "sph.spacing=1e-3", f"sph.volume_projection={str(projection_on).lower()}"])
+    problem = case.problem()
+    sph.check(problem)
+    runner = Runner(problem)
+    scatter = []
+    output = runner.output
+
+    def output_with_scatter(reduction):
+        output(reduction)
+        mask = yielded_interior(runner.sim)
+        rho = runner.sim.workpiece.rho[mask]
+        scatter.append(float(np.std(rho) / np.mean(rho)) if mask.any() else 0.0)
+
+    runner.output = output_with_scatter
+    extras = runner.run()
+    rows = pd.DataFrame(runner.rows)
+    rows["rho_scatter"] = scatter
     exact = homogeneous_compression(problem["workpiece"]["material"], problem["loading"]["h0"],
                                     problem["loading"]["width0"], rows.reduction.values)
-    assert np.abs(rows.force.values / exact["force"] - 1).max() < 0.03
+    # the exact path's area change is the elastic volume change of its pressure (J - 1)
+    j = exact["width"] / problem["loading"]["width0"] * (1.0 - rows.reduction.values) - 1.0
+    rows["area_err_exact"] = rows.area_change.values - j
+    rows["force_exact"] = exact["force"]
+    return problem, extras, rows
+
+
+@pytest.fixture(scope="module")
+def homogeneous_on_off():
+    return homogeneous_run(True), homogeneous_run(False)
+
+
+@pytest.mark.slow
+def test_homogeneous_compression_with_the_projection(homogeneous_on_off):
+    """Frictionless compression to 50 % at 1 mm with the projection on: the PPE solve
+    converged on every step (relative residual <= 10 x the 1e-8 tolerance, none flagged);
+    the area (sum m / rho) against the exact path's area, whose change is the elastic
+    volume change of the pressure (-0.170 % at 50 %), within 0.5 % at every row (max-norm
+    of area / A0 - J_exact); force within 3 % of the exact path (rows past 1 %)."""
+    (problem, extras, rows), _ = homogeneous_on_off
+    assert extras["ppe_solves"] > 1000 and extras["ppe_not_converged"] == 0
+    assert extras["ppe_residual_max"] <= 1e-7
+    print(f"area error against the exact path, max {rows.area_err_exact.abs().max():.3e}")
+    assert rows.area_err_exact.abs().max() < 0.005
+    late = rows[rows.reduction >= 0.01]
+    assert np.abs(late.force / late.force_exact - 1).max() < 0.03
     assert any(s["name"] == "volume_projection" for s in extras["physics_steps"])
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "measured at 1 mm: area error against the exact path 1.29e-4 with the projection, "
+    "1.22e-5 without (max-norm over rows); density scatter among the yielded interior "
+    "particles 1.7e-4 with, 4.1e-6 without. Without the projection the yielded particles' "
+    "divergence is the physical elastic volume rate (uniform: RMS = |mean|, 0.2 % of the "
+    "strain rate), so there is no drift to remove; the projection removes part of that "
+    "physical rate on the unknowns and the P' = 0 layer takes it up (see "
+    "test_projection_reduces_the_outline_area_rate), and from 45 % the stretched lattice "
+    "leaves no unknowns (div r < 1.9 everywhere)"))
+def test_projection_brings_the_area_closer_to_the_exact_path(homogeneous_on_off):
+    """What the projection is for: with it, the area error against the exact path
+    (max-norm over rows of area / A0 - J_exact) and the density scatter among the yielded
+    interior particles (max over rows of std / mean of rho) are both smaller than without."""
+    (_, _, on), (_, _, off) = homogeneous_on_off
+    print(f"area error: on {on.area_err_exact.abs().max():.3e}, off "
+          f"{off.area_err_exact.abs().max():.3e}; rho scatter: on {on.rho_scatter.max():.3e}, "
+          f"off {off.rho_scatter.max():.3e}")
+    assert on.area_err_exact.abs().max() < off.area_err_exact.abs().max()
+    assert on.rho_scatter.max() < off.rho_scatter.max()
