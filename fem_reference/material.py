@@ -110,14 +110,18 @@ def exp_sym2(a, b, c):
     return em * (ch + sh * d), em * (ch - sh * d), em * sh * c
 
 
-def return_map(material: dict, q_trial, eqps_n):
+def return_map(material: dict, q_trial, eqps_n, real_return=None):
     """Plastic multiplier of the radial return: q_trial - 3 G dg - sigma_y(eqps_n + dg) = 0.
 
     Safeguarded Newton on the real parts (bracket [0, q_trial / 3G], bisection when a step
     leaves it), then two Newton steps in the input's own number type, which carry the exact
     derivative through a complex perturbation. Returns (dgamma, yielding mask).
+    real_return: (dgamma, mask) of the real parts when already known (skips the real solve).
     """
     shear, _ = elastic_moduli(material)
+    if real_return is not None:
+        dg, plastic = (np.asarray(a) for a in real_return)
+        return _complex_steps(material, q_trial, eqps_n, dg, plastic, shear)
     qr = np.real(q_trial)
     er = np.real(eqps_n)
     sy0, _ = yield_stress(material, er)
@@ -155,22 +159,30 @@ def return_map(material: dict, q_trial, eqps_n):
         if not np.all(np.abs(f) <= 1e-9 * q[todo]):
             raise FloatingPointError("local return-map Newton did not converge")
     dg[plastic] = x
-    if np.iscomplexobj(q_trial):
-        dgc = dg.astype(complex)
-        for _ in range(2):
-            sy, slope = yield_stress(material, eqps_n + dgc)
-            f = q_trial - 3.0 * shear * dgc - sy
-            dgc = np.where(plastic, dgc + f / (3.0 * shear + slope), 0.0)
+    return _complex_steps(material, q_trial, eqps_n, dg, plastic, shear)
+
+
+def _complex_steps(material, q_trial, eqps_n, dg, plastic, shear):
+    """Two Newton steps from the real solution in the input's number type (complex: they
+    carry the derivative; real: nothing to add)."""
+    if not np.iscomplexobj(q_trial):
+        return dg, plastic
+    dgc = dg.astype(complex)
+    if not plastic.any():
         return dgc, plastic
-    return dg, plastic
+    for _ in range(2):
+        sy, slope = yield_stress(material, eqps_n + dgc)
+        f = q_trial - 3.0 * shear * dgc - sy
+        dgc = np.where(plastic, dgc + f / (3.0 * shear + slope), 0.0)
+    return dgc, plastic
 
 
-def hencky_j2(material: dict, be_trial, eqps_n):
-    """Kirchhoff stress, updated be and eqps from the trial elastic left Cauchy-Green tensor.
+def _returned_log_strain(material: dict, be_trial, eqps_n, real_return=None):
+    """Deviatoric log strain after the radial return, volumetric log strain, dgamma.
 
-    be_trial: (..., 4) = (xx, yy, xy, zz). Returns tau (..., 4), be (..., 4), eqps, dgamma.
-    """
-    shear, bulk = elastic_moduli(material)
+    real_return: (dgamma, plastic) of the real parts, already solved (a complex evaluation
+    then only adds the two Newton steps that carry the derivative)."""
+    shear, _ = elastic_moduli(material)
     exx, eyy, exy = log_sym2(be_trial[..., 0], be_trial[..., 1], be_trial[..., 2])
     exx, eyy, exy = 0.5 * exx, 0.5 * eyy, 0.5 * exy
     ezz = 0.5 * np.log(be_trial[..., 3])
@@ -178,22 +190,58 @@ def hencky_j2(material: dict, be_trial, eqps_n):
     dxx, dyy, dzz = exx - vol / 3.0, eyy - vol / 3.0, ezz - vol / 3.0
     if material.get("plastic") and material.get("yield_stress") is not None:
         q = np.sqrt(6.0 * shear**2 * (dxx**2 + dyy**2 + dzz**2 + 2.0 * exy**2))
-        dg, _ = return_map(material, q, eqps_n)
+        dg, plastic = return_map(material, q, eqps_n, real_return)
         with np.errstate(all="ignore"):
             scale = np.where(dg.real > 0, 1.0 - 3.0 * shear * dg / np.where(dg.real > 0, q, 1),
                              1.0)
         dxx, dyy, dzz, exy = dxx * scale, dyy * scale, dzz * scale, exy * scale
-        eqps = eqps_n + dg
     else:
         dg = np.zeros_like(vol)
-        eqps = eqps_n + 0.0 * vol
+        plastic = np.zeros(np.shape(vol), bool)
+    return (dxx, dyy, dzz, exy), vol, dg, plastic
+
+
+def _kirchhoff(material: dict, dev, vol):
+    shear, bulk = elastic_moduli(material)
+    dxx, dyy, dzz, exy = dev
     p = bulk * vol
-    tau = np.stack([p + 2 * shear * dxx, p + 2 * shear * dyy, 2 * shear * exy,
-                    p + 2 * shear * dzz], axis=-1)
+    return np.stack([p + 2 * shear * dxx, p + 2 * shear * dyy, 2 * shear * exy,
+                     p + 2 * shear * dzz], axis=-1)
+
+
+def hencky_j2(material: dict, be_trial, eqps_n, return_mask: bool = False):
+    """Kirchhoff stress, updated be and eqps from the trial elastic left Cauchy-Green tensor.
+
+    be_trial: (..., 4) = (xx, yy, xy, zz). Returns tau (..., 4), be (..., 4), eqps, dgamma
+    (and the yielding mask of the return map when return_mask).
+    """
+    (dxx, dyy, dzz, exy), vol, dg, plastic = _returned_log_strain(material, be_trial, eqps_n)
+    eqps = eqps_n + dg
+    tau = _kirchhoff(material, (dxx, dyy, dzz, exy), vol)
     bxx, byy, bxy = exp_sym2(2 * (dxx + vol / 3), 2 * (dyy + vol / 3), 2 * exy)
     bzz = np.exp(2 * (dzz + vol / 3))
     be = np.stack([bxx, byy, bxy, bzz], axis=-1)
+    if return_mask:
+        return tau, be, eqps, dg, plastic
     return tau, be, eqps, dg
+
+
+def kirchhoff_derivative(material: dict, be_trial, eqps_n, real_return=None, step=1e-30):
+    """d tau / d (be_xx, be_yy, be_xy) of the trial state, (..., 4, 3), by complex steps.
+
+    The trial be_zz is fixed by the plane-strain kinematics, so three perturbations carry the
+    whole material tangent; the exponential map back to be is not needed for it. Exact to
+    round-off, like hencky_j2 with a complex trial (the same analytic operations)."""
+    be = np.asarray(be_trial, float)
+    pert = np.broadcast_to(be, (3,) + be.shape).astype(complex)
+    for k in range(3):
+        pert[k, ..., k] += 1j * step
+    dev, vol, _, _ = _returned_log_strain(material, pert, np.broadcast_to(eqps_n, pert.shape[:-1]),
+                                       None if real_return is None else
+                                       tuple(np.broadcast_to(a, pert.shape[:-1])
+                                             for a in real_return))
+    tau = _kirchhoff(material, dev, vol)
+    return np.moveaxis(tau.imag / step, 0, -1)
 
 
 def elastic_energy(material: dict, be):

@@ -81,11 +81,9 @@ def mul2(A, B):
     return C
 
 
-def first_piola(material: dict, F, jbar, state: State, fbar: bool):
-    """P = J sigma(F_bar) F^-T and the trial state, at every quadrature point.
-
-    F: (..., E, Q, 2, 2); jbar: (..., E, Q) (ignored, J used, when fbar is False).
-    """
+def _trial_be(F, jbar, state: State, fbar: bool):
+    """F^-1, J, the J the stress uses, F_bar and the trial elastic left Cauchy-Green tensor
+    f be_n f^T (f = F_bar F_bar_n^-1), real or complex."""
     finv, J = inv2(F)
     if fbar:
         Fb = np.sqrt(jbar / J)[..., None, None] * F
@@ -100,12 +98,95 @@ def first_piola(material: dict, F, jbar, state: State, fbar: bool):
     r1x, r1y = f10 * bxx + f11 * bxy, f10 * bxy + f11 * byy
     trial = np.stack([r0x * f00 + r0y * f01, r1x * f10 + r1y * f11, r0x * f10 + r0y * f11,
                       np.broadcast_to(b[..., 3], f00.shape)], axis=-1)
-    tau, be, eqps, dg = mat.hencky_j2(material, trial, np.broadcast_to(state.eqps, J.shape))
+    return finv, J, jbar, Fb, trial
+
+
+def _piola(tau, J, jbar, finv):
+    """P = (J / J_stress) tau F^-T (tau the Kirchhoff stress of F_bar)."""
     t2 = np.empty(tau.shape[:-1] + (2, 2), dtype=tau.dtype)
     t2[..., 0, 0], t2[..., 1, 1] = tau[..., 0], tau[..., 1]
     t2[..., 0, 1] = t2[..., 1, 0] = tau[..., 2]
-    P = (J / jbar)[..., None, None] * mul2(t2, np.swapaxes(finv, -1, -2))
-    return P, dict(tau=tau, be=be, eqps=eqps, dgamma=dg, J=J, jbar=jbar, Fb=Fb)
+    return (J / jbar)[..., None, None] * mul2(t2, np.swapaxes(finv, -1, -2))
+
+
+def first_piola(material: dict, F, jbar, state: State, fbar: bool, return_mask: bool = False):
+    """P = J sigma(F_bar) F^-T and the trial state, at every quadrature point.
+
+    F: (..., E, Q, 2, 2); jbar: (..., E, Q) (ignored, J used, when fbar is False).
+    """
+    finv, J, jbar, Fb, trial = _trial_be(F, jbar, state, fbar)
+    tau, be, eqps, dg, mask = mat.hencky_j2(material, trial, np.broadcast_to(state.eqps, J.shape),
+                                            return_mask=True)
+    out = dict(tau=tau, be=be, eqps=eqps, dgamma=dg, J=J, jbar=jbar, Fb=Fb)
+    if return_mask:
+        out.update(trial=trial, yielding=mask)
+    return _piola(tau, J, jbar, finv), out
+
+
+UNIT = np.eye(4).reshape(4, 2, 2)  # E_d = e_k e_l^T, d = 2 k + l: the directions of dF
+
+
+def first_piola_tangent(material: dict, F, jbar, state: State, fbar: bool):
+    """P, dP/dF (E, Q, 2, 2, 2, 2), dP/dJ_bar (E, Q, 2, 2) and the trial state.
+
+    The material (log map, return map) is differentiated by complex steps with respect to the
+    three trial be components (material.kirchhoff_derivative: exact to round-off, any
+    hardening law); the kinematics F, J_bar -> F_bar -> trial be -> P, plain products, by
+    the chain rule in real arithmetic, for the four directions of dF and for dJ_bar at once.
+    Equal to complex steps through the whole chain to ~1e-13, at three material evaluations
+    instead of five and no complex kinematics."""
+    P, out = first_piola(material, F, jbar, state, fbar, return_mask=True)
+    trial = out.pop("trial")
+    mask = out.pop("yielding")
+    dtau = mat.kirchhoff_derivative(material, trial, state.eqps, (out["dgamma"], mask), CSTEP)
+    finv, J = inv2(F)
+    finv_t = np.swapaxes(finv, -1, -2)
+    jb = out["jbar"]
+    shape = J.shape
+    # derivatives of F_bar along the five directions (E, Q, 5, 2, 2), and of c = J / J_bar
+    dfb = np.zeros(shape + (5, 2, 2))
+    dc = np.zeros(shape + (5,))
+    dj = J[..., None] * finv_t.reshape(shape + (4,))  # dJ / dF_kl = J F^-T_kl
+    if fbar:
+        s = np.sqrt(jb / J)
+        dfb[..., :4, :, :] = (s[..., None, None, None] * UNIT
+                              - (0.5 * s[..., None] * finv_t.reshape(shape + (4,)))
+                              [..., None, None] * F[..., None, :, :])
+        dfb[..., 4, :, :] = (0.5 * s / jb)[..., None, None] * F
+        dc[..., :4] = dj / jb[..., None]
+        dc[..., 4] = -J / jb**2
+    else:
+        dfb[..., :4, :, :] = UNIT
+    c = J / jb
+    f = mul2(out["Fb"], state.fbar_inv)
+    df = mul2(dfb, state.fbar_inv[..., None, :, :])
+    b = state.be
+    bn = np.empty(shape + (2, 2))
+    bn[..., 0, 0], bn[..., 1, 1] = b[..., 0], b[..., 1]
+    bn[..., 0, 1] = bn[..., 1, 0] = b[..., 2]
+    # d(f be_n f^T) = H + H^T, H = (f be_n) df^T
+    H = mul2(mul2(f, bn)[..., None, :, :], np.swapaxes(df, -1, -2))
+    db = np.stack([2 * H[..., 0, 0], 2 * H[..., 1, 1], H[..., 0, 1] + H[..., 1, 0]], axis=-1)
+    dt = np.einsum("eqij,eqdj->eqdi", dtau, db)  # (E, Q, 5, 4)
+    T, dT = _sym2(out["tau"]), _sym2(dt)
+    TF = mul2(T, finv_t)
+    dP = (c[..., None, None, None] * mul2(dT, finv_t[..., None, :, :])
+          + dc[..., None, None] * TF[..., None, :, :])
+    # d F^-T along E_d = -F^-T E_d^T F^-T
+    dfinv_t = -mul2(mul2(finv_t[..., None, :, :], np.swapaxes(UNIT, -1, -2)),
+                    finv_t[..., None, :, :])
+    dP[..., :4, :, :] += c[..., None, None, None] * mul2(T[..., None, :, :], dfinv_t)
+    L = np.moveaxis(dP[..., :4, :, :], -3, -1).reshape(shape + (2, 2, 2, 2))
+    Nj = dP[..., 4, :, :] if fbar else np.zeros(shape + (2, 2))
+    return P, L, Nj, out
+
+
+def _sym2(t):
+    """(..., 4) stress (xx, yy, xy, zz) -> its in-plane (..., 2, 2) tensor."""
+    out = np.empty(t.shape[:-1] + (2, 2), dtype=t.dtype)
+    out[..., 0, 0], out[..., 1, 1] = t[..., 0], t[..., 1]
+    out[..., 0, 1] = out[..., 1, 0] = t[..., 2]
+    return out
 
 
 # ----------------------------------------------------------------------------- the model
@@ -256,16 +337,7 @@ class Model:
         jbar_e = self.element_mean_j(J)
         jbar = np.broadcast_to(jbar_e[:, None], J.shape)
         if tangent:
-            Fc = np.broadcast_to(F, (5,) + F.shape).astype(complex)
-            jc = np.broadcast_to(jbar, (5,) + J.shape).astype(complex)
-            for d in range(4):
-                Fc[d, ..., d // 2, d % 2] += 1j * CSTEP
-            jc[4] += 1j * CSTEP
-            Pc, out = first_piola(self.material, Fc, jc, state, self.fbar)
-            P = Pc[0].real
-            L = np.moveaxis(Pc[:4].imag / CSTEP, 0, -1).reshape(self.ne, self.nq, 2, 2, 2, 2)
-            Nj = Pc[4].imag / CSTEP  # dP/dJ_bar (E, Q, 2, 2)
-            out = {k: (v[0].real if np.iscomplexobj(v) else v[0]) for k, v in out.items()}
+            P, L, Nj, out = first_piola_tangent(self.material, F, jbar, state, self.fbar)
         else:
             P, out = first_piola(self.material, F, jbar, state, self.fbar)
         out["F"] = F

@@ -79,6 +79,19 @@ def _line_search(model: Model, loads: Loads, u, du, R0, enabled: bool, tries: in
     return best[0]
 
 
+# Iterations granted beyond newton_max_iter to an increment that is converging quadratically
+# when it reaches the limit: on the 2 mm disk most cutbacks came at a relative residual of
+# 3e-7 - 5e-7 after 20 iterations, one iteration short, and each cost 20 wasted iterations.
+EXTRA_ITERATIONS = 4
+
+
+def _quadratic_tail(history, tol):
+    """The last relative residuals are in Newton's quadratic range: below 1e4 tol and each of
+    the last two steps reduced the residual at least 10-fold."""
+    return (len(history) >= 3 and history[-1] <= 1e4 * tol
+            and history[-1] <= 0.1 * history[-2] and history[-2] <= 0.1 * history[-3])
+
+
 def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
            predictor: np.ndarray | None = None):
     """Equilibrium at `loads`, starting from the committed state. Returns (u, out, history)."""
@@ -100,7 +113,10 @@ def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
             pass
     history = []
     last_du = None
-    for it in range(max_iter + 1):
+    limit = max_iter
+    it = -1
+    while it < limit:
+        it += 1
         t0 = time.perf_counter()
         try:
             R, K, out = model.evaluate(u, loads, tangent=True)
@@ -130,7 +146,9 @@ def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
         if (norm <= 10 * tol * ref and len(history) >= 4
                 and min(history[-3:]) >= 0.5 * history[-4]):
             return u, out, history, it
-        if it == max_iter:
+        if it == limit and _quadratic_tail(history, tol) and limit < max_iter + EXTRA_ITERATIONS:
+            limit += 1
+        if it == limit:
             break
         t0 = time.perf_counter()
         du = model.solve_linear(K, -R)
@@ -147,7 +165,7 @@ def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
         last_du = _line_search(model, loads, u, du, R, params["line_search"] and not near) * du
         u = u + last_du
     worst = np.argmax(np.abs(R.reshape(-1, 2)).sum(1))
-    raise NotConverged(f"no convergence in {max_iter} Newton iterations (relative residual "
+    raise NotConverged(f"no convergence in {it} Newton iterations (relative residual "
                        f"{history[-1]:.3g}, largest at node {worst})", residual=history[-1])
 
 

@@ -94,3 +94,44 @@ def test_tangent_matches_finite_differences(label, yield_stress, friction):
         assert stick > 0 and slide > 0, (stick, slide)
     err = fd_error(model, u, loads, np.random.default_rng(4), 1e-9 * problem["loading"]["h0"])
     assert err <= 1e-6, err
+
+
+@pytest.mark.parametrize("fbar", [True, False])
+def test_chain_rule_tangent_equals_complex_steps_through_the_whole_chain(fbar):
+    """dP/dF and dP/dJ_bar of first_piola_tangent (material by complex steps, kinematics by
+    the chain rule) against complex steps through all of first_piola, at random elastic-
+    plastic states (Swift hardening, rotated, sheared, committed F_bar and be): equal to
+    1e-10 of the largest entry."""
+    from fem_reference import model as fm
+
+    rng = np.random.default_rng(7)
+    material = compression()["workpiece"]["material"]
+    ne, nq = 40, 6
+    state = fm.State.initial(ne, nq)
+    Fn = np.eye(2) + 0.05 * rng.standard_normal((ne, nq, 2, 2))
+    state.fbar_inv = fm.inv2(Fn)[0]
+    Fe = np.eye(2) + 3e-4 * rng.standard_normal((ne, nq, 2, 2))  # elastic strains ~ yield
+    bn = Fe @ np.swapaxes(Fe, -1, -2)
+    state.be = np.stack([bn[..., 0, 0], bn[..., 1, 1], bn[..., 0, 1],
+                         rng.uniform(0.9995, 1.0005, (ne, nq))], axis=-1)
+    state.eqps = rng.uniform(0.0, 0.05, (ne, nq))
+    # increments from 1e-5 (elastic) to 3e-3 (plastic) of the committed F_bar
+    scale = 10.0 ** rng.uniform(-5, -2.5, (ne, nq, 1, 1))
+    F = (np.eye(2) + scale * rng.standard_normal((ne, nq, 2, 2))) @ Fn
+    J = F[..., 0, 0] * F[..., 1, 1] - F[..., 0, 1] * F[..., 1, 0]
+    jbar = J * rng.uniform(1 - 1e-4, 1 + 1e-4, J.shape)  # any J_bar: the function is pointwise
+    P, L, Nj, out = fm.first_piola_tangent(material, F, jbar, state, fbar)
+    assert 0.1 < (out["dgamma"] > 0).mean() < 0.9  # both plastic and elastic points
+    Fc = np.broadcast_to(F, (5,) + F.shape).astype(complex)
+    jc = np.broadcast_to(jbar, (5,) + J.shape).astype(complex)
+    for d in range(4):
+        Fc[d, ..., d // 2, d % 2] += 1j * fm.CSTEP
+    jc[4] += 1j * fm.CSTEP
+    Pc, _ = fm.first_piola(material, Fc, jc, state, fbar)
+    L0 = np.moveaxis(Pc[:4].imag / fm.CSTEP, 0, -1).reshape(L.shape)
+    N0 = Pc[4].imag / fm.CSTEP
+    assert np.abs(P - Pc[0].real).max() <= 1e-10 * np.abs(P).max()
+    assert np.abs(L - L0).max() <= 1e-10 * np.abs(L0).max()
+    assert np.abs(Nj - N0).max() <= 1e-10 * np.abs(L0).max()
+    if fbar:
+        assert np.abs(N0).max() > 1e-3 * np.abs(L0).max()  # the J_bar coupling is there
