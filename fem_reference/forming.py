@@ -330,6 +330,13 @@ def run(problem: dict, writer) -> dict:
         acc["jratio"] = min(acc.get("jratio", 1.0), jmin)
         acc["pen"] = max(acc["pen"], row["penetration_ratio"])
         acc["pen_m"] = max(acc.get("pen_m", 0.0), info["penetration"] if info else 0.0)
+        if remesh_log and "history_jump" not in remesh_log[-1]:
+            # the first row after a remesh against the force history extrapolated over the
+            # rows before it: whether the force the history shows is continuous across it
+            e = remesh_log[-1]
+            expected = e["force_before"] + e["force_slope_before"] * (r - e["reduction"])
+            e["force_next_row"], e["reduction_next_row"] = row["force"], r
+            e["history_jump"] = (row["force"] - expected) / max(abs(expected), 1e-300)
         writer.history(row)
         if probe is not None:
             writer.markers(t, r, marker_base + (probe @ model.u.reshape(-1, 2)))
@@ -416,8 +423,7 @@ def run(problem: dict, writer) -> dict:
         old = model
         loads = load_at(r)
         last = writer.rows[-1]
-        mesh_new, darea = remesh.remesh_mesh(old, remesh_size(problem, loads.die_displacement),
-                                             problem["dies"], loads.die_displacement)
+        mesh_new, darea = remesh.remesh_mesh(old, remesh_size(problem, loads.die_displacement))
         new = build_model(problem, mesh_new)
         j0_new, outside = remesh.transfer_state(old, new)
         remesh.transfer_contact(old, new)
@@ -442,7 +448,11 @@ def run(problem: dict, writer) -> dict:
             # the dies do not move during the re-equilibration: no external work, only the
             # force the next increment's work starts from
             acc["die_force"][k] = info["die_force"][k].copy()
+        before = writer.rows[-2] if len(writer.rows) >= 2 else None
+        slope = ((last["force"] - before["force"]) / (last["reduction"] - before["reduction"])
+                 if before is not None and last["reduction"] > before["reduction"] else 0.0)
         entry = dict(reduction=r, increment=stats.increments, reason=reason,
+                     force_slope_before=slope,
                      elements_old=old.ne, elements_new=model.ne, nodes_old=old.nn,
                      nodes_new=model.nn, area_change=darea, outside_share=outside,
                      force_before=last["force"], force_after=force_after,

@@ -36,14 +36,29 @@ def size_function(h: float, dies: list[np.ndarray] | None = None, ratio: float =
     return size
 
 
-def corners(polygon: np.ndarray, h_min: float) -> np.ndarray:
-    """Indices of outline vertices kept exactly: sharp turns, or ends of long segments."""
+def corners(polygon: np.ndarray, h_min: float, sizes: np.ndarray | None = None) -> np.ndarray:
+    """Indices of outline vertices kept exactly: sharp turns, or ends of long segments.
+
+    With `sizes` (the element size at each vertex), of two corners closer along the outline
+    than half the local size only the sharper is kept: two kinks a fraction of an element
+    apart (a deformed outline where a free surface folds onto a die: 0.22 mm apart on a
+    4 mm mesh) would force a boundary edge that short, and slivers (4.5 deg) beside it."""
     prev = polygon - np.roll(polygon, 1, axis=0)
     nxt = np.roll(polygon, -1, axis=0) - polygon
     a = np.arctan2(prev[:, 0] * nxt[:, 1] - prev[:, 1] * nxt[:, 0], (prev * nxt).sum(1))
     long = (np.hypot(*prev.T) >= 0.5 * h_min) | (np.hypot(*nxt.T) >= 0.5 * h_min)
     keep = (np.abs(np.degrees(a)) > CORNER_ANGLE_DEG) | long
     idx = np.flatnonzero(keep)
+    if sizes is not None and len(idx) > 1:
+        s = np.concatenate([[0.0], np.cumsum(np.hypot(*nxt.T))])
+        perimeter, s = s[-1], s[:-1]
+        chosen = []
+        for i in idx[np.argsort(-np.abs(a[idx]), kind="stable")]:
+            gap = np.abs(s[chosen] - s[i])
+            gap = np.minimum(gap, perimeter - gap)
+            if np.all(gap >= 0.5 * np.minimum(sizes[chosen], sizes[i])):
+                chosen.append(i)
+        idx = np.sort(np.array(chosen))
     return idx if len(idx) else np.array([0])
 
 
@@ -51,7 +66,7 @@ def resample_outline(polygon: np.ndarray, size) -> np.ndarray:
     """Boundary points at the local element size, corners kept, on the original outline."""
     poly = np.asarray(polygon, dtype=float)
     h_dense = size(poly)
-    keep = corners(poly, float(h_dense.min()))
+    keep = corners(poly, float(h_dense.min()), h_dense)
     out = []
     n = len(poly)
     for k, start in enumerate(keep):

@@ -371,7 +371,10 @@ def clip_to_dies(points: np.ndarray, dies: list, die_disp: dict, model=None) -> 
     ends, a P2 edge folding onto a die can dip into it by ~1 % of the element size (4e-5 m
     on the 4 mm disk at 58 %, where the contact points penetrate by 1e-6 - 4e-6 m). A new
     mesh of that outline puts contact points there: 10 x the penetration and a contact force
-    out of balance by a factor 2. Points no deeper than the contact points are left alone:
+    out of balance by a factor 2. (The run does not clip: on that disk clipping removed 4e-4
+    of the area and the force after the remesh came out 2.7 % low against 1.9 % unclipped;
+    the re-equilibration handles the dips.) Points no deeper than the contact points are
+    left alone:
     the die force is stiff in the penetration (1e-6 m over the 17 mm height of that disk is
     4 % of its force; moving the corner of the compressed block by its 5e-7 m penetration
     changed the force by 0.14 %)."""

@@ -100,6 +100,28 @@ def test_outline_of_the_deformed_mesh_is_closed_and_keeps_the_area():
     assert remesh.polygon_area(poly) > 0
 
 
+def test_outline_points_inside_a_die_are_moved_onto_it():
+    """clip_to_dies without a contact state: points inside a flat upper die (its surface at
+    y = 1 mm after a 0.5 mm descent) come onto its surface, points below it stay."""
+    die = dict(name="upper", side="above", surface=[[-1.0, 0.0015], [1.0, 0.0015]])
+    pts = np.array([[0.0, 0.0012], [0.1, 0.00095], [0.2, 0.0009999]])
+    out = remesh.clip_to_dies(pts, [die], {"upper": np.array([0.0, -0.0005])})
+    assert np.allclose(out[:, 0], pts[:, 0], atol=0) and out[0, 1] == pytest.approx(0.001)
+    assert out[1, 1] == pts[1, 1] and out[2, 1] == pts[2, 1]
+
+
+def test_remesh_keys_are_checked():
+    """A remesh threshold below its failure threshold, or remesh_at past the target, is an
+    InputError naming the key."""
+    for over, key in [(["fem.remesh_min_angle=3"], "fem.remesh_min_angle"),
+                      (["fem.remesh_min_jacobian_ratio=0.01"], "fem.remesh_min_jacobian_ratio"),
+                      (["fem.remesh_at=0.6"], "fem.remesh_at")]:
+        problem = load_case("homogeneous_compression", over).problem()
+        with pytest.raises(fem_reference.InputError) as err:
+            fem_reference.check(problem)
+        assert err.value.key == key
+
+
 # ------------------------------------------------------------ homogeneous compression
 def test_forced_remesh_of_the_homogeneous_compression(tmp_path):
     """Frictionless compression to 50 %, remeshed at 25 % (fem.remesh_at): one remesh, area
