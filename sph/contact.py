@@ -171,7 +171,7 @@ def closest_on_surface(px, py, seg, normal, origin, cell, nx, ny, start, items, 
 
 @njit(cache=True)
 def die_geometry(x, F, dcon, seg, normal, origin, cell, nx, ny, start, items, xlo, xhi,
-                 ux, uy, found, gap, nrm, deff, candidates):
+                 ux, uy, reach, found, gap, nrm, deff, candidates):
     """Closest-point geometry of every particle against one rigid die.
 
     Parameters
@@ -186,6 +186,16 @@ def die_geometry(x, F, dcon, seg, normal, origin, cell, nx, ny, start, items, xl
     seg, normal, origin, cell, nx, ny, start, items, xlo, xhi : the die's `SegmentGrid`.
     ux, uy : float
         Die displacement since t = 0, m.
+    reach : float
+        A particle farther than this outside the surface is not found (the solver passes
+        2h + twice the contact distance: every particle that can get a mirror image). The
+        grid's cells start at its lower-left corner, so how far beyond its `SegmentGrid`
+        reach a segment's bucket covers depends on where the die lies: without this cut (and
+        with the old grid reach of 1.5 spacings) the lower die of the homogeneous case at
+        2 mm found particles up to 2.5 spacings away and the upper die 1.5, the mirror images
+        were chosen up/down asymmetrically, and the block sheared into a trapezoid (bottom
+        wider than top; mid-side marker 4.5 % of h0 off the exact path at 10 particles
+        across, 0.05 % with the cut).
     found : (N,) bool array, out
         The die is within reach.
     gap : (N,) float array, out
@@ -202,6 +212,8 @@ def die_geometry(x, F, dcon, seg, normal, origin, cell, nx, ny, start, items, xl
         i = candidates[c]
         f, g, a, b = closest_on_surface(x[i, 0] - ux, x[i, 1] - uy, seg, normal, origin,
                                         cell, nx, ny, start, items, xlo, xhi)
+        if f and g > reach:
+            f = False
         found[i] = f
         gap[i] = g
         nrm[i, 0] = a

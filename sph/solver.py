@@ -428,8 +428,8 @@ class DieGeometryStep(Step):
                 self.update_candidates(sim, k, d, u)
             self.vdie[k] = d.velocity(sim.t)
             contact.die_geometry(b.x, b.F, sim.dcon, *d.grid_args(), u[0], u[1],
-                                 self.found[k], self.gap[k], self.nrm[k], self.deff[k],
-                                 self.candidates[k])
+                                 sim.die_reach, self.found[k], self.gap[k], self.nrm[k],
+                                 self.deff[k], self.candidates[k])
         nr = len(sim.dies)
         for e, d in enumerate(sim.elastic_dies):
             k = nr + e
@@ -640,9 +640,11 @@ class Simulation:
         self.h0 = float(loading["h0"])
         self.closing = float(loading["closing_speed"])
         self.ramp = Ramp(p["ramp_time"])
-        reach = self.spacing * (1.0 + p["contact_distance"])
-        self.dies = [RigidDie(d, self.ramp, reach, self.spacing) for d in problem["dies"]
-                     if d["model"] == "rigid"]
+        # the die geometry must reach every particle that can get a mirror image: 2h beyond
+        # its contact distance (a layer up to twice its initial thickness)
+        self.die_reach = 2.0 * self.h + 2.0 * p["contact_distance"] * self.spacing
+        self.dies = [RigidDie(d, self.ramp, self.die_reach, self.spacing)
+                     for d in problem["dies"] if d["model"] == "rigid"]
         for d in self.elastic_dies:
             d.ramp = self.ramp
         self.all_dies = self.dies + self.elastic_dies

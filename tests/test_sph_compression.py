@@ -97,3 +97,36 @@ def test_snapshots_written(tmp_path):
     last = h.iloc[-1]
     assert corner.x == pytest.approx(last.width / 2, rel=0.02)
     assert corner.y == pytest.approx(last.height / 2, rel=0.02)
+
+
+def test_coarse_block_stays_a_rectangle():
+    """10 particles across, frictionless, to 50 %: the exact answer is homogeneous, so the
+    block stays a rectangle. Width change within 2 % of h0 of the exact path on every row
+    (measured 0.05 %), the side faces straight (x spread of the outer column 0.5 % of h0,
+    measured 0.02 %), the corner and mid-side markers at the exact half width (2 % of h0,
+    measured 0.03 %), and the particle positions mirror-symmetric top/bottom (1e-6 h0,
+    measured 0): the symmetric dies see the block alike. Before the die-geometry reach was
+    cut at a distance rather than by grid cells, the dies chose mirror images asymmetrically
+    and the block sheared into a trapezoid: 4.7 % of h0, column spread 8.6 %, asymmetry 8.8 %."""
+    case = load_case("homogeneous_compression", ["sph.spacing=2e-3"])
+    problem = case.problem()
+    runner = sph.runner.Runner(problem)
+    runner.run()
+    b = runner.sim.workpiece
+    h0, w0 = problem["loading"]["h0"], problem["loading"]["width0"]
+    rows = [r for r in runner.rows if r["reduction"] > 0]
+    red = np.array([r["reduction"] for r in rows])
+    width = np.array([r["width"] for r in rows])
+    exact = homogeneous_compression(problem["workpiece"]["material"], h0, w0, red)
+    change = width - runner.rows[0]["width"]
+    assert np.max(np.abs(change - (exact["width"] - w0))) / h0 < 0.02
+    outer = b.X0[:, 0] > b.X0[:, 0].max() - 1e-9
+    assert np.ptp(b.x[outer, 0]) / h0 < 0.005
+    half = exact["width"][-1] / 2
+    corner, mid = runner.marker_positions()[:2]
+    assert abs(corner[0] - half) / h0 < 0.02 and abs(mid[0] - half) / h0 < 0.02
+    order = np.lexsort((b.X0[:, 1], b.X0[:, 0]))
+    mirror = np.lexsort((-b.X0[:, 1], b.X0[:, 0]))
+    assert np.allclose(b.X0[order, 1], -b.X0[mirror, 1], rtol=0, atol=1e-12)
+    asym = np.abs(b.x[order] - b.x[mirror] * np.array([1.0, -1.0])).max()
+    assert asym / h0 < 1e-6

@@ -77,8 +77,8 @@ def single_particle_geometry(y, vx=0.0):
     gap, nrm, deff = np.zeros(1), np.zeros((1, 2)), np.zeros(1)
     g = grid
     contact.die_geometry(x, F, np.array([1e-3]), g.seg, g.normal, g.origin, g.cell, g.nx,
-                         g.ny, g.start, g.items, g.x_range[0], g.x_range[1], 0.0, 0.0, found,
-                         gap, nrm, deff, np.arange(1))
+                         g.ny, g.start, g.items, g.x_range[0], g.x_range[1], 0.0, 0.0, 2e-3,
+                         found, gap, nrm, deff, np.arange(1))
     return found, gap, nrm, deff
 
 
@@ -196,7 +196,7 @@ def test_mirror_images_only_on_the_contact_patch():
     g = grid
     contact.die_geometry(x, F, np.full(n, 0.5e-3), g.seg, g.normal, g.origin, g.cell, g.nx,
                          g.ny, g.start, g.items, g.x_range[0], g.x_range[1], 0.0, 0.0,
-                         found[0], gap[0], nrm[0], deff[0], np.arange(n))
+                         1e-2, found[0], gap[0], nrm[0], deff[0], np.arange(n))
     nbr, count = kernels.build_neighbours(x, 3e-3, 64)
     gdie = np.full(n, -1, np.int64)
     gn, ggap, gvd, gw = np.zeros((n, 2)), np.zeros(n), np.zeros((n, 2)), np.zeros(n)
