@@ -19,6 +19,16 @@ divergence uses the renormalised gradient, so a linear isochoric velocity field 
 right-hand side and is left unchanged. The sparse system (negative Laplacian, nearly
 symmetric) is solved with scipy's BiCGSTAB preconditioned by an incomplete LU; iterations and
 the relative residual of every solve are recorded.
+
+What it can and cannot change (measured, tests/test_sph_projection.py): the particles that
+bound the body lie in the P' = 0 layer and are not corrected, so one projection leaves the
+outline's area rate as it was (v = -x on a 30 x 30 lattice: -1.682e-3 m^2/s before and after);
+the divergence it takes from the unknowns reappears in the layer. In J2 plasticity the
+velocity divergence of yielded material is the elastic volume rate (plastic flow is
+isochoric by the flow rule), which the continuity equation already follows: in homogeneous
+compression the area sum m / rho is within 1.2e-5 of the exact path without the projection
+and 1.3e-4 with it. As the lattice stretches (h fixed) div r falls below 1.9 everywhere and
+the projection has no unknowns left (from about 45 % in homogeneous compression).
 """
 
 from __future__ import annotations
