@@ -73,8 +73,11 @@ class RigidContact:
             which[take] = k
         return gap, normal, tangent, which
 
-    def evaluate(self, x_nodes, x_committed, die_disp, tangent=True):
-        """Contact forces on the workpiece (ndof) and K_c = -d f_c / d u, at positions x."""
+    def evaluate(self, x_nodes, x_committed, die_disp, tangent=True, as_blocks=False):
+        """Contact forces on the workpiece (ndof) and K_c = -d f_c / d u, at positions x.
+
+        as_blocks: K_c as (edges touching, their (n, 6, 6) matrices over the edge dofs) instead
+        of a sparse matrix (the model adds them into its fixed sparsity pattern)."""
         ndof = 2 * len(x_nodes)
         x = self.points(x_nodes)
         x_committed = self.points(x_committed)
@@ -117,10 +120,13 @@ class RigidContact:
             hit = np.flatnonzero(active.reshape(nb, 3).any(1))
             ke = np.einsum("qa,qc,bqkl->bakcl", self.N, self.N,
                            blocks.reshape(nb, 3, 2, 2)[hit]).reshape(len(hit), 6, 6)
-            d = edofs[hit]
-            rows = np.repeat(d, 6, axis=1).ravel()
-            cols = np.tile(d, (1, 6)).ravel()
-            K = sp.csr_matrix((ke.ravel(), (rows, cols)), shape=(ndof, ndof))
+            if as_blocks:
+                K = (hit, ke)
+            else:
+                d = edofs[hit]
+                rows = np.repeat(d, 6, axis=1).ravel()
+                cols = np.tile(d, (1, 6)).ravel()
+                K = sp.csr_matrix((ke.ravel(), (rows, cols)), shape=(ndof, ndof))
         die_force = {}
         for k, die in enumerate(self.dies):
             sel = active & (which == k)

@@ -167,7 +167,7 @@ def first_piola_tangent(material: dict, F, jbar, state: State, fbar: bool):
     # d(f be_n f^T) = H + H^T, H = (f be_n) df^T
     H = mul2(mul2(f, bn)[..., None, :, :], np.swapaxes(df, -1, -2))
     db = np.stack([2 * H[..., 0, 0], 2 * H[..., 1, 1], H[..., 0, 1] + H[..., 1, 0]], axis=-1)
-    dt = np.einsum("eqij,eqdj->eqdi", dtau, db)  # (E, Q, 5, 4)
+    dt = db @ np.swapaxes(dtau, -1, -2)  # (E, Q, 5, 4) = d tau along each direction
     T, dT = _sym2(out["tau"]), _sym2(dt)
     TF = mul2(T, finv_t)
     dP = (c[..., None, None, None] * mul2(dT, finv_t[..., None, :, :])
@@ -248,6 +248,7 @@ class Model:
                                         / h, friction_penalty, h)
         self.gauge = self._gauge_rows() if gauge else None
         self.contact_time = 0.0  # wall time spent in contact evaluation (for the benchmark)
+        self._pattern = None  # fixed sparsity of K and of the bordered solve (built on use)
 
     # ------------------------------------------------------------------- boundary geometry
     def _boundary(self):
@@ -358,8 +359,12 @@ class Model:
                 h = (wc.reshape(self.ne, 1, -1) @ self.B)[:, 0]
                 g = ((self.w[..., None, None] * Nj).reshape(self.ne, 1, -1) @ self.B)[:, 0]
                 ke += g[:, :, None] * h[:, None, :]
-            K = sp.csr_matrix((ke.ravel(), (self._rows, self._cols)),
-                              shape=(self.ndof, self.ndof))
+            pattern = self._sparsity() if self.pressure_matrix is None else None
+            if pattern is None:
+                K = sp.csr_matrix((ke.ravel(), (self._rows, self._cols)),
+                                  shape=(self.ndof, self.ndof))
+            else:
+                kdata = np.bincount(pattern.element_slots, ke.ravel(), minlength=pattern.nnz)
         if self.pressure_matrix is not None and loads.pressure != 0.0:
             x = self.positions(u).ravel()
             fext -= loads.pressure * (self.pressure_matrix @ x)
@@ -368,19 +373,49 @@ class Model:
         fcon = np.zeros(self.ndof)
         if self.contact is not None:
             t0 = time.perf_counter()
+            blocks = tangent and K is None
             fcon, kc, cinfo = self.contact.evaluate(self.positions(u), self.positions(self.u),
-                                                    loads.die_displacement, tangent)
+                                                    loads.die_displacement, tangent,
+                                                    as_blocks=blocks)
             out["contact"] = cinfo
-            if tangent:
+            if blocks:
+                hit, kce = kc
+                kdata += np.bincount(pattern.edge_slots[hit].ravel(), kce.ravel(),
+                                     minlength=pattern.nnz)
+            elif tangent:
                 K = K + kc
             self.contact_time += time.perf_counter() - t0
+        if tangent and K is None:
+            K = pattern.matrix(kdata)
         out["fint"], out["fext"], out["fcon"] = fint, fext, fcon
         return fint - fext - fcon, K, out
 
     # ----------------------------------------------------------------------- linear solve
+    def _sparsity(self):
+        """The fixed pattern of K (element blocks and every boundary edge's contact block),
+        built once: assembly is then a bincount into it, and the bordered free-dof matrix of
+        the solve a gather from it, instead of a COO -> CSR conversion, a sum of two sparse
+        matrices, two slicings and a block assembly on every Newton iteration."""
+        if self._pattern is None:
+            edge_blocks = None
+            if self.contact is not None:
+                e = self.contact.edges
+                d = np.stack([2 * e, 2 * e + 1], axis=-1).reshape(len(e), 6)
+                edge_blocks = (np.repeat(d, 6, axis=1), np.tile(d, (1, 6)))
+            self._pattern = Sparsity(self.ndof, self._rows, self._cols, edge_blocks,
+                                     self.free, self.gauge)
+        return self._pattern
+
     def solve_linear(self, K, rhs):
         """Solve K du = rhs on the free dofs (bordered by the gauge rows when they are on)."""
         f = self.free
+        pattern = self._pattern
+        if pattern is not None and getattr(K, "fem_pattern", None) is pattern:
+            x = spla.spsolve(pattern.bordered(K.data), pattern.bordered_rhs(rhs),
+                             permc_spec="MMD_AT_PLUS_A")[: len(f)]
+            du = np.zeros(self.ndof)
+            du[f] = x
+            return du
         Kff = K[f][:, f]
         if self.gauge is not None:
             C = sp.csr_matrix(self.gauge[:, f])
@@ -459,3 +494,76 @@ def _edge_shape(xi):
     N = np.column_stack([(1 - xi) * (1 - 2 * xi), 4 * xi * (1 - xi), xi * (2 * xi - 1)])
     dN = np.column_stack([4 * xi - 3, 4 - 8 * xi, 4 * xi - 1])
     return N, dN
+
+
+class Sparsity:
+    """A fixed CSR pattern of the tangent and the bordered matrix of the solve.
+
+    K (ndof x ndof) holds every element block and every boundary edge's 6 x 6 contact block;
+    the solve's matrix [[K_ff, C^T], [C, 0]] (C: the gauge rows on the free dofs, when on) is
+    a CSC matrix whose data is gathered from K's data and C's nonzeros by one precomputed
+    index. Same matrices as the general path (up to the summation order of duplicates)."""
+
+    def __init__(self, ndof, rows, cols, edge_blocks, free, gauge):
+        self.ndof = ndof
+        r, c = [np.asarray(rows).ravel()], [np.asarray(cols).ravel()]
+        n_elem = r[0].size
+        if edge_blocks is not None:
+            r.append(edge_blocks[0].ravel())
+            c.append(edge_blocks[1].ravel())
+        key = np.concatenate(r).astype(np.int64) * ndof + np.concatenate(c)
+        unique, slot = np.unique(key, return_inverse=True)
+        self.nnz = len(unique)
+        self.element_slots = slot[:n_elem]
+        self.edge_slots = (slot[n_elem:].reshape(-1, 36) if edge_blocks is not None
+                           else np.zeros((0, 36), int))
+        prow, pcol = unique // ndof, unique % ndof
+        self.indices = pcol.astype(np.int32)
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(prow, minlength=ndof))]
+                                     ).astype(np.int32)
+        # bordered matrix over the free dofs, column-major (CSC): column j of K_ff, then
+        # row k of C in column nf + k; row nf + k of every column j holds C[k, j]
+        free = np.asarray(free)
+        nf = len(free)
+        self.free = free
+        index = np.full(ndof, -1)
+        index[free] = np.arange(nf)
+        keep = (index[prow] >= 0) & (index[pcol] >= 0)
+        kr, kc = index[prow[keep]], index[pcol[keep]]
+        src = np.flatnonzero(keep)  # positions in K.data
+        C = None if gauge is None else np.asarray(gauge)[:, free]
+        self.ngauge = 0 if C is None else C.shape[0]
+        cr, cc, cv = [kr], [kc], [np.zeros(len(kr))]
+        cs = [src]
+        if C is not None:
+            for k in range(self.ngauge):
+                j = np.flatnonzero(C[k])
+                # C^T: row j, column nf + k; C: row nf + k, column j
+                cr += [j, np.full(len(j), nf + k)]
+                cc += [np.full(len(j), nf + k), j]
+                cv += [C[k, j], C[k, j]]
+                cs += [np.full(len(j), -1), np.full(len(j), -1)]
+        cr, cc, cv, cs = (np.concatenate(a) for a in (cr, cc, cv, cs))
+        order = np.lexsort((cr, cc))  # by column, then row
+        self.b_indices = cr[order].astype(np.int32)
+        n = nf + self.ngauge
+        self.b_indptr = np.concatenate([[0], np.cumsum(np.bincount(cc, minlength=n))]
+                                       ).astype(np.int32)
+        src = cs[order]
+        self.b_from_k = np.flatnonzero(src >= 0)
+        self.b_src = src[self.b_from_k]
+        self.b_const = np.where(src >= 0, 0.0, cv[order])
+        self.b_shape = (n, n)
+
+    def matrix(self, data):
+        K = sp.csr_matrix((data, self.indices, self.indptr), shape=(self.ndof, self.ndof))
+        K.fem_pattern = self  # solve_linear takes the gather path for this matrix
+        return K
+
+    def bordered(self, data):
+        values = self.b_const.copy()
+        values[self.b_from_k] = data[self.b_src]
+        return sp.csc_matrix((values, self.b_indices, self.b_indptr), shape=self.b_shape)
+
+    def bordered_rhs(self, rhs):
+        return np.concatenate([rhs[self.free], np.zeros(self.ngauge)])

@@ -169,6 +169,33 @@ def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
                        f"{history[-1]:.3g}, largest at node {worst})", residual=history[-1])
 
 
+def _step_towards(step: float, remaining: float) -> float:
+    """The increment to take towards a stop `remaining` away: the whole rest when it is
+    within 0.1 % of the step, half of it when it is under two steps (two even increments
+    instead of a full one and a sliver: a 2e-5 sliver before a snapshot costs as many Newton
+    iterations as a full increment)."""
+    if remaining <= step * (1.0 + 1e-3):
+        return remaining
+    if remaining < 2.0 * step:
+        return 0.5 * remaining
+    return step
+
+
+def _next_step(step: float, taken: float, it: int, params: dict) -> float:
+    """Step after a converged increment. Newton costs about the same per increment whatever
+    its size here (15 iterations at 1.5 %, 8 at 0.25 % on the 2 mm disk), so the step grows
+    back after a cutback unless the increment was hard: x 2 after a very easy one (at most
+    half of easy_iterations), x 1.5 after an easy one. A step shortened only to land on a
+    stop does not shrink the step that follows."""
+    easy = params.get("easy_iterations", 12)
+    base = max(step, taken)
+    if it <= easy // 2:
+        return min(2.0 * base, params["max_increment"])
+    if it <= easy:
+        return min(1.5 * base, params["max_increment"])
+    return base
+
+
 def advance(model: Model, start: float, stop: float, load_at, params: dict, stats: Stats,
             on_converged=None, step: float | None = None, stops=(), controller=None):
     """Step the load parameter from start to stop with cutback on failure.
@@ -191,9 +218,7 @@ def advance(model: Model, start: float, stop: float, load_at, params: dict, stat
     cuts = 0
     while lam < stop - 1e-12 * max(1.0, abs(stop)):
         target = min(s for s in stops if s > lam + 1e-12 * max(1.0, abs(stop)))
-        trial_step = min(step, target - lam)
-        if target - (lam + trial_step) < 1e-3 * trial_step:
-            trial_step = target - lam
+        trial_step = _step_towards(step, target - lam)
         new = lam + trial_step
         pred = None
         if last_du is not None and params.get("predictor", True):
@@ -220,12 +245,7 @@ def advance(model: Model, start: float, stop: float, load_at, params: dict, stat
         stats.increments += 1
         stats.iterations.append(it)
         stats.residuals.append(hist)
-        # Newton costs about the same per increment whatever its size here, so grow the step
-        # back after a cutback unless the increment was hard
-        if it <= params.get("easy_iterations", 12):
-            step = min(1.5 * trial_step, params["max_increment"])
-        else:
-            step = trial_step
+        step = _next_step(step, trial_step, it, params)
         if controller is not None:
             controller.update(step=step, last_du=last_du, last_step=last_step)
         if on_converged is not None:
