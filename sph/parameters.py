@@ -21,7 +21,24 @@ Defaults, and why:
   would bias the press force by several per cent.
 * ``artificial_stress`` on with epsilon 0.3, n 4 (Gray, Monaghan & Swift 2001).
 * ``kernel_correction`` on: the velocity gradient is renormalised, so it is exact for linear
-  fields at free surfaces and on the stretched lattices of large deformation.
+  fields at free surfaces and on the stretched lattices of large deformation. Uncorrected, the
+  cubic spline at h = 1.5 dx has a lattice error of 3.4e-3 in sum V W and 6.7e-3 in the first
+  gradient moment even inside (1e-3 only at h = 2 dx; tests/test_sph_kernels.py).
+* ``correction_min_eigenvalue = 0.15``: the bound must not bind on an undisturbed body, or
+  the correction is not exact where it matters most. The smallest eigenvalue of the moment
+  matrix is at a corner particle: 0.236 on the square lattice at h = 1.5 dx, 0.205 and 0.184
+  with 10 % and 15 % jitter (measured), so the former bound 0.25 clipped the four corners
+  (first moment off by 2.7e-2 there). With 0.15 the homogeneous and disk runs are unchanged
+  (their corners carry die images) and forging reaches 70 % at both rungs (default: energy
+  error 0.27 %).
+* ``hourglass_control = 0`` (off): the pair force resists any departure of x_ij from the
+  mean F_i, F_j applied to the reference pair with the elastic modulus E, far above the flow
+  stress, so under large plastic flow it stiffens the body (measured, coefficient 10:
+  frictionless block at 2 mm, force +11.8 % at 50 %; coarse disk, force +53 % and bulge
+  31 % of h0 against the FEM; coefficient 1: +37 %, 10 % of h0). It is for small-strain
+  elastic dynamics: the oscillating plate meets its 6 % period only with it
+  (tests/test_sph_waves.py sets 10). Its cost is small (N = 1e4 block: 0.047 s of CPU per
+  step with and without, within the noise of this shared 2-core machine).
 * ``contact_stiffness = 2`` P-wave moduli: the penalty penetration under a 300 MPa die
   pressure is 0.15 % of a spacing, and the contact oscillation stays within the step bound.
 """
@@ -68,7 +85,7 @@ PARAMETERS = [
          doc="iteration cap of the PPE solve", min=1),
     dict(name="kernel_correction", kind="bool", default=True, unit="",
          doc="renormalise the velocity gradient (exact for linear fields, free surfaces too)"),
-    dict(name="correction_min_eigenvalue", kind="float", default=0.25, unit="",
+    dict(name="correction_min_eigenvalue", kind="float", default=0.15, unit="",
          doc="eigenvalues of the renormalisation moment matrix are bounded below by this",
          min=0.01, max=1.0),
     dict(name="viscosity_alpha", kind="float", default=1.0, unit="",

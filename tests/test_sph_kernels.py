@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from sph import kernels, lattice, passes
+from sph.parameters import PARAMETERS
 
 DX = 1.0e-3
 
@@ -23,13 +24,23 @@ def interior(x, poly, margin):
     return np.all((x - lo > margin) & (hi - x > margin), axis=1)
 
 
-# (kernel, h/dx, tolerance of sum V W, of the first moment), max-norm over interior particles.
-# Measured on the square lattice: the cubic spline at h = 2 dx meets 1e-3 in every moment; at
-# the default h = 1.3 dx its zeroth moment is 5e-5 but its first moment is off by 1.05e-2,
-# which is why `kernel_correction` is on by default. Wendland C2 needs h = 2 dx and still has a
-# zeroth-moment error of 1.2e-3 (a known property of the Wendland kernels).
-MOMENT_CASES = [("cubic_spline", 2.0, 1e-3, 1e-3), ("cubic_spline", 1.3, 1e-4, 1.1e-2),
-                ("wendland_c2", 2.0, 1.3e-3, 1e-3)]
+DEFAULTS = {p["name"]: p["default"] for p in PARAMETERS}
+RATIO = DEFAULTS["smoothing_ratio"]  # 1.5: the h every shipped case runs with
+LAM_MIN = DEFAULTS["correction_min_eigenvalue"]
+
+# (kernel, h/dx, tolerance of sum V W - 1, of the first moment + I), max-norm over the interior
+# particles of a square lattice, uncorrected. The issue asks for 1e-3 in every moment; the
+# cubic spline meets that only at h = 2 dx (measured: 4.2e-5 and 9.0e-4). At the default
+# h = 1.5 dx its lattice error is 3.44e-3 in sum V W and 6.72e-3 in the first moment (at the
+# issue's 1.3 dx: 5.3e-5 and 1.05e-2; at 1.7 dx: 1.7e-3 and 7.8e-3 — not monotone in h,
+# the B-spline's lattice sums oscillate with h/dx). So at the default ratio the uncorrected
+# moments are asserted at what the kernel truly gives there (the measured value, rounded up
+# by under 5 %), and the 1e-3 of the issue is met with `kernel_correction` on (default; next
+# test). sum V grad W = 0 holds to round-off inside at every h (lattice symmetry). Wendland
+# C2 has a zeroth-moment error of 1.2e-3 even at 2 dx (a known property of the Wendland
+# kernels).
+MOMENT_CASES = [("cubic_spline", 2.0, 1e-3, 1e-3), ("cubic_spline", RATIO, 3.5e-3, 7e-3),
+                ("cubic_spline", 1.3, 1e-4, 1.1e-2), ("wendland_c2", 2.0, 1.3e-3, 1e-3)]
 
 
 @pytest.mark.parametrize("kind,ratio,tol0,tol1", MOMENT_CASES)
@@ -40,7 +51,7 @@ def test_lattice_moments_inside(kind, ratio, tol0, tol1):
     code = kernels.KERNEL_CODES[kind]
     nbr, count = kernels.build_neighbours(x, 2 * h, 80)
     vol = np.full(len(x), DX * DX)
-    zeroth, grad0, first = passes.kernel_moments(x, vol, nbr, count, h, code, False, 0.25)
+    zeroth, grad0, first = passes.kernel_moments(x, vol, nbr, count, h, code, False, LAM_MIN)
     inner = interior(x, poly, 2 * h + 1e-12)
     assert inner.sum() > 50
     assert np.max(np.abs(zeroth[inner] - 1.0)) < tol0
@@ -52,13 +63,24 @@ def test_lattice_moments_inside(kind, ratio, tol0, tol1):
     assert np.max(np.abs(first[edge] - minus_identity)) > 0.1
 
 
-def test_first_moment_exact_near_free_surface_with_correction():
-    """With the renormalisation: first gradient moment = -I everywhere (max-norm 1e-3)."""
-    x, poly = block(16, 12, jitter=0.1)
-    h = 1.3 * DX
+@pytest.mark.parametrize("jitter", [0.0, 0.1])
+def test_first_moment_exact_near_free_surface_with_correction(jitter):
+    """With the renormalisation at the default h and eigenvalue bound: first gradient moment
+    = -I at every particle, corners included (max-norm 1e-3). This holds because the bound
+    does not bind on a lattice: the smallest eigenvalue of the moment matrix, at a corner
+    particle, is 0.236 on the square lattice at h = 1.5 dx and 0.205 with 10 % jitter
+    (measured), above the default `correction_min_eigenvalue`. (The old bound 0.25 clipped the
+    four corners: first moment off by 2.7e-2 there.) The zeroth gradient moment is not
+    corrected and need not be: the velocity gradient sums differences v_j - v_i, so a
+    constant field has zero gradient whatever sum V grad W is."""
+    x, poly = block(16, 12, jitter=jitter)
+    h = RATIO * DX
     nbr, count = kernels.build_neighbours(x, 2 * h, 80)
     vol = np.full(len(x), DX * DX)
-    _, _, first = passes.kernel_moments(x, vol, nbr, count, h, 0, True, 0.05)
+    _, _, raw = passes.kernel_moments(x, vol, nbr, count, h, 0, False, LAM_MIN)
+    eig_min = min(np.linalg.eigvalsh(-np.array([[a, b], [b, d]]))[0] for a, b, _, d in raw)
+    assert eig_min > LAM_MIN
+    _, _, first = passes.kernel_moments(x, vol, nbr, count, h, 0, True, LAM_MIN)
     assert np.max(np.abs(first - np.array([-1.0, 0.0, 0.0, -1.0]))) < 1e-3
 
 
@@ -71,20 +93,20 @@ def velocity_gradient(x, v, h, correct):
     L = np.zeros((n, 4))
     B = np.zeros((n, 3))
     gdie = np.full(n, -1, np.int64)
-    passes.velocity_gradient(x, v, m, rho, nbr, count, h, 0, correct, 0.05, grad, grad, False,
+    passes.velocity_gradient(x, v, m, rho, nbr, count, h, 0, correct, LAM_MIN, grad, grad, False,
                              1.0, 4.0, L, B, False, gdie, np.zeros((n, 2)), np.zeros(n),
                              np.zeros((n, 2)), np.zeros((n, 4)), np.zeros(n))
     return L
 
 
 def test_linear_velocity_field_exact_gradient():
-    """v = A x + b: with correction L = A at every particle (relative max-norm 1e-10),
-    without it (h = 2 dx, where the lattice moments hold to 1e-3) L = A inside only (1e-3)
-    and wrong at the free surface."""
+    """v = A x + b: with correction (default h and bound) L = A at every particle (relative
+    max-norm 1e-10, 15 % jitter); without it (h = 2 dx, where the lattice moments hold to
+    1e-3) L = A inside only (1e-3) and wrong at the free surface."""
     x, poly = block(20, 14, jitter=0.15, seed=3)
     A = np.array([[0.3, -1.1], [0.7, -0.4]])
     v = x @ A.T + np.array([2.0, -5.0])
-    h = 1.3 * DX
+    h = RATIO * DX
     L = velocity_gradient(x, v, h, True)
     exact = A.ravel()
     assert np.max(np.abs(L - exact)) / np.abs(A).max() < 1e-10
