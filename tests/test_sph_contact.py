@@ -53,18 +53,19 @@ def test_disk_coarse_energy_and_no_penetration(tmp_path):
     assert (np.diff(h.force[h.reduction >= 0.05]) > -0.02 * h.force.max()).all()
 
 
-def test_forging_coarse_to_50_percent(tmp_path):
-    """Forging between the filleted boss/recess dies at twice the default spacing to 50 %
-    without a particle entering a die; |energy error| < 5 % after the ramp (measured 3.3 %).
-    At this spacing (2.28 mm, above the 2 mm fillet radius) the mirror images in the recess
-    corners feed energy past about 55 % (error 25 % at 60 %, the run stops); the full 70 % runs
-    at the default spacing in the slow test (energy error 0.3 %)."""
-    case, problem = problem_of("die_forging", ["sph.spacing=2.28e-3", "loading.reduction=0.5",
-                                               "loading.snapshots=[0.2, 0.4, 0.5]"])
+def test_forging_coarse_to_70_percent(tmp_path):
+    """Forging between the filleted boss/recess dies at twice the default spacing (2.28 mm,
+    above the 2 mm fillet radius) to the full 70 % without a particle entering a die (the run
+    would stop); |energy error| < 2 % after the ramp (measured 1.3 %). An earlier version
+    stopped past about 55 % here (energy fed in at the recess corners); measured at the
+    commit before the die-geometry reach fix (f88d8a5) it already reached 70 % (energy error
+    1.5 %), and the slow test runs the default spacing (energy error 0.27 %)."""
+    case, problem = problem_of("die_forging", ["sph.spacing=2.28e-3"])
     extras, h = run_problem(case, problem, tmp_path)
     late = h[h.time > problem["sph"]["ramp_time"]]
-    assert h.reduction.iloc[-1] == pytest.approx(0.5, abs=1e-9)
-    assert np.abs(late.energy_error).max() < 0.05
+    assert h.reduction.iloc[-1] == pytest.approx(0.7, abs=1e-9)
+    assert np.abs(late.energy_error).max() < 0.02
+    assert extras["max_penetration"] < 0.05 * problem["sph"]["spacing"]
     assert h.force.iloc[-1] > h.force[np.isclose(h.reduction, 0.2)].iloc[0]
 
 
