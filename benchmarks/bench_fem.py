@@ -1,5 +1,8 @@
 """FEM reference benchmark: the disk case to 50 % at three mesh sizes -> reports/bench/fem.json.
 
+Per mesh size: n_nodes, n_elements, increments, newton_iterations_mean (and total), cutbacks,
+remeshes, wall_s and cpu_s, and the shares of wall time in assembly, linear solve and contact.
+
 Run: .venv/bin/python benchmarks/bench_fem.py [--sizes 2e-3,1.4e-3,1e-3] [--reduction 0.5]
 """
 
@@ -27,13 +30,16 @@ def one(size: float, reduction: float) -> dict:
                                           f"loading.snapshots=[{reduction!r}]"])
     with tempfile.TemporaryDirectory() as tmp:
         writer = RunWriter(Path(tmp) / "run", "fem", case.resolved_toml(), quiet=True)
+        load_before = os.getloadavg()[0]
         started = time.perf_counter()
+        cpu_started = time.process_time()
         status = "completed"
         try:
             extras = fem_reference.run(case.problem(), writer)
         except fem_reference.PhysicalFailure as exc:
             status, extras = f"failed: {exc}", {}
         wall = time.perf_counter() - started
+        cpu = time.process_time() - cpu_started
         last = writer.rows[-1]
     shares = extras.get("physics_steps", {})
     return dict(mesh_size=size, status=status, reduction_reached=last["reduction"],
@@ -42,7 +48,14 @@ def one(size: float, reduction: float) -> dict:
                 increments=extras.get("increments"),
                 newton_iterations_mean=extras.get("newton_iterations_mean"),
                 cutbacks=extras.get("cutbacks"), remeshes=extras.get("remeshes", 0),
-                wall_s=wall, share_assembly=shares.get("assembly"),
+                newton_iterations_total=(round(extras["newton_iterations_mean"]
+                                               * extras["increments"])
+                                         if extras.get("increments") else None),
+                wall_s=wall,
+                # this machine is shared: CPU time of this process (all its threads) is the
+                # figure to compare between code versions; wall time counts the other load
+                cpu_s=cpu, load_average_1min=[load_before, os.getloadavg()[0]],
+                share_assembly=shares.get("assembly"),
                 share_linear_solve=shares.get("linear_solve"),
                 share_contact=shares.get("contact"),
                 share_other=shares.get("line_search_and_output"),

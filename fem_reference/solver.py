@@ -43,10 +43,18 @@ def _free_residual(model: Model, R):
     return r
 
 
-def _line_search(model: Model, loads: Loads, u, du, R0, enabled: bool, tries: int = 4):
-    """Step length along du: the full step unless it grows the energy slope s = du . R by
-    more than half of |s(0)|; then regula falsi on s(alpha) (Crisfield). Steps that invert an
-    element are halved."""
+# Energy-slope tolerance of the line search: |s(alpha)| <= LINE_SEARCH_TOL |s(0)|. On the 2 mm
+# disk to 50 %, 0.2 takes 926 Newton iterations, 0.3 959, 0.5 970, 0.8 far more (280 to 15 %
+# against 188 at 0.5): the plastic tangent at the contact edge overshoots, and the tighter
+# search stops the bouncing between elastic and plastic states sooner.
+LINE_SEARCH_TOL = 0.2
+
+
+def _line_search(model: Model, loads: Loads, u, du, R0, enabled: bool, tries: int = 4,
+                 slope_tol: float = LINE_SEARCH_TOL):
+    """Step length along du: the full step unless it leaves the energy slope s = du . R above
+    slope_tol |s(0)|; then regula falsi on s(alpha) (Crisfield). Steps that invert an element
+    are halved."""
     f = model.free
     s0 = float(du[f] @ R0[f])
     alpha, lo, hi, s_lo, s_hi = 1.0, 0.0, None, s0, None
@@ -61,7 +69,7 @@ def _line_search(model: Model, loads: Loads, u, du, R0, enabled: bool, tries: in
         s = float(du[f] @ Rt[f])
         if best is None or abs(s) < best[1]:
             best = (alpha, abs(s))
-        if abs(s) <= 0.5 * abs(s0) or not enabled:
+        if abs(s) <= slope_tol * abs(s0) or not enabled:
             return alpha
         if s < 0:  # still descending: the root lies beyond alpha
             lo, s_lo = alpha, s
@@ -162,7 +170,9 @@ def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
         if not np.all(np.isfinite(du)):
             raise NotConverged(f"singular tangent at Newton iteration {it}")
         near = norm <= 1e3 * tol * ref  # quadratic range: the slope test is round-off there
-        last_du = _line_search(model, loads, u, du, R, params["line_search"] and not near) * du
+        last_du = _line_search(model, loads, u, du, R, params["line_search"] and not near,
+                               params.get("line_search_tries", 4),
+                               params.get("line_search_tol", LINE_SEARCH_TOL)) * du
         u = u + last_du
     worst = np.argmax(np.abs(R.reshape(-1, 2)).sum(1))
     raise NotConverged(f"no convergence in {it} Newton iterations (relative residual "
@@ -229,7 +239,12 @@ def advance(model: Model, start: float, stop: float, load_at, params: dict, stat
             stats.cutbacks += 1
             cuts += 1
             step = 0.5 * trial_step
-            last_du = None
+            if cuts >= params.get("predictor_cutbacks", 2):
+                # the last converged increment, scaled to the shorter step, stays the predictor
+                # for the first retries: without it every contact point starts a whole die
+                # increment deep and Newton fails where it converges with it (2 mm disk at
+                # 10 %: 20 iterations without convergence vs 12 with the predictor)
+                last_du = None
             if cuts > params["max_cutbacks"] or step < params["min_increment"]:
                 exc.args = (f"increment {stats.increments + 1} ({start:g} -> {new:.6g}): "
                             f"{exc.args[0]}; gave up after {cuts - 1} cutbacks "
