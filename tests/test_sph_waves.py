@@ -118,8 +118,10 @@ def test_oscillating_plate_period():
     rho 1000, clamped over one end, V_f = 0.01, 8 particles across, with the hourglass
     control on (sph.hourglass_control = 10): first period within 6 % of thin-plate theory
     T = 2 pi / omega, omega^2 = E H^2 k^4 / (12 rho (1 - nu^2)), kL = 1.875 (T = 0.254 s).
-    Measured +4.3 % here and +3.9 % at 12 across; the coefficient matters (20: -2.7 % and
-    +0.2 %), and without it the plate is too soft (next test)."""
+    Measured +4.45 % here (+4.3 % with the former correction bound 0.25) and +3.9 % at 12
+    across; the coefficient matters (20: -2.7 % and +0.2 %), and without it the plate is too
+    soft (next test). The core's default stays 0: in plastic forming the control stiffens the
+    body (measurements in sph/parameters.py)."""
     measured, theory = plate_period(8, hourglass_control=10.0)
     print(f"plate period {measured:.4f} s, theory {theory:.4f} s "
           f"({measured / theory - 1:+.2%})")
