@@ -239,7 +239,10 @@ def main(argv=None) -> int:
              "bulge = width change / h0; area_drift = sum(m/rho) / its initial value - 1 "
              "(continuity); centres_area_drift = area spanned by the particle centres "
              "(positions only) / its initial value - 1; *_err_exact: against the exact "
-             "homogeneous path, whose area change is the elastic volume change; FEM columns "
+             "homogeneous path, whose area change is the elastic volume change (with elastic "
+             "dies the path is still the rigid-die one: part of the stroke compresses the "
+             "plates); "
+             "FEM columns "
              "against the run directories given with "
              f"--fem ({', '.join(f'{k}: {v}' for k, v in fem.items()) or 'none'}); wall_s on a "
              "shared machine (cpu_s: this process's CPU time).", ""]
