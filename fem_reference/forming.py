@@ -331,10 +331,10 @@ def run(problem: dict, writer) -> dict:
         acc["pen"] = max(acc["pen"], row["penetration_ratio"])
         acc["pen_m"] = max(acc.get("pen_m", 0.0), info["penetration"] if info else 0.0)
         if remesh_log and "history_jump" not in remesh_log[-1]:
-            # the first row after a remesh against the force history extrapolated over the
-            # rows before it: whether the force the history shows is continuous across it
+            # the first row after a remesh against the force history before it, extrapolated:
+            # whether the force the history shows is continuous across the remesh
             e = remesh_log[-1]
-            expected = e["force_before"] + e["force_slope_before"] * (r - e["reduction"])
+            expected = float(np.polyval(e["force_fit_before"], r))
             e["force_next_row"], e["reduction_next_row"] = row["force"], r
             e["history_jump"] = (row["force"] - expected) / max(abs(expected), 1e-300)
         writer.history(row)
@@ -424,13 +424,23 @@ def run(problem: dict, writer) -> dict:
         loads = load_at(r)
         last = writer.rows[-1]
         mesh_new, darea = remesh.remesh_mesh(old, remesh_size(problem, loads.die_displacement))
+        poly = remesh.outline(old)
+        perimeter = float(np.hypot(*(np.roll(poly, -1, axis=0) - poly).T).sum())
         new = build_model(problem, mesh_new)
         j0_new, outside = remesh.transfer_state(old, new)
         remesh.transfer_contact(old, new)
+        transfer_backup = new.state.copy()
         current_markers = marker_base + (probe @ old.u.reshape(-1, 2) if probe is not None
                                          else 0.0)
         try:
-            u, out, hist, it = newton(new, loads, p, stats)
+            try:
+                u, out, hist, it = newton(new, loads, p, stats)
+            except NotConverged:
+                writer.log(f"fem: remesh {len(remesh_log) + 1}: direct re-equilibration "
+                           "failed, releasing the out-of-balance force in 8 steps")
+                new.state = transfer_backup.copy()
+                new.u = np.zeros(new.ndof)
+                u, out, hist, it = remesh.relaxed_equilibrium(new, loads, p, stats, 8)
         except NotConverged as exc:
             raise PhysicalFailure(
                 f"fem: remesh {len(remesh_log) + 1} at reduction {r:.4f} ({reason}): the "
@@ -448,13 +458,20 @@ def run(problem: dict, writer) -> dict:
             # the dies do not move during the re-equilibration: no external work, only the
             # force the next increment's work starts from
             acc["die_force"][k] = info["die_force"][k].copy()
-        before = writer.rows[-2] if len(writer.rows) >= 2 else None
-        slope = ((last["force"] - before["force"]) / (last["reduction"] - before["reduction"])
-                 if before is not None and last["reduction"] > before["reduction"] else 0.0)
+        # the force history before the remesh: a quadratic fit over its last 10 % of
+        # reduction (single rows scatter by ~1 % on coarse meshes, a two-row slope more;
+        # the disk's force curve is convex, which a straight line misses by ~1 %)
+        recent = [w for w in writer.rows if w["reduction"] >= r - 0.1]
+        degree = min(2, len(recent) - 1)
+        fit = (np.polyfit([w["reduction"] for w in recent], [w["force"] for w in recent],
+                          degree) if degree >= 1 else np.array([last["force"]]))
         entry = dict(reduction=r, increment=stats.increments, reason=reason,
-                     force_slope_before=slope,
+                     force_fit_before=[float(c) for c in fit],
                      elements_old=old.ne, elements_new=model.ne, nodes_old=old.nn,
                      nodes_new=model.nn, area_change=darea, outside_share=outside,
+                     # the area change as a mean normal offset of the outline, in elements
+                     outline_offset_over_h=abs(darea) * remesh.current_area(old)
+                     / (perimeter * p["mesh_size"]),
                      force_before=last["force"], force_after=force_after,
                      force_jump=(force_after - last["force"]) / max(abs(last["force"]),
                                                                     1e-300),

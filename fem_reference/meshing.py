@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 CORNER_ANGLE_DEG = 10.0  # an outline vertex turning more than this is kept as a corner
+CORNER_MERGE = 0.5  # of two corners closer than this many local sizes only the sharper is kept
 
 
 def polyline_distance(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
@@ -56,7 +57,7 @@ def corners(polygon: np.ndarray, h_min: float, sizes: np.ndarray | None = None) 
         for i in idx[np.argsort(-np.abs(a[idx]), kind="stable")]:
             gap = np.abs(s[chosen] - s[i])
             gap = np.minimum(gap, perimeter - gap)
-            if np.all(gap >= 0.5 * np.minimum(sizes[chosen], sizes[i])):
+            if np.all(gap >= CORNER_MERGE * np.minimum(sizes[chosen], sizes[i])):
                 chosen.append(i)
         idx = np.sort(np.array(chosen))
     return idx if len(idx) else np.array([0])
@@ -118,6 +119,11 @@ def mesh_outline(polygon: np.ndarray, size, algorithm: int = 6):
                 for (x, y), c in zip(boundary, lc, strict=True)]
         lines = [gmsh.model.geo.addLine(tags[i], tags[(i + 1) % len(tags)])
                  for i in range(len(tags))]
+        # one element edge per outline segment: gmsh would otherwise split a segment a bit
+        # longer than the local size in two, at its chord midpoint, off a curved outline by
+        # the sagitta (1e-4 m on a 4 mm mesh of a 20 mm disk: -1.7e-3 of the area)
+        for line in lines:
+            gmsh.model.geo.mesh.setTransfiniteCurve(line, 2)
         loop = gmsh.model.geo.addCurveLoop(lines)
         surface = gmsh.model.geo.addPlaneSurface([loop])
         gmsh.model.geo.synchronize()

@@ -29,7 +29,7 @@ import scipy.sparse as sp
 from .meshing import mesh_outline
 
 # boundary points sampled on each quadratic edge (the end point belongs to the next edge)
-EDGE_SAMPLES = 8
+EDGE_SAMPLES = 16
 
 
 def outline(model, u=None) -> np.ndarray:
@@ -426,3 +426,31 @@ def remesh_mesh(model, size, dies=None, die_disp=None):
     new_area = float(Basis(mesh, ElementTriP2(), intorder=4).dx.sum())
     old_area = current_area(model)
     return mesh, (new_area - old_area) / old_area
+
+
+def relaxed_equilibrium(model, loads, params, stats, stages: int):
+    """Equilibrium at fixed loads reached in `stages` steps: the out-of-balance force R0 of
+    the transferred state is released gradually, R(u) = (1 - k / stages) R0, each step
+    committed, the last one the true equilibrium. For a re-equilibration whose Newton from
+    R0 at once fails (every line-search step inverting an element: a transfer onto a mesh
+    that resolves the contact zone differently from the old one). Returns newton's
+    (u, out, history, iterations) of the last step."""
+    from .solver import newton
+
+    R0, _, _ = model.evaluate(model.u, loads, tangent=False)
+    evaluate = model.evaluate
+    try:
+        for k in range(1, stages + 1):
+            rest = 1.0 - k / stages
+
+            def shifted(u, loads, tangent=True, state=None, rest=rest):
+                R, K, out = evaluate(u, loads, tangent=tangent, state=state)
+                return R - rest * R0, K, out
+
+            model.evaluate = shifted
+            result = newton(model, loads, params, stats)
+            if k < stages:
+                model.commit(result[0], result[1])
+    finally:
+        del model.evaluate  # the instance attribute; the class method again
+    return result
