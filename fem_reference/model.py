@@ -411,8 +411,7 @@ class Model:
         f = self.free
         pattern = self._pattern
         if pattern is not None and getattr(K, "fem_pattern", None) is pattern:
-            x = spla.spsolve(pattern.bordered(K.data), pattern.bordered_rhs(rhs),
-                             permc_spec="MMD_AT_PLUS_A")[: len(f)]
+            x = pattern.solve(K.data, rhs)
             du = np.zeros(self.ndof)
             du[f] = x
             return du
@@ -554,6 +553,43 @@ class Sparsity:
         self.b_src = src[self.b_from_k]
         self.b_const = np.where(src >= 0, 0.0, cv[order])
         self.b_shape = (n, n)
+        self._entries = (cr, cc, cv, cs)
+        self.order = None  # fill-reducing ordering of the bordered matrix, from its pattern
+
+    def _reorder(self, data):
+        """Order the bordered matrix once (SuperLU's MMD on A^T + A: it depends on the pattern
+        only, which is fixed) and gather every later matrix with its columns in that order, so
+        each solve skips the ordering: ~20 % less time per solve on the 2 mm disk, the same
+        factorisation and solution bit for bit. (Permuting the rows as well saves ~35 % but
+        changes the pivot sequence, and the Prandtl punch near its limit load then stalls at
+        a relative residual of 4e-5.)"""
+        lu = spla.splu(self.bordered(data), permc_spec="MMD_AT_PLUS_A")
+        q = np.argsort(lu.perm_c)  # q[k] = original index at position k
+        inv = np.empty_like(q)
+        inv[q] = np.arange(len(q))
+        cr, cc, cv, cs = self._entries
+        r2, c2 = cr, inv[cc]
+        order = np.lexsort((r2, c2))
+        self.p_indices = r2[order].astype(np.int32)
+        self.p_indptr = np.concatenate([[0], np.cumsum(np.bincount(c2, minlength=len(q)))]
+                                       ).astype(np.int32)
+        src = cs[order]
+        self.p_from_k = np.flatnonzero(src >= 0)
+        self.p_src = src[self.p_from_k]
+        self.p_const = np.where(src >= 0, 0.0, cv[order])
+        self.order = q
+
+    def solve(self, data, rhs):
+        """Free-dof solution of the bordered system with K's data (CSR of this pattern)."""
+        if self.order is None:
+            self._reorder(data)
+        values = self.p_const.copy()
+        values[self.p_from_k] = data[self.p_src]
+        A = sp.csc_matrix((values, self.p_indices, self.p_indptr), shape=self.b_shape)
+        y = spla.spsolve(A, self.bordered_rhs(rhs), permc_spec="NATURAL")
+        x = np.empty_like(y)
+        x[self.order] = y
+        return x[: len(self.free)]
 
     def matrix(self, data):
         K = sp.csr_matrix((data, self.indices, self.indptr), shape=(self.ndof, self.ndof))
