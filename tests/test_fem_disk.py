@@ -74,8 +74,9 @@ def test_plastic_disk_first_tenth(tmp_path):
 @pytest.mark.slow
 def test_disk_to_half(tmp_path):
     """The shipped disk case on a 2 mm mesh reaches 50 % with penetration under 1 % of the
-    element size (measured: 189 s, 132 s after the return-map change; the 1 mm default mesh
-    takes ~25 min, see the benchmark)."""
+    element size (measured: 189 s, 132 s after the return-map change; since the solver work
+    of issue 4: 65 increments, 826 Newton iterations, 20 cutbacks, 97 s of CPU on a machine
+    loaded ~5x over its 2 cores; the 1 mm default mesh: see benchmarks/bench_fem.py)."""
     problem, writer, extras = run_disk(tmp_path, ["fem.mesh_size=2e-3"])
     assert writer.rows[-1]["reduction"] == pytest.approx(0.5)
     assert extras["max_penetration_ratio"] < 0.01
