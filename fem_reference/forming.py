@@ -356,9 +356,10 @@ def run(problem: dict, writer) -> dict:
     def can_remesh(r):
         return len(remesh_log) < p["max_remeshes"] and r < target - 1e-12
 
-    def add_dissipation(out):
-        if model.plastic:
-            acc["plastic"] += float((model.w * plastic_dissipation(
+    def add_dissipation(out, m=None):
+        m = model if m is None else m
+        if m.plastic:
+            acc["plastic"] += float((m.w * plastic_dissipation(
                 material, out["eqps"] - out["dgamma"], out["eqps"])).sum())
 
     def on_converged(r, out, it):
@@ -440,7 +441,8 @@ def run(problem: dict, writer) -> dict:
                            "failed, releasing the out-of-balance force in 8 steps")
                 new.state = transfer_backup.copy()
                 new.u = np.zeros(new.ndof)
-                u, out, hist, it = remesh.relaxed_equilibrium(new, loads, p, stats, 8)
+                u, out, hist, it = remesh.relaxed_equilibrium(
+                    new, loads, p, stats, 8, on_commit=lambda o: add_dissipation(o, new))
         except NotConverged as exc:
             raise PhysicalFailure(
                 f"fem: remesh {len(remesh_log) + 1} at reduction {r:.4f} ({reason}): the "

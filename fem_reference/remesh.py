@@ -428,13 +428,13 @@ def remesh_mesh(model, size, dies=None, die_disp=None):
     return mesh, (new_area - old_area) / old_area
 
 
-def relaxed_equilibrium(model, loads, params, stats, stages: int):
+def relaxed_equilibrium(model, loads, params, stats, stages: int, on_commit=None):
     """Equilibrium at fixed loads reached in `stages` steps: the out-of-balance force R0 of
     the transferred state is released gradually, R(u) = (1 - k / stages) R0, each step
-    committed, the last one the true equilibrium. For a re-equilibration whose Newton from
-    R0 at once fails (every line-search step inverting an element: a transfer onto a mesh
-    that resolves the contact zone differently from the old one). Returns newton's
-    (u, out, history, iterations) of the last step."""
+    committed (on_commit(out) after each but the last), the last one the true equilibrium.
+    For a re-equilibration whose Newton from R0 at once fails (every line-search step
+    inverting an element: a transfer onto a mesh that resolves the contact zone differently
+    from the old one). Returns newton's (u, out, history, iterations) of the last step."""
     from .solver import newton
 
     R0, _, _ = model.evaluate(model.u, loads, tangent=False)
@@ -451,6 +451,8 @@ def relaxed_equilibrium(model, loads, params, stats, stages: int):
             result = newton(model, loads, params, stats)
             if k < stages:
                 model.commit(result[0], result[1])
+                if on_commit is not None:
+                    on_commit(result[1])  # e.g. the dissipation of this step
     finally:
         del model.evaluate  # the instance attribute; the class method again
     return result

@@ -162,6 +162,45 @@ def test_forced_remesh_of_the_homogeneous_compression(tmp_path):
     assert max(abs(row["energy_error"]) for row in writer.rows[1:]) < 0.02
 
 
+def test_staged_re_equilibration_reaches_the_direct_equilibrium():
+    """An elastic disk (4 mm mesh) pressed by 0.5 % and remeshed: releasing the
+    out-of-balance force in 4 committed steps ends at the equilibrium the direct Newton
+    finds (die force equal to 1e-8; elastic, so the path does not matter; a plastic body
+    may flow differently on the way, 3e-4 of the force for the plastic disk at 5 %)."""
+    from fem_reference import forming
+    from fem_reference.model import Loads
+    from fem_reference.solver import Stats, advance, newton
+
+    problem = load_case("disk_compression", ["fem.mesh_size=4e-3", "loading.reduction=0.05",
+                                             "loading.snapshots=[0.05]"]).problem()
+    problem["workpiece"]["material"].update(yield_stress=None, plastic=False,
+                                            hardening="none")
+    p = forming.settings(problem)
+    load = problem["loading"]
+    vel = {d["name"]: np.asarray(d["velocity"], float) for d in problem["dies"]}
+
+    def loads(r):
+        return Loads(die_displacement={k: v * r * load["h0"] / load["closing_speed"]
+                                       for k, v in vel.items()})
+
+    old = forming.build_model(problem)
+    advance(old, 0.0, 0.005, loads, p, Stats())
+    mesh, _ = remesh.remesh_mesh(old, forming.remesh_size(problem,
+                                                          loads(0.005).die_displacement))
+    forces = []
+    for staged in (False, True):
+        new = forming.build_model(problem, mesh)
+        remesh.transfer_state(old, new)
+        remesh.transfer_contact(old, new)
+        if staged:
+            _, out, _, _ = remesh.relaxed_equilibrium(new, loads(0.005), p, Stats(), 4)
+            assert "evaluate" not in vars(new)  # the shifted residual is gone again
+        else:
+            _, out, _, _ = newton(new, loads(0.005), p, Stats())
+        forces.append(out["contact"]["die_force"]["upper"][1])
+    assert forces[1] == pytest.approx(forces[0], rel=1e-8)
+
+
 def test_resume_after_a_remesh_equals_the_uninterrupted_run(tmp_path):
     """Homogeneous compression (4 mm mesh) remeshed at 20 %, a checkpoint after every
     increment, interrupted two rows after the remesh and resumed: the history equals the
