@@ -424,7 +424,14 @@ def run(problem: dict, writer) -> dict:
         old = model
         loads = load_at(r)
         last = writer.rows[-1]
-        mesh_new, darea = remesh.remesh_mesh(old, remesh_size(problem, loads.die_displacement))
+        try:
+            mesh_new, darea = remesh.remesh_mesh(old, remesh_size(problem,
+                                                                  loads.die_displacement))
+        except RuntimeError as exc:
+            # e.g. an outline that folds onto itself (a lap), which gmsh cannot mesh
+            raise PhysicalFailure(
+                f"fem: remesh {len(remesh_log) + 1} at reduction {r:.4f} ({reason}): the "
+                f"deformed outline could not be meshed: {exc}") from None
         poly = remesh.outline(old)
         perimeter = float(np.hypot(*(np.roll(poly, -1, axis=0) - poly).T).sum())
         new = build_model(problem, mesh_new)
