@@ -226,6 +226,11 @@ def die_geometry(x, F, dcon, seg, normal, origin, cell, nx, ny, start, items, xl
             deff[i] = 0.0
 
 
+# Gap, in contact distances, at which a touching particle's images start to weigh in
+# (`select_ghosts`).
+GHOST_APPROACH = 1.75
+
+
 @njit(cache=True)
 def select_ghosts(x, F, spacing, nbr, count, found, gap, nrm, deff, vdie, reach, gdie, gn,
                   ggap, gvd, gw):
@@ -244,9 +249,19 @@ def select_ghosts(x, F, spacing, nbr, count, found, gap, nrm, deff, vdie, reach,
     with the old "a neighbour touches" rule). The nearest such die wins.
 
     The image's weight (its volume fraction, `gw`) follows the touching particle's approach:
-    1 at gap <= d_j, 0 at gap >= 1.5 d_j, a smoothstep between, so a particle rolling onto the
-    die (the contact patch growing by one particle at a time) brings its images in over a
-    distance instead of at once (at once, the disk's force jumped by +-15 % at 2.28 mm).
+    1 at gap <= d_j, 0 at gap >= GHOST_APPROACH d_j, a smoothstep between, so a particle
+    rolling onto the die (the contact patch growing by one particle at a time) brings its
+    images in over a distance instead of at once (at once, the disk's force jumped by +-15 %
+    at 2.28 mm). The ramp spans the last GHOST_APPROACH - 1 = 0.75 contact distances of the
+    approach. Its length is a regularisation, chosen by measurement on the disk at 2.28 mm
+    (17 across), which is what it affects: the edge particle approaches the die steadily
+    (~0.15 mm per 1 % reduction) while a new column lands only every ~10 %, so over a short
+    ramp its images come in within ~1 % and the force rises in steps (+13 % in 1 %), dipping
+    below the FEM between them. Worst force gap to the 2 mm FEM beyond 10 % reduction, and
+    bulge (max_abs / h0): ramp to 1.5 d: 11.0 %, 2.4 %; 1.75 d: 8.0 %, 2.2 %; 2 d: 9.6 %,
+    2.3 % (overshoot as a pair lands); 2.25 d: 10.5 %, 2.7 %. A longer ramp brings images in
+    beside the contact edge and widens the contact; the steps themselves stay (the patch
+    still grows one column at a time).
 
     Parameters
     ----------
@@ -271,7 +286,7 @@ def select_ghosts(x, F, spacing, nbr, count, found, gap, nrm, deff, vdie, reach,
             wmax = 0.0
             for kk in range(count[i] + 1):
                 j = nbr[i, kk] if kk < count[i] else np.int64(i)
-                if not found[d, j] or gap[d, j] >= 1.5 * deff[d, j]:
+                if not found[d, j] or gap[d, j] >= GHOST_APPROACH * deff[d, j]:
                     continue
                 n0 = nrm[d, j, 0]
                 n1 = nrm[d, j, 1]
@@ -282,7 +297,8 @@ def select_ghosts(x, F, spacing, nbr, count, found, gap, nrm, deff, vdie, reach,
                 off = -(x[i, 0] - x[j, 0]) * n1 + (x[i, 1] - x[j, 1]) * n0
                 if abs(off) <= half:
                     touch = True
-                    u = (1.5 * deff[d, j] - gap[d, j]) / (0.5 * deff[d, j])
+                    u = (GHOST_APPROACH * deff[d, j] - gap[d, j]) / (
+                        (GHOST_APPROACH - 1.0) * deff[d, j])
                     w = 1.0 if u >= 1.0 else u * u * (3.0 - 2.0 * u)
                     if w > wmax:
                         wmax = w

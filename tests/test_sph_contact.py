@@ -172,10 +172,11 @@ def test_unstable_run_stops_with_a_diagnosis(tmp_path):
 
 def test_mirror_images_only_on_the_contact_patch():
     """A lattice block (1 mm spacing) over a flat lower die, only its middle three columns
-    touching (bottom row at 0.4 mm, the rest of the bottom row at 1.2 mm > 1.5 d): the columns
-    above the touching particles get images of weight 1, the particles beside the contact
-    edge none (an image there pushes a particle off the die across an open gap); a touching
-    particle half-way through the switch-on window gives its column weight 1/2 (smoothstep)."""
+    touching (bottom row at 0.4 mm, the rest of the bottom row at 1.2 mm, beyond the switch-on
+    window): the columns above the touching particles get images of weight 1, the particles
+    beside the contact edge none (an image there pushes a particle off the die across an open
+    gap); a touching particle half-way through the switch-on window (gap d to
+    GHOST_APPROACH d) gives its column weight 1/2 (smoothstep)."""
     from sph import kernels
 
     dx = 1e-3
@@ -187,7 +188,8 @@ def test_mirror_images_only_on_the_contact_patch():
     x[bottom & ~middle, 1] = 1.2e-3
     x[bottom & middle, 1] = 0.4e-3
     centre_bottom = np.flatnonzero(bottom & (np.abs(x[:, 0]) < 0.5 * dx))[0]
-    x[centre_bottom, 1] = 0.625e-3  # u = (0.75 - 0.625) / 0.25 = 1/2 of the window
+    assert 0.5e-3 * contact.GHOST_APPROACH < 1.2e-3  # the side particles stay out of it
+    x[centre_bottom, 1] = 0.5e-3 * (1.0 + contact.GHOST_APPROACH) / 2  # u = 1/2 of the window
     n = len(x)
     F = np.tile([1.0, 0.0, 0.0, 1.0], (n, 1))
     grid = contact.SegmentGrid(np.array([[-1.0, 0.0], [1.0, 0.0]]), "below", 1e-2, 1e-3)
