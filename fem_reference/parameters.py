@@ -23,8 +23,8 @@ PARAMETERS = [
     dict(name="increment", kind="float", default=0.01, unit="",
          doc="first reduction increment (stroke / h0)", min=0.0, max=0.1, min_exclusive=True),
     dict(name="max_increment", kind="float", default=0.02, unit="",
-         doc="largest reduction increment (steps grow by 1.5 after increments that took at "
-             "most 12 Newton iterations)",
+         doc="largest reduction increment (steps grow x2 after increments that took at most "
+             "6 Newton iterations, x1.5 after at most 12)",
          min=0.0, max=0.1, min_exclusive=True),
     dict(name="min_increment", kind="float", default=1.0e-6, unit="",
          doc="cutbacks stop below this reduction increment", min=0.0, min_exclusive=True),
@@ -34,9 +34,11 @@ PARAMETERS = [
          doc="Newton converges when |residual| <= newton_tol * |internal force|",
          min=1e-14, max=1e-3),
     dict(name="newton_max_iter", kind="int", default=20, unit="",
-         doc="Newton iterations per increment before a cutback", min=2, max=100),
+         doc="Newton iterations per increment before a cutback (up to 4 more while the "
+             "residual still falls quadratically)", min=2, max=100),
     dict(name="line_search", kind="bool", default=True, unit="",
-         doc="backtracking line search on the residual norm"),
+         doc="line search on the energy slope du . R (accepts a step that cuts |slope| to 0.2 "
+             "of its start, else regula falsi)"),
     dict(name="contact_penalty", kind="float", default=10.0, unit="",
          doc="normal penalty stiffness per unit length of contact, in units of E / h "
              "(penetration ~ pressure / (contact_penalty * E) * h)", min=0.0, min_exclusive=True),
