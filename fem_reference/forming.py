@@ -76,59 +76,14 @@ def build_model(problem: dict, m=None) -> Model:
                  gauge=p["gauge"])
 
 
-def p2_shape(xi):
-    """P2 triangle shape functions and reference gradients at (n, 2) reference points."""
-    r, s = xi[:, 0], xi[:, 1]
-    t = 1 - r - s
-    N = np.column_stack([t * (2 * t - 1), r * (2 * r - 1), s * (2 * s - 1), 4 * r * t,
-                         4 * r * s, 4 * s * t])
-    dr = np.column_stack([1 - 4 * t, 4 * r - 1, 0 * r, 4 * (t - r), 4 * s, -4 * s])
-    ds = np.column_stack([1 - 4 * t, 0 * r, 4 * s - 1, -4 * r, 4 * r, 4 * (t - s)])
-    return N, np.stack([dr, ds], axis=-1)
-
-
-def locate(model: Model, points: np.ndarray):
-    """(element, reference coordinates) of points in the curved P2 reference mesh: the
-    isoparametric map inverted by Newton in the nearest candidate elements."""
-    Xe = model.X[model.enodes]  # (E, 6, 2)
-    cen = Xe[:, :3].mean(1)
-    out = []
-    for p in np.atleast_2d(points):
-        order = np.argsort(((cen - p) ** 2).sum(1))[:12]
-        best = None
-        for e in order:
-            xi = np.array([[1 / 3, 1 / 3]])
-            for _ in range(30):
-                N, dN = p2_shape(xi)
-                x = N[0] @ Xe[e]
-                jac = Xe[e].T @ dN[0]
-                step = np.linalg.solve(jac, p - x)
-                xi = xi + step
-                if np.abs(step).max() < 1e-14:
-                    break
-            r, s = xi[0]
-            outside = max(-r, -s, r + s - 1, 0.0)
-            if best is None or outside < best[0]:
-                best = (outside, e, xi[0].copy())
-            if outside <= 1e-9:
-                break
-        out.append(best[1:])
-    return out
-
-
 def marker_map(model: Model, markers: np.ndarray):
-    """Sparse (n, N) interpolation of nodal values at material points of the reference mesh."""
-    import scipy.sparse as sp
+    """Sparse (n, N) interpolation of nodal values at material points of the reference mesh
+    (a point just outside the meshed curve takes the nearest boundary point's value)."""
+    from .remesh import probes
 
     if len(markers) == 0:
         return None
-    rows, cols, vals = [], [], []
-    for k, (e, xi) in enumerate(locate(model, markers)):
-        N, _ = p2_shape(xi[None])
-        rows += [k] * 6
-        cols += list(model.enodes[e])
-        vals += list(N[0])
-    return sp.csr_matrix((vals, (rows, cols)), shape=(len(markers), model.nn))
+    return probes(model.X, model.enodes, model.mesh.t.T, markers, model.boundary_edges)[0]
 
 
 class RemeshNeeded(Exception):
