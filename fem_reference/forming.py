@@ -264,7 +264,7 @@ def run(problem: dict, writer) -> dict:
         row = dict(time=t, stroke=r * h0, reduction=r, force=reaction(info),
                    width=float(b[:, 0].max() - b[:, 0].min()),
                    height=float(b[:, 1].max() - b[:, 1].min()),
-                   area=remesh.current_area(model),
+                   area=model.area(),
                    eqps_max=float(model.state.eqps.max()), kinetic_energy=0.0,
                    internal_energy=internal, plastic_work=acc["plastic"],
                    external_work=acc["external"],
@@ -434,7 +434,7 @@ def run(problem: dict, writer) -> dict:
                      elements_old=old.ne, elements_new=model.ne, nodes_old=old.nn,
                      nodes_new=model.nn, area_change=darea, outside_share=outside,
                      # the area change as a mean normal offset of the outline, in elements
-                     outline_offset_over_h=abs(darea) * remesh.current_area(old)
+                     outline_offset_over_h=abs(darea) * old.area()
                      / (perimeter * p["mesh_size"]),
                      force_before=last["force"], force_after=force_after,
                      force_jump=(force_after - last["force"]) / max(abs(last["force"]),

@@ -457,9 +457,11 @@ class Model:
         return np.min(ang, axis=0)
 
     def area(self, u=None):
+        """Current area: the mesh's own quadrature weights times J (not `w`, which after a
+        remesh carries the volume ratio to the original body)."""
         F = self.deformation_gradient(self.u if u is None else u)
         J = F[..., 0, 0] * F[..., 1, 1] - F[..., 0, 1] * F[..., 1, 0]
-        return float((self.w * J).sum())
+        return float((self.basis.dx * J).sum())
 
     def nodal_average(self, values):
         """Quadrature-point values (E, Q, ...) to nodes: per-element linear least-squares fit

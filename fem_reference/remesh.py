@@ -18,7 +18,7 @@ the original body is j0 * J_bar (j0 = sqrt(det be) at the remesh, per quadrature
 new model's quadrature weights are therefore the original-body volumes dV / j0: with them
 int (J / J_bar) tau F^-T : Grad du dV / j0 = int sigma : grad du dv exactly, and the stored
 energy and dissipation (per original volume, like tau) keep their meaning. The true current
-area is then sum(basis.dx * J) (current_area below), not Model.area.
+area is then sum(basis.dx * J) (Model.area), not sum(w * J).
 """
 
 from __future__ import annotations
@@ -62,13 +62,6 @@ def outline(model, u=None) -> np.ndarray:
 def polygon_area(poly: np.ndarray) -> float:
     x, y = poly[:, 0], poly[:, 1]
     return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
-
-
-def current_area(model, u=None) -> float:
-    """Current area of the body: sum of the true reference weights times J."""
-    F = model.deformation_gradient(model.u if u is None else u)
-    J = F[..., 0, 0] * F[..., 1, 1] - F[..., 0, 1] * F[..., 1, 0]
-    return float((model.basis.dx * J).sum())
 
 
 def p2_shape(xi):
@@ -424,7 +417,7 @@ def remesh_mesh(model, size, dies=None, die_disp=None):
         poly = clip_to_dies(poly, dies, die_disp or {}, model)
     mesh = mesh_outline(poly, size)
     new_area = float(Basis(mesh, ElementTriP2(), intorder=4).dx.sum())
-    old_area = current_area(model)
+    old_area = model.area()
     return mesh, (new_area - old_area) / old_area
 
 

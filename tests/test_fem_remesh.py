@@ -96,7 +96,7 @@ def test_outline_of_the_deformed_mesh_is_closed_and_keeps_the_area():
     counter-clockwise."""
     model = disk_model(2e-3, 6)
     poly = remesh.outline(model)
-    assert remesh.polygon_area(poly) == pytest.approx(remesh.current_area(model), rel=1e-4)
+    assert remesh.polygon_area(poly) == pytest.approx(model.area(), rel=1e-4)
     assert remesh.polygon_area(poly) > 0
 
 
