@@ -112,73 +112,75 @@ def velocity_gradient(x, v, m, rho, nbr, count, h, kind, correct, lam_min, grad,
         mxx = 0.0
         mxy = 0.0
         myy = 0.0
-        xi0 = x[i, 0]
-        xi1 = x[i, 1]
-        for k in range(count[i]):
-            j = nbr[i, k]
-            dx0 = xi0 - x[j, 0]
-            dx1 = xi1 - x[j, 1]
-            r2 = dx0 * dx0 + dx1 * dx1
-            if r2 >= supp2 or r2 == 0.0:
-                grad[i, k] = 0.0
-                if want_art:
-                    art_factor[i, k] = 0.0
-                continue
-            r = math.sqrt(r2)
-            g = kernel_dw(r, h, kind) / r
-            grad[i, k] = g
-            if want_art:
-                q = kernel_w(r, h, kind) / w_spacing
-                if art_n == 4.0:
-                    q2 = q * q
-                    art_factor[i, k] = q2 * q2
-                else:
-                    art_factor[i, k] = q ** art_n
-            vj = m[j] / rho[j]
-            wx = g * dx0
-            wy = g * dx1
-            dv0 = v[j, 0] - v[i, 0]
-            dv1 = v[j, 1] - v[i, 1]
-            gxx += vj * dv0 * wx
-            gxy += vj * dv0 * wy
-            gyx += vj * dv1 * wx
-            gyy += vj * dv1 * wy
-            mxx -= vj * dx0 * wx
-            mxy -= vj * dx0 * wy
-            myy -= vj * dx1 * wy
         hxx = 0.0
         hxy = 0.0
         hyx = 0.0
         hyy = 0.0
-        if use_ghosts:
-            for kk in range(count[i] + 1):
-                j = nbr[i, kk] if kk < count[i] else np.int64(i)
-                if gdie[j] < 0:
-                    continue
-                n0 = gn[j, 0]
-                n1 = gn[j, 1]
-                dx0 = xi0 - (x[j, 0] - 2.0 * ggap[j] * n0)
-                dx1 = xi1 - (x[j, 1] - 2.0 * ggap[j] * n1)
+        xi0 = x[i, 0]
+        xi1 = x[i, 1]
+        # one sweep over the row: each neighbour, then its mirror image if it has one (the
+        # images of i's neighbours and of i itself, entry kk == count[i])
+        for kk in range(count[i] + 1):
+            if kk < count[i]:
+                j = nbr[i, kk]
+                dx0 = xi0 - x[j, 0]
+                dx1 = xi1 - x[j, 1]
                 r2 = dx0 * dx0 + dx1 * dx1
                 if r2 >= supp2 or r2 == 0.0:
-                    continue
-                r = math.sqrt(r2)
-                g = kernel_dw(r, h, kind) / r
-                vj = gw[j] * m[j] / rho[j]
-                wx = g * dx0
-                wy = g * dx1
-                rv0 = v[j, 0] - gvd[j, 0]
-                rv1 = v[j, 1] - gvd[j, 1]
-                vn = rv0 * n0 + rv1 * n1
-                dv0 = gvd[j, 0] + rv0 - 2.0 * vn * n0 - v[i, 0]
-                dv1 = gvd[j, 1] + rv1 - 2.0 * vn * n1 - v[i, 1]
-                hxx += vj * dv0 * wx
-                hxy += vj * dv0 * wy
-                hyx += vj * dv1 * wx
-                hyy += vj * dv1 * wy
-                mxx -= vj * dx0 * wx
-                mxy -= vj * dx0 * wy
-                myy -= vj * dx1 * wy
+                    grad[i, kk] = 0.0
+                    if want_art:
+                        art_factor[i, kk] = 0.0
+                else:
+                    r = math.sqrt(r2)
+                    g = kernel_dw(r, h, kind) / r
+                    grad[i, kk] = g
+                    if want_art:
+                        q = kernel_w(r, h, kind) / w_spacing
+                        if art_n == 4.0:
+                            q2 = q * q
+                            art_factor[i, kk] = q2 * q2
+                        else:
+                            art_factor[i, kk] = q ** art_n
+                    vj = m[j] / rho[j]
+                    wx = g * dx0
+                    wy = g * dx1
+                    dv0 = v[j, 0] - v[i, 0]
+                    dv1 = v[j, 1] - v[i, 1]
+                    gxx += vj * dv0 * wx
+                    gxy += vj * dv0 * wy
+                    gyx += vj * dv1 * wx
+                    gyy += vj * dv1 * wy
+                    mxx -= vj * dx0 * wx
+                    mxy -= vj * dx0 * wy
+                    myy -= vj * dx1 * wy
+            else:
+                j = np.int64(i)
+            if not use_ghosts or gdie[j] < 0:
+                continue
+            n0 = gn[j, 0]
+            n1 = gn[j, 1]
+            dx0 = xi0 - (x[j, 0] - 2.0 * ggap[j] * n0)
+            dx1 = xi1 - (x[j, 1] - 2.0 * ggap[j] * n1)
+            r2 = dx0 * dx0 + dx1 * dx1
+            if r2 >= supp2 or r2 == 0.0:
+                continue
+            r = math.sqrt(r2)
+            g = kernel_dw(r, h, kind) / r
+            vj = gw[j] * m[j] / rho[j]
+            wx = g * dx0
+            wy = g * dx1
+            rv0 = v[j, 0] - gvd[j, 0]
+            rv1 = v[j, 1] - gvd[j, 1]
+            vn = rv0 * n0 + rv1 * n1
+            dv0 = gvd[j, 0] + rv0 - 2.0 * vn * n0 - v[i, 0]
+            dv1 = gvd[j, 1] + rv1 - 2.0 * vn * n1 - v[i, 1]
+            hxx += vj * dv0 * wx
+            hxy += vj * dv0 * wy
+            hyx += vj * dv1 * wx
+            hyy += vj * dv1 * wy
+            mxx -= vj * dx0 * wx
+            mxy -= vj * dx0 * wy
+            myy -= vj * dx1 * wy
         gxx += hxx
         gxy += hxy
         gyx += hyx
@@ -314,89 +316,91 @@ def momentum(x, v, m, rho, T, L, nbr, count, grad, art_factor, R, want_art,
         ay = 0.0
         nx = 0.0
         ny = 0.0
-        for k in range(count[i]):
-            g = grad[i, k]
-            if g == 0.0:
-                continue
-            j = nbr[i, k]
-            dx0 = x[i, 0] - x[j, 0]
-            dx1 = x[i, 1] - x[j, 1]
-            wx = g * dx0
-            wy = g * dx1
-            mj = m[j]
-            ax += mj * ((tixx + T[j, 0]) * wx + (tixy + T[j, 1]) * wy)
-            ay += mj * ((tiyx + T[j, 2]) * wx + (tiyy + T[j, 3]) * wy)
-            u0 = v[i, 0] - v[j, 0]
-            u1 = v[i, 1] - v[j, 1]
-            if reconstruct:
-                u0 -= 0.5 * ((L[i, 0] + L[j, 0]) * dx0 + (L[i, 1] + L[j, 1]) * dx1)
-                u1 -= 0.5 * ((L[i, 2] + L[j, 2]) * dx0 + (L[i, 3] + L[j, 3]) * dx1)
-            vr = u0 * dx0 + u1 * dx1
-            pxx = 0.0
-            pyy = 0.0
-            pxy = 0.0
-            if vr < 0.0:
-                mu = h * vr / (dx0 * dx0 + dx1 * dx1 + eta2)
-                pi = (-alpha * c * mu + beta * mu * mu) / (0.5 * (rho[i] + rho[j]))
-                pxx = -pi
-                pyy = -pi
-            if want_art:
-                f = art_factor[i, k]
-                pxx += (R[i, 0] + R[j, 0]) * f
-                pyy += (R[i, 1] + R[j, 1]) * f
-                pxy += (R[i, 2] + R[j, 2]) * f
-            nx += mj * (pxx * wx + pxy * wy)
-            ny += mj * (pxy * wx + pyy * wy)
-            if hourglass > 0.0:
-                D0 = X0[i, 0] - X0[j, 0]
-                D1 = X0[i, 1] - X0[j, 1]
-                R2 = D0 * D0 + D1 * D1
-                if R2 < supp2:
-                    rref = math.sqrt(R2)
-                    p0 = 0.5 * ((F[i, 0] + F[j, 0]) * D0 + (F[i, 1] + F[j, 1]) * D1)
-                    p1 = 0.5 * ((F[i, 2] + F[j, 2]) * D0 + (F[i, 3] + F[j, 3]) * D1)
-                    r = math.sqrt(dx0 * dx0 + dx1 * dx1)
-                    e0 = dx0 / r
-                    e1 = dx1 / r
-                    delta = (p0 - dx0) * e0 + (p1 - dx1) * e1
-                    coef = (hourglass * young * (m[j] / rho[j]) * kernel_w(rref, h, kind)
-                            * delta / R2 / rho[i])
-                    nx += coef * e0
-                    ny += coef * e1
         ri = 1.0 / rho[i]
         if use_ghosts:
             for d in range(fg.shape[0]):
                 fg[d, i, 0] = 0.0
                 fg[d, i, 1] = 0.0
-            for kk in range(count[i] + 1):
-                j = nbr[i, kk] if kk < count[i] else np.int64(i)
-                if gdie[j] < 0:
-                    continue
-                n0 = gn[j, 0]
-                n1 = gn[j, 1]
-                dx0 = x[i, 0] - (x[j, 0] - 2.0 * ggap[j] * n0)
-                dx1 = x[i, 1] - (x[j, 1] - 2.0 * ggap[j] * n1)
-                r2 = dx0 * dx0 + dx1 * dx1
-                if r2 >= supp2 or r2 == 0.0:
-                    continue
-                r = math.sqrt(r2)
-                g = kernel_dw(r, h, kind) / r
-                wx = g * dx0
-                wy = g * dx1
-                q00 = 1.0 - 2.0 * n0 * n0
-                q01 = -2.0 * n0 * n1
-                q11 = 1.0 - 2.0 * n1 * n1
-                a00 = q00 * T[j, 0] + q01 * T[j, 2]
-                a01 = q00 * T[j, 1] + q01 * T[j, 3]
-                a10 = q01 * T[j, 0] + q11 * T[j, 2]
-                a11 = q01 * T[j, 1] + q11 * T[j, 3]
-                s00 = a00 * q00 + a01 * q01
-                s01 = a00 * q01 + a01 * q11
-                s10 = a10 * q00 + a11 * q01
-                s11 = a10 * q01 + a11 * q11
-                c0 = m[i] * gw[j] * m[j] * ri
-                fg[gdie[j], i, 0] += c0 * ((tixx + s00) * wx + (tixy + s01) * wy)
-                fg[gdie[j], i, 1] += c0 * ((tiyx + s10) * wx + (tiyy + s11) * wy)
+        # one sweep over the row: each neighbour, then its mirror image if it has one (entry
+        # kk == count[i] is i's own image)
+        for kk in range(count[i] + 1):
+            if kk < count[i]:
+                j = nbr[i, kk]
+                g = grad[i, kk]
+                if g != 0.0:
+                    dx0 = x[i, 0] - x[j, 0]
+                    dx1 = x[i, 1] - x[j, 1]
+                    wx = g * dx0
+                    wy = g * dx1
+                    mj = m[j]
+                    ax += mj * ((tixx + T[j, 0]) * wx + (tixy + T[j, 1]) * wy)
+                    ay += mj * ((tiyx + T[j, 2]) * wx + (tiyy + T[j, 3]) * wy)
+                    u0 = v[i, 0] - v[j, 0]
+                    u1 = v[i, 1] - v[j, 1]
+                    if reconstruct:
+                        u0 -= 0.5 * ((L[i, 0] + L[j, 0]) * dx0 + (L[i, 1] + L[j, 1]) * dx1)
+                        u1 -= 0.5 * ((L[i, 2] + L[j, 2]) * dx0 + (L[i, 3] + L[j, 3]) * dx1)
+                    vr = u0 * dx0 + u1 * dx1
+                    pxx = 0.0
+                    pyy = 0.0
+                    pxy = 0.0
+                    if vr < 0.0:
+                        mu = h * vr / (dx0 * dx0 + dx1 * dx1 + eta2)
+                        pi = (-alpha * c * mu + beta * mu * mu) / (0.5 * (rho[i] + rho[j]))
+                        pxx = -pi
+                        pyy = -pi
+                    if want_art:
+                        f = art_factor[i, kk]
+                        pxx += (R[i, 0] + R[j, 0]) * f
+                        pyy += (R[i, 1] + R[j, 1]) * f
+                        pxy += (R[i, 2] + R[j, 2]) * f
+                    nx += mj * (pxx * wx + pxy * wy)
+                    ny += mj * (pxy * wx + pyy * wy)
+                    if hourglass > 0.0:
+                        D0 = X0[i, 0] - X0[j, 0]
+                        D1 = X0[i, 1] - X0[j, 1]
+                        R2 = D0 * D0 + D1 * D1
+                        if R2 < supp2:
+                            rref = math.sqrt(R2)
+                            p0 = 0.5 * ((F[i, 0] + F[j, 0]) * D0 + (F[i, 1] + F[j, 1]) * D1)
+                            p1 = 0.5 * ((F[i, 2] + F[j, 2]) * D0 + (F[i, 3] + F[j, 3]) * D1)
+                            r = math.sqrt(dx0 * dx0 + dx1 * dx1)
+                            e0 = dx0 / r
+                            e1 = dx1 / r
+                            delta = (p0 - dx0) * e0 + (p1 - dx1) * e1
+                            coef = (hourglass * young * (m[j] / rho[j])
+                                    * kernel_w(rref, h, kind) * delta / R2 / rho[i])
+                            nx += coef * e0
+                            ny += coef * e1
+            else:
+                j = np.int64(i)
+            if not use_ghosts or gdie[j] < 0:
+                continue
+            n0 = gn[j, 0]
+            n1 = gn[j, 1]
+            dx0 = x[i, 0] - (x[j, 0] - 2.0 * ggap[j] * n0)
+            dx1 = x[i, 1] - (x[j, 1] - 2.0 * ggap[j] * n1)
+            r2 = dx0 * dx0 + dx1 * dx1
+            if r2 >= supp2 or r2 == 0.0:
+                continue
+            r = math.sqrt(r2)
+            g = kernel_dw(r, h, kind) / r
+            wx = g * dx0
+            wy = g * dx1
+            q00 = 1.0 - 2.0 * n0 * n0
+            q01 = -2.0 * n0 * n1
+            q11 = 1.0 - 2.0 * n1 * n1
+            a00 = q00 * T[j, 0] + q01 * T[j, 2]
+            a01 = q00 * T[j, 1] + q01 * T[j, 3]
+            a10 = q01 * T[j, 0] + q11 * T[j, 2]
+            a11 = q01 * T[j, 1] + q11 * T[j, 3]
+            s00 = a00 * q00 + a01 * q01
+            s01 = a00 * q01 + a01 * q11
+            s10 = a10 * q00 + a11 * q01
+            s11 = a10 * q01 + a11 * q11
+            c0 = m[i] * gw[j] * m[j] * ri
+            fg[gdie[j], i, 0] += c0 * ((tixx + s00) * wx + (tixy + s01) * wy)
+            fg[gdie[j], i, 1] += c0 * ((tiyx + s10) * wx + (tiyy + s11) * wy)
         a_phys[i, 0] = ax * ri
         a_phys[i, 1] = ay * ri
         a_num[i, 0] = nx

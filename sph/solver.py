@@ -246,8 +246,12 @@ class Body:
             if count.max() <= self.max_neighbours:
                 break
             self.max_neighbours = int(count.max()) + 16
-        self.nbr, self.count = nbr, count
-        width = nbr.shape[1]
+        # rows only as wide as this build needs: the pair passes then stream three compact
+        # (N, width) tables (indices, kernel gradients, artificial-stress factors) instead
+        # of mostly empty ones (about 20 of 64 entries used at h = 1.3 dx)
+        width = max(1, int(count.max()))
+        self.nbr = np.ascontiguousarray(nbr[:, :width]) if width < nbr.shape[1] else nbr
+        self.count = count
         self.grad = np.zeros((len(self.x), width))
         self.art_factor = np.zeros((len(self.x), width))
         self.x_built = self.x.copy()
