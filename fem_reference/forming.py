@@ -380,13 +380,14 @@ def run(problem: dict, writer) -> dict:
         loads = load_at(r)
         last = writer.rows[-1]
         try:
-            mesh_new, darea = remesh.remesh_mesh(old, remesh_size(problem,
-                                                                  loads.die_displacement))
+            mesh_new, darea, laps = remesh.remesh_mesh(
+                old, remesh_size(problem, loads.die_displacement))
         except RuntimeError as exc:
-            # e.g. an outline that folds onto itself (a lap), which gmsh cannot mesh
+            # e.g. an outline pinched into two bodies (resolve_laps refuses it)
             raise PhysicalFailure(
                 f"fem: remesh {len(remesh_log) + 1} at reduction {r:.4f} ({reason}): the "
                 f"deformed outline could not be meshed: {exc}") from None
+        lap_share = sum(e["area_added"] for e in laps) / old.area()
         poly = remesh.outline(old)
         perimeter = float(np.hypot(*(np.roll(poly, -1, axis=0) - poly).T).sum())
         new = build_model(problem, mesh_new)
@@ -433,8 +434,12 @@ def run(problem: dict, writer) -> dict:
                      force_fit_before=[float(c) for c in fit],
                      elements_old=old.ne, elements_new=model.ne, nodes_old=old.nn,
                      nodes_new=model.nn, area_change=darea, outside_share=outside,
-                     # the area change as a mean normal offset of the outline, in elements
-                     outline_offset_over_h=abs(darea) * old.area()
+                     # folds closed before meshing: their count, the area they changed
+                     # (+ a void filled, - material covered twice) as a share of the area
+                     laps=len(laps), lap_area_change=lap_share, lap_events=laps,
+                     # the rest of the area change as a mean normal offset of the outline,
+                     # in elements
+                     outline_offset_over_h=abs(darea - lap_share) * old.area()
                      / (perimeter * p["mesh_size"]),
                      force_before=last["force"], force_after=force_after,
                      force_jump=(force_after - last["force"]) / max(abs(last["force"]),
@@ -454,6 +459,9 @@ def run(problem: dict, writer) -> dict:
             nodes, _ = remesh.probes(old.positions(), old.enodes, old.mesh.t.T, model.X,
                                      old.boundary_edges)
             controller["last_du"] = (nodes @ controller["last_du"].reshape(-1, 2)).ravel()
+        for e in laps:
+            writer.log(f"fem: remesh {len(remesh_log)}: outline lap ({e['kind']}) closed at "
+                       f"({e['x']:.4g}, {e['y']:.4g}) m, area {e['area_added']:+.3g} m^2")
         writer.log(f"fem: remesh {len(remesh_log)} at reduction {r:.5f} ({reason}): "
                    f"{old.ne} -> {model.ne} elements, area change {darea:.3g}, force jump "
                    f"{entry['force_jump']:.3g}, eqps_max {entry['eqps_max_before']:.4g} -> "

@@ -407,18 +407,244 @@ def clip_to_dies(points: np.ndarray, dies: list, die_disp: dict, model=None) -> 
     return x
 
 
+# outline self-contact (a lap): parts of the outline this close, in local element sizes,
+# and this far apart along it, are taken as touching
+LAP_GAP = 0.25
+LAP_ARC = 3.0
+LAP_MAX_SHARE = 0.02  # a pocket larger than this share of the area is no lap: refuse
+FIT_MAX_MISS = 1e-2  # boundary points fitted onto the old curve only when this close (x edge)
+
+
+def _segment_crossings(poly):
+    """Pairs (k, l), k < l, of non-adjacent segments of the closed polygon that cross, and
+    the crossing points (segment k runs from poly[k] to poly[k + 1])."""
+    from scipy.spatial import cKDTree
+
+    n = len(poly)
+    a, b = poly, np.roll(poly, -1, axis=0)
+    mid = 0.5 * (a + b)
+    half = 0.5 * float(np.hypot(*(b - a).T).max())
+    pairs = cKDTree(mid).query_pairs(2.0 * half + 1e-300, output_type="ndarray")
+    if len(pairs) == 0:
+        return np.zeros((0, 2), int), np.zeros((0, 2))
+    k, m = pairs.min(1), pairs.max(1)
+    keep = (m - k > 1) & ~((k == 0) & (m == n - 1))
+    k, m = k[keep], m[keep]
+    d1, d2 = b[k] - a[k], b[m] - a[m]
+    den = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+    rel = a[m] - a[k]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (rel[:, 0] * d2[:, 1] - rel[:, 1] * d2[:, 0]) / den
+        t = (rel[:, 0] * d1[:, 1] - rel[:, 1] * d1[:, 0]) / den
+    hit = (den != 0) & (s >= 0) & (s < 1) & (t >= 0) & (t < 1)
+    return np.column_stack([k[hit], m[hit]]), a[k[hit]] + s[hit, None] * d1[hit]
+
+
+def _close_pocket(poly, i, j, point):
+    """Cut the closed outline into the loop through vertices i + 1 .. j and the rest, joined
+    at `point` (a crossing; None: vertices i .. j and the rest, joined by the chord from j
+    to i), and drop the loop that is a pocket: clockwise (outside space pinched off: a void
+    the fold closes, filled) or counter-clockwise but inside the other loop (material lapped
+    over the body: covered twice, so the body loses that area). Returns (outline, the area
+    change: + the void filled, - the area covered twice) or None when neither loop is one
+    (two bodies touching, or a thin neck of material)."""
+    if point is None:
+        inner = poly[i: j + 1]
+        outer = np.vstack([poly[j:], poly[: i + 1]])
+    else:
+        cap = np.asarray(point, float)[None]
+        inner = np.vstack([cap, poly[i + 1: j + 1]])
+        outer = np.vstack([poly[j + 1:], poly[: i + 1], cap])
+    total = polygon_area(poly)
+    for loop, keep in ((inner, outer), (outer, inner)):
+        area = polygon_area(loop)
+        if abs(area) > LAP_MAX_SHARE * abs(total) or len(keep) < 3:
+            continue
+        if area < 0:
+            return keep, -area
+        if point is not None and _inside(keep, loop).mean() > 0.5:
+            return keep, -area
+    return None
+
+
+def _inside(poly, points):
+    """Whether each point lies inside the closed polygon (even-odd rule)."""
+    a, b = poly, np.roll(poly, -1, axis=0)
+    x, y = points[:, 0][:, None], points[:, 1][:, None]
+    crosses = (a[:, 1] > y) != (b[:, 1] > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xc = a[:, 0] + (y - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+    return (crosses & (x < xc)).sum(1) % 2 == 1
+
+
+def resolve_laps(poly, size):
+    """The outline with every lap closed: where the free surface touches or crosses itself
+    (a fold), the pocket of outside space it pinches off is filled, so material lapped onto
+    itself becomes one body, as in a forging fold. (The FEM has no self-contact, so the two
+    surfaces of a fold run into each other, and gmsh cannot mesh an outline that crosses
+    itself or whose resampled chords would.)
+
+    Touching: two points of the outline closer than LAP_GAP local element sizes (`size` at
+    the points) while more than LAP_ARC sizes apart along it. Only pockets (loops of outside
+    space, clockwise) are closed, never a thin neck of material. Returns (outline, events:
+    one dict per closed lap with its kind, position and the area it added)."""
+    poly = np.asarray(poly, float)
+    events = []
+    for _ in range(len(poly)):
+        pairs, points = _segment_crossings(poly)
+        done = False
+        for (k, m), x in zip(pairs, points, strict=True):
+            closed = _close_pocket(poly, int(k), int(m), x)
+            if closed is not None:
+                poly = closed[0]
+                events.append(dict(kind="crossing", x=float(x[0]), y=float(x[1]),
+                                   area_added=float(closed[1])))
+                done = True
+                break
+        if done:
+            continue
+        if len(pairs):
+            k, m = pairs[0]
+            raise RuntimeError(f"remesh: the outline crosses itself at ({points[0][0]:.4g}, "
+                               f"{points[0][1]:.4g}) m without pinching off a pocket of "
+                               "outside space (two bodies)")
+        for i, j in _touching_pairs(poly, size):
+            closed = _close_pocket(poly, i, j, None)
+            if closed is not None:
+                x = 0.5 * (poly[i] + poly[j])
+                poly = closed[0]
+                events.append(dict(kind="touching", x=float(x[0]), y=float(x[1]),
+                                   area_added=float(closed[1])))
+                break
+        else:
+            break
+    return poly, events
+
+
+def _touching_pairs(poly, size):
+    """Pairs (i, j), i < j, of outline vertices closer than LAP_GAP local sizes and more
+    than LAP_ARC sizes apart along the outline, farthest apart along it first."""
+    from scipy.spatial import cKDTree
+
+    h = np.asarray(size(poly), float)
+    seg = np.hypot(*(np.roll(poly, -1, axis=0) - poly).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)[:-1]])
+    perimeter = float(seg.sum())
+    pairs = cKDTree(poly).query_pairs(LAP_GAP * float(h.max()), output_type="ndarray")
+    if len(pairs) == 0:
+        return []
+    i, j = pairs.min(1), pairs.max(1)
+    hmin = np.minimum(h[i], h[j])
+    dist = np.hypot(*(poly[i] - poly[j]).T)
+    arc = np.abs(s[j] - s[i])
+    arc = np.minimum(arc, perimeter - arc)
+    ok = np.flatnonzero((dist < LAP_GAP * hmin) & (arc > LAP_ARC * hmin))
+    # the pair farthest apart along the outline first: the mouth of the fold, so the whole
+    # pocket closes at once (a pair deeper inside would leave a notch at the mouth)
+    ok = ok[np.argsort(-arc[ok], kind="stable")]
+    return [(int(i[k]), int(j[k])) for k in ok]
+
+
+def nearest_on_curve(x_nodes, boundary_edges, points, samples: int = 16,
+                     iterations: int = 4):
+    """The nearest point of the P2 boundary curve to each point: the nearest of `samples`
+    chords per edge (nearest_on_boundary), then Newton on the edge's quadratic parameter
+    (the chords are off the curve by their sagitta, ~1e-6 m on a 3 mm mesh of a 10 mm
+    disk: as much as the contact penetration)."""
+    from .model import _edge_shape
+
+    nodes = x_nodes[boundary_edges]  # (B, 3, 2)
+    s_grid = np.linspace(0.0, 1.0, samples + 1)
+    N, _ = _edge_shape(s_grid)
+    curve = np.einsum("qa,bak->bqk", N, nodes)
+    p0 = curve[:, :-1].reshape(-1, 2)
+    seg = curve[:, 1:].reshape(-1, 2) - p0
+    l2 = np.maximum((seg * seg).sum(1), 1e-300)
+    edge = np.empty(len(points), int)
+    s = np.empty(len(points))
+    for i, x in enumerate(points):
+        t = np.clip(((x - p0) * seg).sum(1) / l2, 0.0, 1.0)
+        foot = p0 + t[:, None] * seg
+        k = int(np.argmin(((foot - x) ** 2).sum(1)))
+        edge[i], s[i] = k // samples, s_grid[k % samples] + t[k] / samples
+    xe = nodes[edge]
+    for _ in range(iterations):
+        # minimise |x(s) - p|^2: x(s) = sum N_a(s) x_a, x'' = 4 (x_0 - 2 x_1 + x_2)
+        N, dN = _edge_shape(s)
+        x = np.einsum("na,nak->nk", N, xe)
+        dx = np.einsum("na,nak->nk", dN, xe)
+        ddx = 4.0 * (xe[:, 0] - 2.0 * xe[:, 1] + xe[:, 2])
+        r = x - points
+        g, hess = (r * dx).sum(1), (dx * dx).sum(1) + (r * ddx).sum(1)
+        s = np.clip(s - g / np.where(hess > 0, hess, np.inf), 0.0, 1.0)
+    N, _ = _edge_shape(s)
+    return np.einsum("na,nak->nk", N, xe)
+
+
+def fit_boundary_to(mesh, old_model):
+    """The new mesh with its boundary nodes moved so that the Gauss points of its boundary
+    edges (the contact points) lie on the old deformed boundary curve.
+
+    The new P2 edges interpolate points of the old curve at their nodes only; between them
+    they miss it by ~1e-6 m on a 3 mm mesh (the old curve kinks at its own vertices), the
+    contact penetration itself (~1e-6 m at a penalty of 10 E / h: 1e-6 m is ~200 MPa of
+    contact pressure on that mesh). Left alone, the new contact zone starts out narrower
+    (disk at 30 %: +-12.3 mm against +-15.3 mm) with its points 2 x deeper, and the
+    re-equilibration moves the stress state it was handed (measured: the die force 10 %
+    low after it, 4.7 % with the fit). A least-squares fit of the node offsets (3 Gauss
+    points per edge on 3 nodes, vertices shared: not exact) brings the new Gauss points
+    towards the old curve, those within FIT_MAX_MISS edge lengths of it; the nodes move by
+    ~1e-6 m."""
+    import scipy.sparse.linalg as spla
+
+    from .model import _edge_shape, _gauss3
+
+    facets = mesh.boundary_facets()
+    edges = np.column_stack([mesh.facets[0, facets], mesh.nvertices + facets,
+                             mesh.facets[1, facets]])
+    X = mesh.doflocs.T.copy()
+    xi, _ = _gauss3()
+    N, _ = _edge_shape(xi)
+    gauss = np.einsum("qa,bak->bqk", N, X[edges]).reshape(-1, 2)
+    target = nearest_on_curve(old_model.positions(), old_model.boundary_edges, gauss)
+    length = np.repeat(np.hypot(*(X[edges[:, 2]] - X[edges[:, 0]]).T), 3)
+    # a point farther off than that is at a corner the new edge cuts or by a lap closed
+    # before meshing (the old curve there is no longer the outline): not fitted
+    use = np.hypot(*(target - gauss).T) <= FIT_MAX_MISS * length
+    nodes, local = np.unique(edges, return_inverse=True)
+    local = local.reshape(edges.shape)
+    nb = len(edges)
+    rows = np.repeat(np.arange(3 * nb), 3)
+    cols = np.repeat(local, 3, axis=0).ravel()
+    A = sp.csr_matrix((np.tile(N.ravel(), nb) * np.repeat(use, 3), (rows, cols)),
+                      shape=(3 * nb, len(nodes)))
+    normal = A.T @ A
+    # a node without fitted points stays where it is
+    normal = (normal + 1e-9 * normal.diagonal().max() * sp.identity(len(nodes))).tocsc()
+    offset = spla.splu(normal).solve(A.T @ ((target - gauss) * use[:, None]))
+    # a node the fitted points hardly constrain (its other edge's points unfitted) can be
+    # thrown far by the least squares: such nodes are left where they are
+    reach = np.zeros(len(nodes))
+    np.maximum.at(reach, local, np.repeat(FIT_MAX_MISS * length[::3, None], 3, axis=1))
+    offset[np.hypot(*offset.T) > reach] = 0.0
+    X[nodes] += offset
+    return type(mesh)(X.T.copy(), mesh.t)
+
+
 def remesh_mesh(model, size, dies=None, die_disp=None):
-    """A new P2 mesh of model's deformed outline (clipped to the dies when given), and the
-    relative area change against the deformed old mesh."""
+    """A new P2 mesh of model's deformed outline (clipped to the dies when given; laps
+    closed, resolve_laps), its boundary fitted to the old curve (fit_boundary_to), the
+    relative area change against the deformed old mesh, and the laps closed (events)."""
     from skfem import Basis, ElementTriP2
 
     poly = outline(model)
     if dies:
         poly = clip_to_dies(poly, dies, die_disp or {}, model)
-    mesh = mesh_outline(poly, size)
+    poly, laps = resolve_laps(poly, size)
+    mesh = fit_boundary_to(mesh_outline(poly, size), model)
     new_area = float(Basis(mesh, ElementTriP2(), intorder=4).dx.sum())
     old_area = model.area()
-    return mesh, (new_area - old_area) / old_area
+    return mesh, (new_area - old_area) / old_area, laps
 
 
 def relaxed_equilibrium(model, loads, params, stats, stages: int, on_commit=None):

@@ -110,6 +110,90 @@ def test_outline_points_inside_a_die_are_moved_onto_it():
     assert out[1, 1] == pts[1, 1] and out[2, 1] == pts[2, 1]
 
 
+def polyline(corners, per_side=20):
+    """A closed polygon through `corners`, each side sampled at per_side points."""
+    corners = np.asarray(corners, float)
+    t = np.arange(per_side)[:, None] / per_side
+    return np.vstack([a + t * (b - a) for a, b in zip(corners, np.roll(corners, -1, 0),
+                                                       strict=True)])
+
+
+def uniform(h):
+    return lambda p: np.full(len(np.atleast_2d(p)), h)
+
+
+def test_a_fold_that_touches_itself_is_closed_and_meshed():
+    """A 20 x 10 mm block with a V slot from the top, its walls 0.1 mm apart at the mouth
+    (a fold whose two surfaces touch, well under LAP_GAP of the 1 mm size): resolve_laps
+    fills the slot (its exact area, 2e-7 m^2) and the result meshes; a tab of material
+    0.1 mm thick (a thin neck, not a pocket) is kept."""
+    slot = polyline([[0, 0], [0.02, 0], [0.02, 0.01], [0.01005, 0.01], [0.01, 0.006],
+                     [0.00995, 0.01], [0, 0.01]])
+    closed, laps = remesh.resolve_laps(slot, uniform(1e-3))
+    assert laps and all(e["kind"] == "touching" for e in laps)
+    filled = sum(e["area_added"] for e in laps)
+    assert remesh.polygon_area(closed) == pytest.approx(2e-4, rel=1e-12)
+    assert filled == pytest.approx(0.5 * 1e-4 * 4e-3, rel=1e-9)
+    assert mesh_outline(closed, uniform(1e-3)).t.shape[1] > 0
+    tab = polyline([[0, 0], [0.02, 0], [0.02, 0.01], [0.011, 0.01], [0.011, 0.014],
+                    [0.0109, 0.014], [0.0109, 0.01], [0, 0.01]])
+    kept, laps = remesh.resolve_laps(tab, uniform(1e-3))
+    assert laps == [] and np.array_equal(kept, tab)
+
+
+def test_a_fold_that_crosses_itself_becomes_one_body():
+    """The slot's walls run past each other (they cross at (10.0, 7.54) mm): the outline
+    crosses itself twice, and gmsh cannot mesh it. resolve_laps fills the void under the
+    crossing (a clockwise loop, its exact triangle area) and drops the wedge above it that
+    the body covers twice (the material lapped onto itself), leaving a simple outline that
+    meshes."""
+    wedge = polyline([[0, 0], [0.02, 0], [0.02, 0.01], [0.0095, 0.01], [0.0103, 0.006],
+                      [0.0097, 0.006], [0.0105, 0.0102], [0, 0.0102]])
+    assert len(remesh._segment_crossings(wedge)[0]) == 2
+    with pytest.raises(RuntimeError):
+        mesh_outline(wedge, uniform(1e-3))
+    closed, laps = remesh.resolve_laps(wedge, uniform(1e-3))
+    assert [e["kind"] for e in laps] == ["crossing", "crossing"]
+    assert len(remesh._segment_crossings(closed)[0]) == 0
+    # the triangle under the crossing: base 0.6 mm at y = 6 mm, the walls meeting at
+    # t = 0.003 / 0.0082 along the rising one (4.2 mm high)
+    void = 0.5 * 0.0006 * 0.0042 * 0.003 / 0.0082
+    assert laps[0]["area_added"] == pytest.approx(void, rel=1e-9)
+    assert laps[1]["area_added"] < 0
+    assert mesh_outline(closed, uniform(1e-3)).t.shape[1] > 0
+
+
+def test_new_boundary_fitted_onto_the_old_curve():
+    """A 2 mm Delaunay disk mesh, squashed and bent (so its P2 edges curve unlike a circle),
+    and an unrelated frontal 1.5 mm mesh of its outline: the new boundary Gauss points (the
+    contact points) miss the old curve by 1.8e-6 m at most, 4.6e-7 m rms; fit_boundary_to
+    (least squares: 3 Gauss points per edge on 2 nodes' worth of freedom, and the old curve
+    kinks at its vertices, so not to zero) brings that to 1.0e-6 / 3.5e-7 m; the nodes move
+    by about that much only."""
+    from fem_reference.model import _edge_shape, _gauss3
+
+    old = disk_model(2e-3, 6)
+    X = old.X
+    old.u = np.column_stack([0.1 * X[:, 0], -0.2 * X[:, 1] + 30 * X[:, 0] ** 2]).ravel()
+    poly = remesh.outline(old)
+    mesh = mesh_outline(poly, uniform(1.5e-3), 5)
+    fitted = remesh.fit_boundary_to(mesh, old)
+
+    def miss(m):
+        facets = m.boundary_facets()
+        edges = np.column_stack([m.facets[0, facets], m.nvertices + facets,
+                                 m.facets[1, facets]])
+        N, _ = _edge_shape(_gauss3()[0])
+        g = np.einsum("qa,bak->bqk", N, m.doflocs.T[edges]).reshape(-1, 2)
+        foot = remesh.nearest_on_curve(old.positions(), old.boundary_edges, g)
+        d = np.hypot(*(g - foot).T)
+        return d.max(), np.sqrt((d**2).mean())
+
+    before, after = miss(mesh), miss(fitted)
+    assert after[0] < 0.7 * before[0] and after[1] < 0.8 * before[1]
+    assert np.abs(fitted.doflocs - mesh.doflocs).max() < 2 * before[0]
+
+
 def test_remesh_keys_are_checked():
     """A remesh threshold below its failure threshold, or remesh_at past the target, is an
     InputError naming the key."""
@@ -185,7 +269,7 @@ def test_staged_re_equilibration_reaches_the_direct_equilibrium():
 
     old = forming.build_model(problem)
     advance(old, 0.0, 0.005, loads, p, Stats())
-    mesh, _ = remesh.remesh_mesh(old, forming.remesh_size(problem,
+    mesh, _, _ = remesh.remesh_mesh(old, forming.remesh_size(problem,
                                                           loads(0.005).die_displacement))
     forces = []
     for staged in (False, True):
