@@ -86,6 +86,12 @@ def marker_map(model: Model, markers: np.ndarray):
     return probes(model.X, model.enodes, model.mesh.t.T, markers, model.boundary_edges)[0]
 
 
+# (gmsh algorithm, re-equilibration stages) tried in turn at a remesh: another mesh of the
+# same outline when the first one's re-equilibration fails (the forging at 2 mm, 56 %:
+# the frontal-Delaunay mesh's did, relative residual 0.03)
+REMESH_ATTEMPTS = ((6, 8), (5, 32))
+
+
 class RemeshNeeded(Exception):
     """Raised from the increment callback, after the row is written, when the committed mesh
     is too distorted to go on (a remesh follows)."""
@@ -371,6 +377,20 @@ def run(problem: dict, writer) -> dict:
                                f"fem.remesh_min_jacobian_ratio = "
                                f"{p['remesh_min_jacobian_ratio']:g}")
 
+    def re_equilibrate(new, loads, stages, number):
+        """Equilibrium of the transferred state on the new mesh at fixed dies: Newton from
+        it at once, else the out-of-balance force released in `stages` steps."""
+        backup = new.state.copy()
+        try:
+            return newton(new, loads, p, stats)
+        except NotConverged:
+            writer.log(f"fem: remesh {number}: direct re-equilibration failed, releasing "
+                       f"the out-of-balance force in {stages} steps")
+            new.state = backup.copy()
+            new.u = np.zeros(new.ndof)
+            return remesh.relaxed_equilibrium(new, loads, p, stats, stages,
+                                              on_commit=lambda o: add_dissipation(o, new))
+
     def do_remesh(r, reason):
         """New mesh of the current outline, state moved onto it, equilibrium restored at the
         same die positions; one entry of the remesh log."""
@@ -379,38 +399,38 @@ def run(problem: dict, writer) -> dict:
         old = model
         loads = load_at(r)
         last = writer.rows[-1]
-        try:
-            mesh_new, darea, laps = remesh.remesh_mesh(
-                old, remesh_size(problem, loads.die_displacement))
-        except RuntimeError as exc:
-            # e.g. an outline pinched into two bodies (resolve_laps refuses it)
+        size = remesh_size(problem, loads.die_displacement)
+        current_markers = marker_base + (probe @ old.u.reshape(-1, 2) if probe is not None
+                                         else 0.0)
+        failure = None
+        for attempt, (algorithm, stages) in enumerate(REMESH_ATTEMPTS):
+            plastic_before = acc["plastic"]
+            try:
+                mesh_new, darea, laps = remesh.remesh_mesh(old, size, algorithm=algorithm)
+            except RuntimeError as exc:
+                # e.g. an outline pinched into two bodies (resolve_laps refuses it)
+                failure = f"the deformed outline could not be meshed: {exc}"
+                continue
+            new = build_model(problem, mesh_new)
+            j0_new, outside = remesh.transfer_state(old, new)
+            remesh.transfer_contact(old, new)
+            try:
+                u, out, hist, it = re_equilibrate(new, loads, stages, len(remesh_log) + 1)
+                break
+            except NotConverged as exc:
+                acc["plastic"] = plastic_before  # the failed attempt's stages do not count
+                failure = (f"the re-equilibration on the new mesh ({new.ne} elements) did "
+                           f"not converge: {exc.args[0]}")
+                if attempt + 1 < len(REMESH_ATTEMPTS):
+                    writer.log(f"fem: remesh {len(remesh_log) + 1}: {failure}; meshing "
+                               f"again with gmsh algorithm {REMESH_ATTEMPTS[attempt + 1][0]}")
+        else:
             raise PhysicalFailure(
-                f"fem: remesh {len(remesh_log) + 1} at reduction {r:.4f} ({reason}): the "
-                f"deformed outline could not be meshed: {exc}") from None
+                f"fem: remesh {len(remesh_log) + 1} at reduction {r:.4f} ({reason}): "
+                f"{failure}")
         lap_share = sum(e["area_added"] for e in laps) / old.area()
         poly = remesh.outline(old)
         perimeter = float(np.hypot(*(np.roll(poly, -1, axis=0) - poly).T).sum())
-        new = build_model(problem, mesh_new)
-        j0_new, outside = remesh.transfer_state(old, new)
-        remesh.transfer_contact(old, new)
-        transfer_backup = new.state.copy()
-        current_markers = marker_base + (probe @ old.u.reshape(-1, 2) if probe is not None
-                                         else 0.0)
-        try:
-            try:
-                u, out, hist, it = newton(new, loads, p, stats)
-            except NotConverged:
-                writer.log(f"fem: remesh {len(remesh_log) + 1}: direct re-equilibration "
-                           "failed, releasing the out-of-balance force in 8 steps")
-                new.state = transfer_backup.copy()
-                new.u = np.zeros(new.ndof)
-                u, out, hist, it = remesh.relaxed_equilibrium(
-                    new, loads, p, stats, 8, on_commit=lambda o: add_dissipation(o, new))
-        except NotConverged as exc:
-            raise PhysicalFailure(
-                f"fem: remesh {len(remesh_log) + 1} at reduction {r:.4f} ({reason}): the "
-                f"re-equilibration on the new mesh ({new.ne} elements) did not converge: "
-                f"{exc.args[0]}") from None
         acc["contact_time"] += old.contact_time
         model, j0 = new, j0_new
         add_dissipation(out)

@@ -631,7 +631,7 @@ def fit_boundary_to(mesh, old_model):
     return type(mesh)(X.T.copy(), mesh.t)
 
 
-def remesh_mesh(model, size, dies=None, die_disp=None):
+def remesh_mesh(model, size, dies=None, die_disp=None, algorithm: int = 6):
     """A new P2 mesh of model's deformed outline (clipped to the dies when given; laps
     closed, resolve_laps), its boundary fitted to the old curve (fit_boundary_to), the
     relative area change against the deformed old mesh, and the laps closed (events)."""
@@ -641,7 +641,7 @@ def remesh_mesh(model, size, dies=None, die_disp=None):
     if dies:
         poly = clip_to_dies(poly, dies, die_disp or {}, model)
     poly, laps = resolve_laps(poly, size)
-    mesh = fit_boundary_to(mesh_outline(poly, size), model)
+    mesh = fit_boundary_to(mesh_outline(poly, size, algorithm), model)
     new_area = float(Basis(mesh, ElementTriP2(), intorder=4).dx.sum())
     old_area = model.area()
     return mesh, (new_area - old_area) / old_area, laps
