@@ -15,6 +15,7 @@ law, without hand-coding the spectral derivatives of log and exp.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 LOCAL_TOL = 1e-13  # local Newton: |f| <= LOCAL_TOL * sigma_y
 LOCAL_MAX_ITER = 60
@@ -261,3 +262,187 @@ def mises(tau):
     s2 = ((tau[..., 0] - m) ** 2 + (tau[..., 1] - m) ** 2 + (tau[..., 3] - m) ** 2
           + 2 * tau[..., 2] ** 2)
     return np.sqrt(1.5 * s2)
+
+
+# ------------------------------------------------------------- compiled pointwise kernels
+# The same law as above, one quadrature point at a time, in real arithmetic: the stress, the
+# updated state and the exact derivative d tau / d (be_xx, be_yy, be_xy) by the chain rule
+# (the log map's scalar functions differentiated in closed form, the return map linearised
+# at its converged root, which is what the complex steps above compute). The vectorised,
+# complex-capable functions above stay the reference: tests compare the two.
+HARDENING_CODES = {"none": 0, "linear": 1, "swift": 2}
+
+
+def kernel_parameters(material: dict) -> np.ndarray:
+    """The material as the float array the compiled kernels read: shear, bulk, plastic (0/1),
+    hardening code, sigma_0, H, K, n, eps0."""
+    shear, bulk = elastic_moduli(material)
+    plastic = bool(material.get("plastic")) and material.get("yield_stress") is not None
+    law = material.get("hardening", "none") if plastic else "none"
+    s0 = float(material["yield_stress"]) if plastic else 0.0
+    k = n = eps0 = h = 0.0
+    if law == "linear":
+        h = float(material["hardening_modulus"])
+    elif law == "swift":
+        k, n = float(material["swift_k"]), float(material["swift_n"])
+        eps0 = material.get("swift_eps0") or (s0 / k) ** (1.0 / n)
+    return np.array([shear, bulk, float(plastic), float(HARDENING_CODES[law]), s0, h, k, n,
+                     float(eps0)])
+
+
+@njit(cache=True)
+def _yield_point(mp, e):
+    """sigma_y(e) and its slope for the kernel parameters mp (see kernel_parameters)."""
+    law = mp[3]
+    if law == 0.0:
+        return mp[4], 0.0
+    if law == 1.0:
+        return mp[4] + mp[5] * e, mp[5]
+    base = mp[8] + e
+    return mp[6] * base ** mp[7], mp[7] * mp[6] * base ** (mp[7] - 1.0)
+
+
+@njit(cache=True)
+def _atanh_ratio(y):
+    """g(y) = atanh(sqrt y) / sqrt y and dg/dy (series below 1e-2, as _atanh_sqrt_over_sqrt)."""
+    if y < 1e-2:
+        g = 1.0 / 21.0
+        dg = 0.0
+        for k in range(9, -1, -1):
+            dg = g + y * dg  # derivative of the Horner recursion
+            g = 1.0 / (2 * k + 1) + y * g
+        return g, dg
+    r = np.sqrt(y)
+    g = np.arctanh(r) / r
+    return g, (1.0 / (1.0 - y) - g) / (2.0 * y)
+
+
+@njit(cache=True)
+def _cosh_sinh_ratio(y):
+    """cosh(sqrt y) and sinh(sqrt y) / sqrt y (series below 1e-2, as the vectorised ones)."""
+    if y < 1e-2:
+        ch = 1.0
+        sh = 1.0
+        for k in range(10, 0, -1):
+            ch = 1.0 + y * ch / ((2 * k) * (2 * k - 1))
+            sh = 1.0 + y * sh / ((2 * k + 1) * (2 * k))
+        return ch, sh
+    r = np.sqrt(y)
+    return np.cosh(r), np.sinh(r) / r
+
+
+@njit(cache=True)
+def _log_sym2_point(a, b, c, dlog):
+    """ln [[a, c], [c, b]] = (lxx, lyy, lxy); dlog[i, j] = d l_i / d (a, b, c)_j on return."""
+    m = 0.5 * (a + b)
+    d = 0.5 * (a - b)
+    det = a * b - c * c
+    y = (d * d + c * c) / (m * m)
+    g, gy = _atanh_ratio(y)
+    alpha = 0.5 * np.log(det) - g
+    beta = g / m
+    # derivatives of m, d, det along a, b, c
+    dm = (0.5, 0.5, 0.0)
+    dd = (0.5, -0.5, 0.0)
+    ddet = (b, a, -2.0 * c)
+    dc = (0.0, 0.0, 1.0)
+    for j in range(3):
+        dy = (2.0 * d * dd[j] + 2.0 * c * dc[j]) / (m * m) - 2.0 * y * dm[j] / m
+        dgj = gy * dy
+        dalpha = 0.5 * ddet[j] / det - dgj
+        dbeta = dgj / m - g * dm[j] / (m * m)
+        dlog[0, j] = dalpha + dbeta * a + beta * (1.0 if j == 0 else 0.0)
+        dlog[1, j] = dalpha + dbeta * b + beta * (1.0 if j == 1 else 0.0)
+        dlog[2, j] = dbeta * c + beta * dc[j]
+    return alpha + beta * a, alpha + beta * b, beta * c
+
+
+@njit(cache=True)
+def _return_point(mp, q, eqps_n):
+    """Plastic multiplier of the radial return at one point (safeguarded Newton, the same
+    iteration as return_map); (dgamma, plastic, converged)."""
+    shear = mp[0]
+    sy0, _ = _yield_point(mp, eqps_n)
+    if not q > sy0:
+        return 0.0, False, True
+    lo, hi, x = 0.0, q / (3.0 * shear), 0.0
+    for _ in range(LOCAL_MAX_ITER):
+        sy, slope = _yield_point(mp, eqps_n + x)
+        f = q - 3.0 * shear * x - sy
+        if abs(f) <= LOCAL_TOL * q:
+            return x, True, True
+        if f > 0:
+            lo = x
+        if f < 0:
+            hi = x
+        step = x + f / (3.0 * shear + slope)
+        x = 0.5 * (lo + hi) if (step <= lo or step >= hi) else step
+    sy, _ = _yield_point(mp, eqps_n + x)
+    return x, True, abs(q - 3.0 * shear * x - sy) <= 1e-9 * q
+
+
+@njit(cache=True)
+def hencky_point(mp, be, eqps_n, tau, be_new, dtau, tangent):
+    """Hencky J2 at one point: tau (4) and be_new (4) written, dtau (4, 3) = d tau / d (be_xx,
+    be_yy, be_xy) when tangent; returns (eqps, dgamma, plastic, converged).
+
+    Parameters
+    ----------
+    mp : (9,) float array, kernel_parameters(material)
+    be : (4,) trial elastic left Cauchy-Green tensor (xx, yy, xy, zz)
+    eqps_n : committed equivalent plastic strain
+    tau, be_new : (4,) outputs
+    dtau : (4, 3) output (left untouched unless tangent)
+    tangent : bool
+    """
+    shear, bulk = mp[0], mp[1]
+    dlog = np.empty((3, 3))
+    lxx, lyy, lxy = _log_sym2_point(be[0], be[1], be[2], dlog)
+    exx, eyy, exy = 0.5 * lxx, 0.5 * lyy, 0.5 * lxy
+    ezz = 0.5 * np.log(be[3])
+    vol = exx + eyy + ezz
+    dxx, dyy, dzz = exx - vol / 3.0, eyy - vol / 3.0, ezz - vol / 3.0
+    dg, plastic, ok = 0.0, False, True
+    q = 0.0
+    if mp[2] > 0.0:
+        q = np.sqrt(6.0 * shear * shear * (dxx * dxx + dyy * dyy + dzz * dzz + 2.0 * exy * exy))
+        dg, plastic, ok = _return_point(mp, q, eqps_n)
+    scale = 1.0 - 3.0 * shear * dg / q if dg > 0.0 else 1.0
+    sxx, syy, szz, sxy = dxx * scale, dyy * scale, dzz * scale, exy * scale
+    p = bulk * vol
+    tau[0] = p + 2.0 * shear * sxx
+    tau[1] = p + 2.0 * shear * syy
+    tau[2] = 2.0 * shear * sxy
+    tau[3] = p + 2.0 * shear * szz
+    v3 = vol / 3.0
+    bxx_m = 2.0 * (sxx + v3)
+    byy_m = 2.0 * (syy + v3)
+    bxy_m = 2.0 * sxy
+    m = 0.5 * (bxx_m + byy_m)
+    d = 0.5 * (bxx_m - byy_m)
+    ch, sh = _cosh_sinh_ratio(d * d + bxy_m * bxy_m)
+    em = np.exp(m)
+    be_new[0] = em * (ch + sh * d)
+    be_new[1] = em * (ch - sh * d)
+    be_new[2] = em * sh * bxy_m
+    be_new[3] = np.exp(2.0 * (szz + v3))
+    if tangent:
+        slope = 0.0
+        if dg > 0.0:
+            _, slope = _yield_point(mp, eqps_n + dg)
+        for j in range(3):
+            dexx, deyy, dexy = 0.5 * dlog[0, j], 0.5 * dlog[1, j], 0.5 * dlog[2, j]
+            dvol = dexx + deyy
+            ddxx, ddyy, ddzz = dexx - dvol / 3.0, deyy - dvol / 3.0, -dvol / 3.0
+            dscale = 0.0
+            if dg > 0.0:
+                dq = 6.0 * shear * shear * (dxx * ddxx + dyy * ddyy + dzz * ddzz
+                                            + 2.0 * exy * dexy) / q
+                ddg = dq / (3.0 * shear + slope)
+                dscale = -3.0 * shear * (ddg / q - dg * dq / (q * q))
+            dp = bulk * dvol
+            dtau[0, j] = dp + 2.0 * shear * (dscale * dxx + scale * ddxx)
+            dtau[1, j] = dp + 2.0 * shear * (dscale * dyy + scale * ddyy)
+            dtau[2, j] = 2.0 * shear * (dscale * exy + scale * dexy)
+            dtau[3, j] = dp + 2.0 * shear * (dscale * dzz + scale * ddzz)
+    return eqps_n + dg, dg, plastic, ok

@@ -9,10 +9,11 @@ int P : Grad(du) dV with P = J sigma(F_bar) F^-T.
 Stress: Hencky J2 with the exponential map (material.py), objective for any rotation. The
 state per quadrature point (be, eqps, F_bar_n) is committed only when an increment converges.
 
-Consistent tangent: the first Piola stress P(F, J_bar) at all quadrature points is evaluated
-once with five complex perturbations (the four components of F and J_bar), which yields its
-exact derivatives; the F-bar coupling through J_bar is then assembled element by element.
-Everything is vectorised over elements and quadrature points.
+Consistent tangent: the first Piola stress P(F, J_bar) and its exact derivatives along the four
+components of F and J_bar come from one compiled pass per quadrature point (the material
+differentiated in closed form, the kinematics by the chain rule; tests hold it to complex steps
+through the vectorised first_piola to 1e-10); the F-bar coupling through J_bar is then
+assembled element by element, vectorised over elements and quadrature points.
 
 Scikit-fem supplies the mesh, the P2 basis (gradients, quadrature weights, dof numbering) and
 the L2 forms used for recovery; the element integrals here are small named einsum forms.
@@ -26,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from numba import njit
 
 from . import material as mat
 
@@ -123,70 +125,182 @@ def first_piola(material: dict, F, jbar, state: State, fbar: bool, return_mask: 
     return _piola(tau, J, jbar, finv), out
 
 
-UNIT = np.eye(4).reshape(4, 2, 2)  # E_d = e_k e_l^T, d = 2 k + l: the directions of dF
-
-
 def first_piola_tangent(material: dict, F, jbar, state: State, fbar: bool):
     """P, dP/dF (E, Q, 2, 2, 2, 2), dP/dJ_bar (E, Q, 2, 2) and the trial state.
 
-    The material (log map, return map) is differentiated by complex steps with respect to the
-    three trial be components (material.kirchhoff_derivative: exact to round-off, any
-    hardening law); the kinematics F, J_bar -> F_bar -> trial be -> P, plain products, by
-    the chain rule in real arithmetic, for the four directions of dF and for dJ_bar at once.
-    Equal to complex steps through the whole chain to ~1e-13, at three material evaluations
-    instead of five and no complex kinematics."""
-    P, out = first_piola(material, F, jbar, state, fbar, return_mask=True)
-    trial = out.pop("trial")
-    mask = out.pop("yielding")
-    dtau = mat.kirchhoff_derivative(material, trial, state.eqps, (out["dgamma"], mask), CSTEP)
-    finv, J = inv2(F)
-    finv_t = np.swapaxes(finv, -1, -2)
-    jb = out["jbar"]
-    shape = J.shape
-    # derivatives of F_bar along the five directions (E, Q, 5, 2, 2), and of c = J / J_bar
-    dfb = np.zeros(shape + (5, 2, 2))
-    dc = np.zeros(shape + (5,))
-    dj = J[..., None] * finv_t.reshape(shape + (4,))  # dJ / dF_kl = J F^-T_kl
-    if fbar:
-        s = np.sqrt(jb / J)
-        dfb[..., :4, :, :] = (s[..., None, None, None] * UNIT
-                              - (0.5 * s[..., None] * finv_t.reshape(shape + (4,)))
-                              [..., None, None] * F[..., None, :, :])
-        dfb[..., 4, :, :] = (0.5 * s / jb)[..., None, None] * F
-        dc[..., :4] = dj / jb[..., None]
-        dc[..., 4] = -J / jb**2
-    else:
-        dfb[..., :4, :, :] = UNIT
-    c = J / jb
-    f = mul2(out["Fb"], state.fbar_inv)
-    df = mul2(dfb, state.fbar_inv[..., None, :, :])
-    b = state.be
-    bn = np.empty(shape + (2, 2))
-    bn[..., 0, 0], bn[..., 1, 1] = b[..., 0], b[..., 1]
-    bn[..., 0, 1] = bn[..., 1, 0] = b[..., 2]
-    # d(f be_n f^T) = H + H^T, H = (f be_n) df^T
-    H = mul2(mul2(f, bn)[..., None, :, :], np.swapaxes(df, -1, -2))
-    db = np.stack([2 * H[..., 0, 0], 2 * H[..., 1, 1], H[..., 0, 1] + H[..., 1, 0]], axis=-1)
-    dt = db @ np.swapaxes(dtau, -1, -2)  # (E, Q, 5, 4) = d tau along each direction
-    T, dT = _sym2(out["tau"]), _sym2(dt)
-    TF = mul2(T, finv_t)
-    dP = (c[..., None, None, None] * mul2(dT, finv_t[..., None, :, :])
-          + dc[..., None, None] * TF[..., None, :, :])
-    # d F^-T along E_d = -F^-T E_d^T F^-T
-    dfinv_t = -mul2(mul2(finv_t[..., None, :, :], np.swapaxes(UNIT, -1, -2)),
-                    finv_t[..., None, :, :])
-    dP[..., :4, :, :] += c[..., None, None, None] * mul2(T[..., None, :, :], dfinv_t)
-    L = np.moveaxis(dP[..., :4, :, :], -3, -1).reshape(shape + (2, 2, 2, 2))
-    Nj = dP[..., 4, :, :] if fbar else np.zeros(shape + (2, 2))
+    The compiled kernel below, one pass per point: the material (log map, return map)
+    differentiated in closed form with respect to the three trial be components, the
+    kinematics F, J_bar -> F_bar -> trial be -> P by the chain rule, for the four directions
+    of dF and for dJ_bar. Equal to complex steps through the whole of first_piola to ~1e-13
+    (test_fem_assembly), at ~1/10 of the vectorised cost."""
+    P, L, Nj, out = piola_compiled(material, F, jbar, state, fbar, True)
+    out.pop("yielding")
     return P, L, Nj, out
 
 
-def _sym2(t):
-    """(..., 4) stress (xx, yy, xy, zz) -> its in-plane (..., 2, 2) tensor."""
-    out = np.empty(t.shape[:-1] + (2, 2), dtype=t.dtype)
-    out[..., 0, 0], out[..., 1, 1] = t[..., 0], t[..., 1]
-    out[..., 0, 1] = out[..., 1, 0] = t[..., 2]
-    return out
+@njit(cache=True)
+def _piola_kernel(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L, Nj, tau, be,
+                  eqps, dgamma, plastic, Fb):
+    """first_piola / first_piola_tangent at every point, compiled: one pass per point.
+
+    Parameters
+    ----------
+    mp : (9,) material.kernel_parameters
+    F : (n, 2, 2) deformation gradients; jbar : (n,) J of the stress (element mean)
+    be_n, eqps_n, fbar_inv : committed state, (n, 4), (n,), (n, 2, 2)
+    fbar, tangent : bool
+    P, L, Nj, tau, be, eqps, dgamma, plastic, Fb : outputs, (n, 2, 2), (n, 2, 2, 2, 2),
+        (n, 2, 2), (n, 4), (n, 4), (n,), (n,), (n,) bool, (n, 2, 2); L and Nj only when
+        tangent.
+
+    Returns the index of a point whose return map did not converge, or -1.
+    """
+    bad = -1
+    dtau = np.zeros((4, 3))
+    trial = np.empty(4)
+    tp = np.empty(4)
+    bp = np.empty(4)
+    for i in range(F.shape[0]):
+        f00, f01, f10, f11 = F[i, 0, 0], F[i, 0, 1], F[i, 1, 0], F[i, 1, 1]
+        J = f00 * f11 - f01 * f10
+        # F^-T
+        it00, it01, it10, it11 = f11 / J, -f10 / J, -f01 / J, f00 / J
+        jb = jbar[i] if fbar else J
+        s = np.sqrt(jb / J) if fbar else 1.0
+        g00, g01, g10, g11 = s * f00, s * f01, s * f10, s * f11  # F_bar
+        a = fbar_inv[i]
+        # f = F_bar F_bar_n^-1
+        h00 = g00 * a[0, 0] + g01 * a[1, 0]
+        h01 = g00 * a[0, 1] + g01 * a[1, 1]
+        h10 = g10 * a[0, 0] + g11 * a[1, 0]
+        h11 = g10 * a[0, 1] + g11 * a[1, 1]
+        bxx, byy, bxy = be_n[i, 0], be_n[i, 1], be_n[i, 2]
+        # f be_n
+        r00, r01 = h00 * bxx + h01 * bxy, h00 * bxy + h01 * byy
+        r10, r11 = h10 * bxx + h11 * bxy, h10 * bxy + h11 * byy
+        trial[0] = r00 * h00 + r01 * h01
+        trial[1] = r10 * h10 + r11 * h11
+        trial[2] = r00 * h10 + r01 * h11
+        trial[3] = be_n[i, 3]
+        e, dg, pl, ok = mat.hencky_point(mp, trial, eqps_n[i], tp, bp, dtau, tangent)
+        if not ok:
+            bad = i
+        c = J / jb
+        t00, t11, t01 = tp[0], tp[1], tp[2]
+        # T F^-T
+        q00 = t00 * it00 + t01 * it10
+        q01 = t00 * it01 + t01 * it11
+        q10 = t01 * it00 + t11 * it10
+        q11 = t01 * it01 + t11 * it11
+        P[i, 0, 0], P[i, 0, 1], P[i, 1, 0], P[i, 1, 1] = c * q00, c * q01, c * q10, c * q11
+        for k in range(4):
+            tau[i, k] = tp[k]
+            be[i, k] = bp[k]
+        eqps[i], dgamma[i], plastic[i] = e, dg, pl
+        Fb[i, 0, 0], Fb[i, 0, 1], Fb[i, 1, 0], Fb[i, 1, 1] = g00, g01, g10, g11
+        if not tangent:
+            continue
+        itv = (it00, it01, it10, it11)
+        for d in range(5):
+            # d F_bar and d (J / J_bar) along direction d (E_kl = e_k e_l^T, d = 2k + l;
+            # d = 4: J_bar)
+            if d < 4:
+                kk, ll = d // 2, d % 2
+                if fbar:
+                    w = -0.5 * s * itv[d]
+                    e00, e01, e10, e11 = w * f00, w * f01, w * f10, w * f11
+                    if kk == 0 and ll == 0:
+                        e00 += s
+                    elif kk == 0:
+                        e01 += s
+                    elif ll == 0:
+                        e10 += s
+                    else:
+                        e11 += s
+                    dcd = J * itv[d] / jb
+                else:
+                    e00 = 1.0 if d == 0 else 0.0
+                    e01 = 1.0 if d == 1 else 0.0
+                    e10 = 1.0 if d == 2 else 0.0
+                    e11 = 1.0 if d == 3 else 0.0
+                    dcd = 0.0
+            else:
+                if not fbar:
+                    Nj[i, 0, 0] = Nj[i, 0, 1] = Nj[i, 1, 0] = Nj[i, 1, 1] = 0.0
+                    continue
+                w = 0.5 * s / jb
+                e00, e01, e10, e11 = w * f00, w * f01, w * f10, w * f11
+                dcd = -J / (jb * jb)
+            # df = dF_bar F_bar_n^-1
+            k00 = e00 * a[0, 0] + e01 * a[1, 0]
+            k01 = e00 * a[0, 1] + e01 * a[1, 1]
+            k10 = e10 * a[0, 0] + e11 * a[1, 0]
+            k11 = e10 * a[0, 1] + e11 * a[1, 1]
+            # H = (f be_n) df^T; d trial = H + H^T
+            H00 = r00 * k00 + r01 * k01
+            H01 = r00 * k10 + r01 * k11
+            H10 = r10 * k00 + r11 * k01
+            H11 = r10 * k10 + r11 * k11
+            db0, db1, db2 = 2.0 * H00, 2.0 * H11, H01 + H10
+            u00 = dtau[0, 0] * db0 + dtau[0, 1] * db1 + dtau[0, 2] * db2
+            u11 = dtau[1, 0] * db0 + dtau[1, 1] * db1 + dtau[1, 2] * db2
+            u01 = dtau[2, 0] * db0 + dtau[2, 1] * db1 + dtau[2, 2] * db2
+            # dP = c dT F^-T + dc T F^-T (+ c T dF^-T along F)
+            p00 = c * (u00 * it00 + u01 * it10) + dcd * q00
+            p01 = c * (u00 * it01 + u01 * it11) + dcd * q01
+            p10 = c * (u01 * it00 + u11 * it10) + dcd * q10
+            p11 = c * (u01 * it01 + u11 * it11) + dcd * q11
+            if d < 4:
+                # dF^-T along E_kl = -F^-T E_kl^T F^-T = -(F^-T e_l)(e_k^T F^-T)
+                ll_col = (itv[ll], itv[2 + ll])  # column l of F^-T
+                kk_row = (itv[2 * kk], itv[2 * kk + 1])  # row k of F^-T
+                m00 = -ll_col[0] * kk_row[0]
+                m01 = -ll_col[0] * kk_row[1]
+                m10 = -ll_col[1] * kk_row[0]
+                m11 = -ll_col[1] * kk_row[1]
+                p00 += c * (t00 * m00 + t01 * m10)
+                p01 += c * (t00 * m01 + t01 * m11)
+                p10 += c * (t01 * m00 + t11 * m10)
+                p11 += c * (t01 * m01 + t11 * m11)
+                L[i, 0, 0, kk, ll] = p00
+                L[i, 0, 1, kk, ll] = p01
+                L[i, 1, 0, kk, ll] = p10
+                L[i, 1, 1, kk, ll] = p11
+            else:
+                Nj[i, 0, 0], Nj[i, 0, 1], Nj[i, 1, 0], Nj[i, 1, 1] = p00, p01, p10, p11
+    return bad
+
+
+def piola_compiled(material: dict, F, jbar, state: State, fbar: bool, tangent: bool):
+    """P (and dP/dF, dP/dJ_bar when tangent) and the trial state by the compiled kernel: the
+    same values as first_piola / first_piola_tangent (tests hold them to 1e-10)."""
+    shape = F.shape[:-2]
+    n = int(np.prod(shape))
+    mp = mat.kernel_parameters(material)
+    P = np.empty((n, 2, 2))
+    L = np.empty((n, 2, 2, 2, 2)) if tangent else np.empty((1, 2, 2, 2, 2))
+    Nj = np.empty((n, 2, 2)) if tangent else np.empty((1, 2, 2))
+    tau, be = np.empty((n, 4)), np.empty((n, 4))
+    eqps, dg = np.empty(n), np.empty(n)
+    plastic = np.empty(n, dtype=np.bool_)
+    Fb = np.empty((n, 2, 2))
+    Fr = np.ascontiguousarray(F, dtype=float).reshape(n, 2, 2)
+    jr = np.ascontiguousarray(np.broadcast_to(jbar, shape), dtype=float).reshape(n)
+    bad = _piola_kernel(mp, Fr, jr, np.ascontiguousarray(state.be).reshape(n, 4),
+                        np.ascontiguousarray(np.broadcast_to(state.eqps, shape)).reshape(n),
+                        np.ascontiguousarray(state.fbar_inv).reshape(n, 2, 2), fbar, tangent,
+                        P, L, Nj, tau, be, eqps, dg, plastic, Fb)
+    if bad >= 0:
+        raise FloatingPointError("local return-map Newton did not converge")
+    J = Fr[:, 0, 0] * Fr[:, 1, 1] - Fr[:, 0, 1] * Fr[:, 1, 0]
+    out = dict(tau=tau.reshape(shape + (4,)), be=be.reshape(shape + (4,)),
+               eqps=eqps.reshape(shape), dgamma=dg.reshape(shape), J=J.reshape(shape),
+               jbar=(jr if fbar else J).reshape(shape).copy(), Fb=Fb.reshape(shape + (2, 2)),
+               yielding=plastic.reshape(shape))
+    if not tangent:
+        return P.reshape(shape + (2, 2)), out
+    return (P.reshape(shape + (2, 2)), L.reshape(shape + (2, 2, 2, 2)),
+            Nj.reshape(shape + (2, 2)), out)
 
 
 # ----------------------------------------------------------------------------- the model
@@ -338,9 +452,10 @@ class Model:
         jbar_e = self.element_mean_j(J)
         jbar = np.broadcast_to(jbar_e[:, None], J.shape)
         if tangent:
-            P, L, Nj, out = first_piola_tangent(self.material, F, jbar, state, self.fbar)
+            P, L, Nj, out = piola_compiled(self.material, F, jbar, state, self.fbar, True)
         else:
-            P, out = first_piola(self.material, F, jbar, state, self.fbar)
+            P, out = piola_compiled(self.material, F, jbar, state, self.fbar, False)
+        out.pop("yielding")
         out["F"] = F
         wP = (self.w[..., None, None] * P).reshape(self.ne, 1, self.nq * 4)
         re = (wP @ self.B)[:, 0]

@@ -96,16 +96,20 @@ def test_tangent_matches_finite_differences(label, yield_stress, friction):
     assert err <= 1e-6, err
 
 
+@pytest.mark.parametrize("law", ["swift", "linear", "none"])
 @pytest.mark.parametrize("fbar", [True, False])
-def test_chain_rule_tangent_equals_complex_steps_through_the_whole_chain(fbar):
-    """dP/dF and dP/dJ_bar of first_piola_tangent (material by complex steps, kinematics by
-    the chain rule) against complex steps through all of first_piola, at random elastic-
-    plastic states (Swift hardening, rotated, sheared, committed F_bar and be): equal to
-    1e-10 of the largest entry."""
+def test_chain_rule_tangent_equals_complex_steps_through_the_whole_chain(fbar, law):
+    """dP/dF and dP/dJ_bar of first_piola_tangent (the compiled kernel: material derivative
+    in closed form, kinematics by the chain rule) against complex steps through all of the
+    vectorised first_piola, at random elastic-plastic states (each hardening law, rotated,
+    sheared, committed F_bar and be): equal to 1e-10 of the largest entry; the stress and
+    the updated state of the kernel equal first_piola's to 1e-12."""
     from fem_reference import model as fm
 
     rng = np.random.default_rng(7)
-    material = compression()["workpiece"]["material"]
+    material = dict(compression()["workpiece"]["material"])
+    if law != "swift":
+        material.update(hardening=law, hardening_modulus=5e8)
     ne, nq = 40, 6
     state = fm.State.initial(ne, nq)
     Fn = np.eye(2) + 0.05 * rng.standard_normal((ne, nq, 2, 2))
@@ -131,6 +135,11 @@ def test_chain_rule_tangent_equals_complex_steps_through_the_whole_chain(fbar):
     L0 = np.moveaxis(Pc[:4].imag / fm.CSTEP, 0, -1).reshape(L.shape)
     N0 = Pc[4].imag / fm.CSTEP
     assert np.abs(P - Pc[0].real).max() <= 1e-10 * np.abs(P).max()
+    P_r, out_r = fm.first_piola(material, F, jbar, state, fbar)
+    assert np.abs(P - P_r).max() <= 1e-12 * np.abs(P).max()
+    for key in ("tau", "be", "eqps", "dgamma"):
+        assert np.abs(out[key] - out_r[key]).max() <= 1e-12 * max(np.abs(out_r[key]).max(),
+                                                                 1e-300), key
     assert np.abs(L - L0).max() <= 1e-10 * np.abs(L0).max()
     assert np.abs(Nj - N0).max() <= 1e-10 * np.abs(L0).max()
     if fbar:
