@@ -325,12 +325,13 @@ def test_resume_after_a_remesh_equals_the_uninterrupted_run(tmp_path):
 
 # -------------------------------------------------------------------- disk and forging
 def check_remeshed_run(problem, writer, extras, n_min):
-    """Reached the target with at least n_min remeshes; across each remesh the force
-    history is continuous (the first row after it within 1 % of the force extrapolated from
-    a quadratic fit over the last 10 % of reduction before it), the width jumps by less than
-    0.2 % of h0, the new outline's area change, as a mean normal offset, is under 1 % of the
-    element size; no inverted or folded element on any row; penetration under 1 % of the
-    element size."""
+    """Reached the target with at least n_min remeshes; across each remesh the force history
+    is continuous (the first row after it within 1 % of the force extrapolated from a
+    quadratic fit over the last 10 % of reduction before it), the width jumps by less than
+    0.2 % of h0, the new outline's area change (laps aside), as a mean normal offset, is
+    under 1 % of the element size, the laps closed change the area by less than 0.1 % in
+    all; no inverted or folded element on any row; penetration under 1 % of the element
+    size."""
     h0 = problem["loading"]["h0"]
     assert writer.rows[-1]["reduction"] == pytest.approx(problem["loading"]["reduction"])
     assert extras["remeshes"] >= n_min
@@ -338,6 +339,7 @@ def check_remeshed_run(problem, writer, extras, n_min):
         assert abs(entry["history_jump"]) < 0.01, entry
         assert abs(entry["width_after"] - entry["width_before"]) < 2e-3 * h0, entry
         assert entry["outline_offset_over_h"] < 0.01, entry
+    assert abs(sum(e["lap_area_change"] for e in extras["remesh_log"])) < 1e-3
     assert min(r["jacobian_ratio_min"] for r in writer.rows) > problem["fem"][
         "min_jacobian_ratio"]
     assert max(r["penetration_ratio"] for r in writer.rows) < 0.01
@@ -346,12 +348,16 @@ def check_remeshed_run(problem, writer, extras, n_min):
 @pytest.mark.slow
 def test_coarse_disk_remeshed_at_30_percent(tmp_path):
     """Disk on a 3 mm mesh to 35 %, remeshed at 30 % (fem.remesh_at): one remesh, passing
-    check_remeshed_run. Slow-marked because it does not pass yet: measured history jump
-    +1.4 % (+0.4 % on a 4 mm mesh; the force rows scatter by ~1 % on these meshes), outline
-    offset 1e-4 h; the force right after the re-equilibration, before the dies move on, is
-    10 % low (force_jump): the recovered elastic strain is not in equilibrium on the new
-    mesh and restoring it unloads the contact zone elastically, a transient the next
-    increment removes."""
+    check_remeshed_run. Slow-marked because it does not pass: measured history jump +1.27 %,
+    width jump -1.3e-5 h0, outline offset 9e-6 h. The same measure on the unremeshed 3 mm
+    run moves by -1.6 to +2.3 % from row to row at 15-34 % (its force steps as boundary
+    edges roll onto the dies), so at 3 mm it cannot resolve 1 %; against the unremeshed
+    run itself the remeshed force is +0.3 to +1.1 % off over the next 2.5 % of reduction and
+    +0.23 % at 40 %. The force right after the re-equilibration, before the dies move on,
+    is 4.65 % low (force_jump; 10.3 % before the boundary fit): the transferred state is out
+    of balance at the contact nodes at |x| = 9-13 mm, where the old solution's contact
+    face is wavy (points 42 um off the die between points in it), which the new edges
+    cannot reproduce."""
     problem, writer, extras = run_case(tmp_path / "run", "disk_compression", [
         "fem.mesh_size=3e-3", "loading.reduction=0.35", "loading.snapshots=[0.35]",
         "fem.remesh_at=0.3"])
