@@ -77,10 +77,17 @@ PARAMETERS = [
     dict(name="projection_eta", kind="float", default=0.1, unit="h",
          doc="eta of the Cummins-Rudman / Shao-Lo Laplacian, in smoothing lengths", min=0.0,
          min_exclusive=True, max=1.0),
-    dict(name="projection_min_support", kind="float", default=1.9, unit="",
+    dict(name="projection_operator", kind="choice", default="exact", unit="",
+         doc="exact: P' from D G P' = D u*/dt with the solver's own divergence D and "
+             "renormalised gradient G, so the projected velocity is divergence-free on every "
+             "unknown, free-surface particles corrected too; shao_lo: the paper's "
+             "Cummins-Rudman / Shao-Lo Laplacian and symmetric gradient, unknowns only "
+             "corrected (use projection_min_support = 1.9 with it: 1.5 went unstable)",
+         choices=["exact", "shao_lo"]),
+    dict(name="projection_min_support", kind="float", default=1.5, unit="",
          doc="PPE unknowns only where div r >= this (2 = full kernel support); P' = 0 on the "
-             "rest (free surface and the layer where the kernel is truncated)", min=1.0,
-         max=2.0),
+             "rest (the free surface; 1.9 also takes the layer where the kernel is "
+             "truncated)", min=1.0, max=2.0),
     dict(name="projection_max_iterations", kind="int", default=500, unit="",
          doc="iteration cap of the PPE solve", min=1),
     dict(name="kernel_correction", kind="bool", default=True, unit="",

@@ -1,34 +1,44 @@
-"""Plastic volume constancy, the paper's own idea (method.md §5): a pressure-Poisson projection
-of the velocity of the yielded particles.
+"""Plastic volume constancy, the paper's own idea (method.md §5): a projection of the velocity
+of the yielded particles onto a divergence-free field, after the kick (tentative velocity u*).
 
-After the kick (tentative velocity u*), on the yielded particles that are not on a free
-surface:
+Two operators (`sph.projection_operator`):
+
+exact (default), `project_exact`: the smallest change of the yielded particles' velocity in
+the kinetic-energy norm that makes the solver's own divergence D (that of the velocity-gradient
+pass, renormalised, mirror images included) zero on every unknown,
+
+    du = M^-1 D^T lambda,   (D M^-1 D^T) lambda = -D u*,
+
+a symmetric positive definite system (BiCGSTAB with an incomplete LU). lambda = 0 on the free
+surface (div r < `sph.projection_min_support`, 1.5), whose particles are still moved by their
+neighbours' lambda: that is what lets the outline follow. lambda = dt V p, p the pressure whose
+SPH force D^T (V p) is the impulse (kept as `pressure_correction`, not added to the stress).
+
+What it costs (measured, tests/test_sph_projection.py): with div v = 0 the elastic law no
+longer moves the mean stress of yielded particles, so their pressure cannot follow the
+hardening: in homogeneous compression at 1 mm the area change at 50 % is -7.3e-4 (-1.71e-3
+without, the exact elastic path -1.70e-3) but the die force falls 8-16 % below the exact path.
+Adding p to the stress (an incremental pressure correction) was tried: the pressure carries
+the near-null, checkerboard modes of D M^-1 D^T, which grew tenfold per step with the
+artificial stress on (and to an energy error of -12 % with a Shepard filter).
+
+shao_lo, `project`: the paper's form,
 
     L(P')_a = sum_b m_b 8 / (rho_a + rho_b)^2 (P'_a - P'_b) (r_ab . grad_a W_ab)
               / (|r_ab|^2 + eta^2)                        (Cummins-Rudman / Shao-Lo)
-    L(P')_a = (1/dt) div u*_a,   div u*_a = tr(sum_b V_b (u*_b - u*_a) (x) B_a grad_a W_ab)
-    u_a = u*_a - dt (1/rho_a) grad P'_a,  grad P'_a = rho_a sum_b m_b (P'_a/rho_a^2
-              + P'_b/rho_b^2) grad_a W_ab
+    L(P')_a = (1/dt) div u*_a,   u_a = u*_a - dt (1/rho_a) grad P'_a,
+    grad P'_a = rho_a sum_b m_b (P'_a/rho_a^2 + P'_b/rho_b^2) grad_a W_ab,
 
-P' = 0 on particles with truncated kernel support (div r below `sph.projection_min_support`,
-1.9: the free surface and the layer within about 2h of it; see the solver's
-`VolumeProjectionStep` for why not the usual 1.5) and on elastic particles, which are left
-out: they are neither unknowns nor corrected. Mirror images behind a die enter the sums with
-the particle's own P' (zero flux through the die). The
-divergence uses the renormalised gradient, so a linear isochoric velocity field has zero
-right-hand side and is left unchanged. The sparse system (negative Laplacian, nearly
-symmetric) is solved with scipy's BiCGSTAB preconditioned by an incomplete LU; iterations and
-the relative residual of every solve are recorded.
+P' = 0 on the particles with truncated support (use `projection_min_support` = 1.9 with it:
+at 1.5 the near-surface unknowns, where this Laplacian is not the divergence of this gradient,
+drove the homogeneous case unstable) and only the unknowns corrected. Measured
+(tests/test_sph_projection.py): it leaves the area as it was (v = -x on a 30 x 30 lattice: the
+divergence it takes from the unknowns reappears in the P' = 0 layer; in homogeneous
+compression the area sum m / rho changes -1.7128e-3 with it, -1.7133e-3 without).
 
-What it can and cannot change (measured, tests/test_sph_projection.py): the particles that
-bound the body lie in the P' = 0 layer and are not corrected, so one projection leaves the
-outline's area rate as it was (v = -x on a 30 x 30 lattice: -1.682e-3 m^2/s before and after);
-the divergence it takes from the unknowns reappears in the layer. In J2 plasticity the
-velocity divergence of yielded material is the elastic volume rate (plastic flow is
-isochoric by the flow rule), which the continuity equation already follows: in homogeneous
-compression the area sum m / rho is within 1.2e-5 of the exact path without the projection
-and 1.3e-4 with it. As the lattice stretches (h fixed) div r falls below 1.9 everywhere and
-the projection has no unknowns left (from about 45 % in homogeneous compression).
+Elastic particles are left out of both (neither unknowns nor corrected). A linear isochoric
+velocity field has zero right-hand side in both and is left unchanged. Iterations and the
+relative residual of every solve are recorded.
 """
 
 from __future__ import annotations
@@ -202,6 +212,165 @@ def correct(x, v, m, rho, nbr, count, h, kind, P, index, dt, gdie, gn, ggap, gw)
         dv[a, 0] = -dt * ax
         dv[a, 1] = -dt * ay
     return dv
+
+
+@njit(cache=True, inline="always")
+def _corrected(B, a, gx, gy):
+    """B_a . (gx, gy): the renormalised kernel gradient (B symmetric, rows [xx, xy, yy])."""
+    return gx * B[a, 0] + gy * B[a, 1], gx * B[a, 1] + gy * B[a, 2]
+
+
+@njit(cache=True)
+def divergence_operator(x, v, m, rho, nbr, count, h, kind, B, index, gdie, gn, ggap, gvd, gw):
+    """The velocity divergence of the unknowns as a linear map of the velocity change.
+
+    div_a u = sum_b V_b (u_b - u_a) . B_a grad_a W_ab, the mirror image of b (if any) adding
+    V_b w_b (v_die + Q_b (u_b - v_die) - u_a) . B_a grad_a W_ab', Q = I - 2 n n^T: the same
+    divergence as the velocity-gradient pass. Returns the COO entries (rows = unknown number,
+    cols = 2 b + component) of its linear part and div_a of the current velocity v.
+    """
+    n = x.shape[0]
+    nu = 0
+    for a in range(n):
+        if index[a] >= 0:
+            nu += 1
+    width = nbr.shape[1] + 1
+    rows = np.empty(nu * 4 * (2 * width + 1), np.int64)
+    cols = np.empty(nu * 4 * (2 * width + 1), np.int64)
+    vals = np.empty(nu * 4 * (2 * width + 1))
+    div = np.zeros(nu)
+    supp2 = 4.0 * h * h
+    e = 0
+    for a in range(n):
+        ia = index[a]
+        if ia < 0:
+            continue
+        sa0 = 0.0
+        sa1 = 0.0
+        d = 0.0
+        for kk in range(count[a] + 1):
+            b = nbr[a, kk] if kk < count[a] else np.int64(a)
+            if kk < count[a]:
+                d0 = x[a, 0] - x[b, 0]
+                d1 = x[a, 1] - x[b, 1]
+                r2 = d0 * d0 + d1 * d1
+                if r2 < supp2 and r2 > 0.0:
+                    r = math.sqrt(r2)
+                    g = kernel_dw(r, h, kind) / r
+                    t0, t1 = _corrected(B, a, g * d0, g * d1)
+                    vb = m[b] / rho[b]
+                    rows[e] = ia
+                    cols[e] = 2 * b
+                    vals[e] = vb * t0
+                    rows[e + 1] = ia
+                    cols[e + 1] = 2 * b + 1
+                    vals[e + 1] = vb * t1
+                    e += 2
+                    sa0 -= vb * t0
+                    sa1 -= vb * t1
+                    d += vb * ((v[b, 0] - v[a, 0]) * t0 + (v[b, 1] - v[a, 1]) * t1)
+            if gdie[b] < 0:
+                continue
+            n0 = gn[b, 0]
+            n1 = gn[b, 1]
+            d0 = x[a, 0] - (x[b, 0] - 2.0 * ggap[b] * n0)
+            d1 = x[a, 1] - (x[b, 1] - 2.0 * ggap[b] * n1)
+            r2 = d0 * d0 + d1 * d1
+            if r2 >= supp2 or r2 == 0.0:
+                continue
+            r = math.sqrt(r2)
+            g = kernel_dw(r, h, kind) / r
+            t0, t1 = _corrected(B, a, g * d0, g * d1)
+            vb = gw[b] * m[b] / rho[b]
+            tn = t0 * n0 + t1 * n1  # Q t = t - 2 (t . n) n
+            rows[e] = ia
+            cols[e] = 2 * b
+            vals[e] = vb * (t0 - 2.0 * tn * n0)
+            rows[e + 1] = ia
+            cols[e + 1] = 2 * b + 1
+            vals[e + 1] = vb * (t1 - 2.0 * tn * n1)
+            e += 2
+            sa0 -= vb * t0
+            sa1 -= vb * t1
+            rv0 = v[b, 0] - gvd[b, 0]
+            rv1 = v[b, 1] - gvd[b, 1]
+            vn = rv0 * n0 + rv1 * n1
+            u0 = gvd[b, 0] + rv0 - 2.0 * vn * n0
+            u1 = gvd[b, 1] + rv1 - 2.0 * vn * n1
+            d += vb * ((u0 - v[a, 0]) * t0 + (u1 - v[a, 1]) * t1)
+        rows[e] = ia
+        cols[e] = 2 * a
+        vals[e] = sa0
+        rows[e + 1] = ia
+        cols[e + 1] = 2 * a + 1
+        vals[e + 1] = sa1
+        e += 2
+        div[ia] = d
+    return rows[:e], cols[:e], vals[:e], div
+
+
+def _krylov(A, rhs, tol, maxiter):
+    """BiCGSTAB on the Jacobi-scaled system with an incomplete-LU preconditioner; returns
+    (solution, iterations, relative residual of the unscaled system)."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    nu = A.shape[0]
+    norm_b = float(np.linalg.norm(rhs))
+    scale = 1.0 / A.diagonal()
+    As = sp.diags(scale) @ A
+    bs = scale * rhs
+    try:
+        ilu = spla.spilu(As.tocsc(), drop_tol=1e-5, fill_factor=10)
+        M = spla.LinearOperator((nu, nu), ilu.solve)
+    except RuntimeError:
+        M = None
+    its = [0]
+
+    def count_it(_):
+        its[0] += 1
+
+    sol, info = spla.bicgstab(As, bs, rtol=tol, atol=0.0, maxiter=maxiter, M=M,
+                              callback=count_it)
+    return sol, its[0], float(np.linalg.norm(A @ sol - rhs) / norm_b)
+
+
+def project_exact(body, kind, yielded, free, dt, tol, maxiter):
+    """The exact discrete projection: the smallest change of the yielded particles' velocity,
+    in the kinetic-energy norm, that makes the solver's own divergence D (that of the
+    velocity-gradient pass, mirror images included) zero on every unknown:
+
+        du = M^-1 D^T lambda,   (D M^-1 D^T) lambda = -D u*,
+
+    M the particle masses; D's columns are restricted to the yielded particles (elastic ones
+    are left out). lambda (= -dt P' up to the volume factor) is zero on the free surface
+    (`free`), whose particles are still moved by their neighbours' lambda. The matrix is
+    symmetric positive definite and the change is an M-orthogonal projection, so it never
+    adds kinetic energy (the paper's Shao-Lo form, `project`, can: its Laplacian is not the
+    divergence of its gradient). Returns (dv (N, 2), iterations, relative residual, number of
+    unknowns)."""
+    import scipy.sparse as sp
+
+    n = len(body.x)
+    mask = yielded & ~free
+    index = np.full(n, -1, np.int64)
+    nu = int(mask.sum())
+    if nu == 0:
+        return np.zeros((n, 2)), 0, 0.0, 0
+    index[mask] = np.arange(nu)
+    r, c, v, div = divergence_operator(body.x, body.v, body.m, body.rho, body.nbr, body.count,
+                                       body.h, kind, body.B, index, body.gdie, body.gn,
+                                       body.ggap, body.gvd, body.gw)
+    if float(np.linalg.norm(div)) == 0.0:
+        return np.zeros((n, 2)), 0, 0.0, nu
+    moved = np.repeat(yielded, 2)[c]
+    D = sp.csr_matrix((v[moved], (r[moved], c[moved])), shape=(nu, 2 * n))
+    inv_mass = sp.diags(np.repeat(1.0 / body.m, 2))
+    DM = (D @ inv_mass).tocsr()
+    lam, its, res = _krylov((DM @ D.T).tocsr(), -div, tol, maxiter)
+    body.pressure_correction = np.zeros(n)
+    body.pressure_correction[mask] = lam / (dt * (body.m / body.rho)[mask])
+    return (DM.T @ lam).reshape(n, 2), its, res, nu
 
 
 def project(body, kind, yielded, free, dt, eta_ratio, tol, maxiter):

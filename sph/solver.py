@@ -558,6 +558,7 @@ class VolumeProjectionStep(Step):
         self.eta = float(p["projection_eta"])
         self.maxiter = int(p["projection_max_iterations"])
         self.min_support = float(p["projection_min_support"])
+        self.operator = p["projection_operator"]
         self.iterations = []
         self.residuals = []
         self.unknowns = 0
@@ -589,8 +590,12 @@ class VolumeProjectionStep(Step):
                 continue
             divr = projection.free_surface(b.x, b.m, b.rho, b.nbr, b.count, b.h, sim.kernel)
             free = divr < self.min_support
-            dv, its, res, nu = projection.project(b, sim.kernel, yielded, free, dt, self.eta,
-                                                  self.tol, self.maxiter)
+            if self.operator == "exact":
+                dv, its, res, nu = projection.project_exact(b, sim.kernel, yielded, free, dt,
+                                                            self.tol, self.maxiter)
+            else:
+                dv, its, res, nu = projection.project(b, sim.kernel, yielded, free, dt,
+                                                      self.eta, self.tol, self.maxiter)
             if nu == 0:
                 continue
             ke0 = 0.5 * float(np.sum(b.m * (b.v ** 2).sum(axis=1)))

@@ -42,10 +42,15 @@ ELASTIC_DIES = {
         f"dies.{d}.{k}" for d in ("upper", "lower")
         for k in ("model=elastic", "material=steel", "thickness=0.004")],
 }
-PAPER = ["sph.update=prandtl_reuss", "sph.volume_projection=true"]
+# the paper's own projection is the Shao-Lo form
+PAPER = ["sph.update=prandtl_reuss", "sph.volume_projection=true",
+         "sph.projection_operator=shao_lo", "sph.projection_min_support=1.9"]
 VARIANTS = [
     ("default (radial return, correction, artificial stress, images)", []),
-    ("volume projection on", ["sph.volume_projection=true"]),
+    ("volume projection on (exact)", ["sph.volume_projection=true"]),
+    ("volume projection, paper's Shao-Lo form", ["sph.volume_projection=true",
+                                                 "sph.projection_operator=shao_lo",
+                                                 "sph.projection_min_support=1.9"]),
     ("kernel correction off", ["sph.kernel_correction=false"]),
     ("kernel correction off + projection on", ["sph.kernel_correction=false",
                                                "sph.volume_projection=true"]),
