@@ -1,7 +1,8 @@
 """SPH performance benchmark: writes reports/bench/sph.json (`make bench`).
 
 For N ~ 1e3, 1e4, 1e5 particles of an elastic-plastic block under compression (the
-homogeneous case, h = 1.3 dx for the 20-25 neighbours of the target): steps, wall time,
+homogeneous case at the solver's default h = 1.5 dx: 24 neighbours inside, 20-25 as the
+target asks): steps, wall time,
 particle-steps/s, pair interactions/s (N x neighbours_mean per step), the share of each physics
 step; a bare one-pass pair loop (kernel gradient, momentum and velocity-gradient sums over the
 same neighbour table, nothing else) as the ceiling and the full step's fraction of it; the
@@ -80,13 +81,20 @@ def bare_pair_loop(x, v, m, rho, stress, nbr, count, h, acc, L):
         L[i, 3] = l3
 
 
+def interacting_neighbours(x, nbr, count, support):
+    """Mean number of neighbours inside the kernel support (the list also holds the skin)."""
+    rows = np.arange(nbr.shape[1])[None, :] < count[:, None]
+    d = x[:, None, :] - x[np.where(rows, nbr, 0)]
+    inside = rows & ((d ** 2).sum(axis=2) < support * support)
+    return float(inside.sum(axis=1).mean())
+
+
 def block_problem(n_target: int):
     side = 0.02
     m = int(round(math.sqrt(n_target)))
     spacing = side / m
     case = load_case("homogeneous_compression",
-                     [f"sph.spacing={spacing!r}", "sph.smoothing_ratio=1.3",
-                      "sph.ramp_time=0.0"])
+                     [f"sph.spacing={spacing!r}", "sph.ramp_time=0.0"])
     return case.problem()
 
 
@@ -115,7 +123,8 @@ def bench_block(n_target: int, steps: int) -> dict:
     advance(sim, steps)
     wall = time.perf_counter() - t0
     b = sim.workpiece
-    nmean = float(b.count.mean())
+    nmean = interacting_neighbours(b.x, b.nbr, b.count, 2.0 * b.h)
+    entries = float(b.count.mean())  # neighbour-list entries, the Verlet skin included
     # bare loop on the same neighbour table, same thread count
     acc = np.zeros((n, 2))
     L = np.zeros((n, 4))
@@ -128,7 +137,8 @@ def bench_block(n_target: int, steps: int) -> dict:
     per_step = wall / steps
     pairs = n * nmean
     return dict(
-        n_particles=n, neighbours_mean=nmean, smoothing_ratio=1.3, threads=threads,
+        n_particles=n, neighbours_mean=nmean, list_entries_mean=entries,
+        smoothing_ratio=sim.h / sim.spacing, threads=threads,
         steps=steps, wall_s=wall, seconds_per_step=per_step,
         particle_steps_per_s=n / per_step, pair_interactions_per_s=pairs / per_step,
         bare_loop_seconds=bare, bare_pair_interactions_per_s=pairs / bare,
