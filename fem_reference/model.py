@@ -614,7 +614,9 @@ def _edge_shape(xi):
 
 # Diagonal pivot threshold of the factorisation in the fixed symmetric order: a diagonal entry
 # is kept as pivot unless it is below this fraction of its column's largest entry (the gauge
-# rows' zero diagonal fills in before it is reached, so pivoting is rare).
+# rows' zero diagonal fills in before it is reached, so pivoting is rare). SuperLU's supernode
+# relaxation 1 and panel size 4 (defaults 10 or so and 10): the 1 mm disk's factorisation in
+# 0.058 s instead of 0.073 s CPU, the same solution to 1e-14.
 PIVOT_THRESHOLD = 0.01
 
 
@@ -711,7 +713,7 @@ class Sparsity:
         values[self.p_from_k] = data[self.p_src]
         A = sp.csc_matrix((values, self.p_indices, self.p_indptr), shape=self.b_shape)
         lu = spla.splu(A, permc_spec="NATURAL", diag_pivot_thresh=PIVOT_THRESHOLD,
-                       options=dict(SymmetricMode=True))
+                       options=dict(SymmetricMode=True), relax=1, panel_size=4)
         y = lu.solve(self.bordered_rhs(rhs)[self.order])
         x = np.empty_like(y)
         x[self.order] = y
