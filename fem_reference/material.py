@@ -299,7 +299,8 @@ def _yield_point(mp, e):
     if law == 1.0:
         return mp[4] + mp[5] * e, mp[5]
     base = mp[8] + e
-    return mp[6] * base ** mp[7], mp[7] * mp[6] * base ** (mp[7] - 1.0)
+    sy = mp[6] * base ** mp[7]  # one power: the slope is n sigma_y / base
+    return sy, mp[7] * sy / base
 
 
 @njit(cache=True)
@@ -382,7 +383,7 @@ def _return_point(mp, q, eqps_n):
 
 
 @njit(cache=True)
-def hencky_point(mp, be, eqps_n, tau, be_new, dtau, tangent):
+def hencky_point(mp, be, eqps_n, tau, be_new, dtau, dlog, tangent):
     """Hencky J2 at one point: tau (4) and be_new (4) written, dtau (4, 3) = d tau / d (be_xx,
     be_yy, be_xy) when tangent; returns (eqps, dgamma, plastic, converged).
 
@@ -393,10 +394,10 @@ def hencky_point(mp, be, eqps_n, tau, be_new, dtau, tangent):
     eqps_n : committed equivalent plastic strain
     tau, be_new : (4,) outputs
     dtau : (4, 3) output (left untouched unless tangent)
+    dlog : (3, 3) scratch (the caller's: no allocation per point)
     tangent : bool
     """
     shear, bulk = mp[0], mp[1]
-    dlog = np.empty((3, 3))
     lxx, lyy, lxy = _log_sym2_point(be[0], be[1], be[2], dlog)
     exx, eyy, exy = 0.5 * lxx, 0.5 * lyy, 0.5 * lxy
     ezz = 0.5 * np.log(be[3])

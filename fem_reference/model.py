@@ -157,6 +157,7 @@ def _piola_kernel(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L, Nj, 
     """
     bad = -1
     dtau = np.zeros((4, 3))
+    dlog = np.empty((3, 3))
     trial = np.empty(4)
     tp = np.empty(4)
     bp = np.empty(4)
@@ -182,7 +183,8 @@ def _piola_kernel(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L, Nj, 
         trial[1] = r10 * h10 + r11 * h11
         trial[2] = r00 * h10 + r01 * h11
         trial[3] = be_n[i, 3]
-        e, dg, pl, ok = mat.hencky_point(mp, trial, eqps_n[i], tp, bp, dtau, tangent)
+        e, dg, pl, ok = mat.hencky_point(mp, trial, eqps_n[i], tp, bp, dtau, dlog,
+                                            tangent)
         if not ok:
             bad = i
         c = J / jb
