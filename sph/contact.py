@@ -34,7 +34,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 
 def polyline_distance(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
@@ -231,7 +231,7 @@ def die_geometry(x, F, dcon, seg, normal, origin, cell, nx, ny, start, items, xl
 GHOST_APPROACH = 1.75
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def select_ghosts(x, F, spacing, nbr, count, found, gap, nrm, deff, vdie, reach, gdie, gn,
                   ggap, gvd, gw):
     """Which particles get a mirror image behind a die, and of which die.
@@ -275,7 +275,7 @@ def select_ghosts(x, F, spacing, nbr, count, found, gap, nrm, deff, vdie, reach,
     """
     nd = found.shape[0]
     n = nbr.shape[0]
-    for i in range(n):
+    for i in prange(n):
         best = -1
         bg = 1e300
         bw = 0.0
@@ -317,6 +317,18 @@ def select_ghosts(x, F, spacing, nbr, count, found, gap, nrm, deff, vdie, reach,
         else:
             ggap[i] = 0.0
             gw[i] = 0.0
+
+
+@njit(cache=True)
+def total_force(f):
+    """Sum over particles of an (N, 2) force array, N/m (numpy's sum along axis 0 of so narrow
+    an array costs ten times this loop)."""
+    sx = 0.0
+    sy = 0.0
+    for i in range(f.shape[0]):
+        sx += f[i, 0]
+        sy += f[i, 1]
+    return np.array([sx, sy])
 
 
 @njit(cache=True, inline="always")

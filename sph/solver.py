@@ -370,7 +370,7 @@ class MomentumStep(Step):
                             b.ggap, b.fg, p["hourglass_control"], b.X0, b.F, b.mat.E,
                             b.gw)
             if sim.use_ghosts:
-                b.fc[:] = b.fg.sum(axis=0)
+                np.sum(b.fg, axis=0, out=b.fc)
             else:
                 b.fc[:] = 0.0
 
@@ -485,7 +485,7 @@ class RigidContactStep(FrictionStateMixin, Step):
                 b.fg[k] if sim.use_ghosts else self.no_ghost)
             d.force[:] = (fx, fy)
             if sim.use_ghosts:
-                d.force += b.fg[k].sum(axis=0)
+                d.force += contact.total_force(b.fg[k])
             d.n_contact, d.n_stick = ncon, nstick
             sim.max_penetration = max(sim.max_penetration, pen)
             if bad >= 0:
@@ -528,7 +528,7 @@ class BodyContactStep(FrictionStateMixin, Step):
                 part = self.geo.partner[e]
                 on = (part >= 0) & (fg[:, 0] != 0.0) | (part >= 0) & (fg[:, 1] != 0.0)
                 np.subtract.at(b.fc, part[on], fg[on])
-                d.force += fg.sum(axis=0)
+                d.force += contact.total_force(fg)
             d.n_contact, d.n_stick = ncon, nstick
             sim.max_penetration = max(sim.max_penetration, pen)
             if bad >= 0:
