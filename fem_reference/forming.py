@@ -86,10 +86,11 @@ def marker_map(model: Model, markers: np.ndarray):
     return probes(model.X, model.enodes, model.mesh.t.T, markers, model.boundary_edges)[0]
 
 
-# (gmsh algorithm, re-equilibration stages) tried in turn at a remesh: another mesh of the
-# same outline when the first one's re-equilibration fails (the forging at 2 mm, 56 %:
-# the frontal-Delaunay mesh's did, relative residual 0.03)
-REMESH_ATTEMPTS = ((6, 8), (5, 32))
+# (gmsh algorithm, re-equilibration stages, element size factor) tried in turn at a
+# remesh: another mesh of the same outline when the first one's re-equilibration fails
+# (the forging at 2 mm, 56 %: the frontal-Delaunay mesh's did, relative residual 0.03),
+# then a finer one (for this remesh only)
+REMESH_ATTEMPTS = ((6, 8, 1.0), (5, 32, 1.0), (6, 32, 0.75))
 
 
 class RemeshNeeded(Exception):
@@ -403,10 +404,12 @@ def run(problem: dict, writer) -> dict:
         current_markers = marker_base + (probe @ old.u.reshape(-1, 2) if probe is not None
                                          else 0.0)
         failure = None
-        for attempt, (algorithm, stages) in enumerate(REMESH_ATTEMPTS):
+        for attempt, (algorithm, stages, factor) in enumerate(REMESH_ATTEMPTS):
             plastic_before = acc["plastic"]
             try:
-                mesh_new, darea, laps = remesh.remesh_mesh(old, size, algorithm=algorithm)
+                mesh_new, darea, laps = remesh.remesh_mesh(
+                    old, (lambda x, f=factor: f * size(x)) if factor != 1.0 else size,
+                    algorithm=algorithm)
             except RuntimeError as exc:
                 # e.g. an outline pinched into two bodies (resolve_laps refuses it)
                 failure = f"the deformed outline could not be meshed: {exc}"
@@ -422,8 +425,9 @@ def run(problem: dict, writer) -> dict:
                 failure = (f"the re-equilibration on the new mesh ({new.ne} elements) did "
                            f"not converge: {exc.args[0]}")
                 if attempt + 1 < len(REMESH_ATTEMPTS):
+                    a, _, s = REMESH_ATTEMPTS[attempt + 1]
                     writer.log(f"fem: remesh {len(remesh_log) + 1}: {failure}; meshing "
-                               f"again with gmsh algorithm {REMESH_ATTEMPTS[attempt + 1][0]}")
+                               f"again with gmsh algorithm {a}, {s:g} x the element size")
         else:
             raise PhysicalFailure(
                 f"fem: remesh {len(remesh_log) + 1} at reduction {r:.4f} ({reason}): "
