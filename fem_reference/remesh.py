@@ -32,9 +32,12 @@ from .meshing import mesh_outline
 EDGE_SAMPLES = 16
 
 
-def outline(model, u=None) -> np.ndarray:
+def outline(model, u=None, keep=None) -> np.ndarray:
     """The deformed boundary as one CCW polygon: each P2 boundary edge sampled at
-    EDGE_SAMPLES points along its quadratic curve (end nodes and mid-side node included).
+    EDGE_SAMPLES points along its quadratic curve (end nodes and mid-side node included),
+    or, for the edges `keep` marks (a mask over model.boundary_edges), by its start node
+    only: a segment that long makes mesh_outline keep both its ends as boundary nodes, so
+    the new mesh has that edge again (kept_contact_edges).
 
     Raises RuntimeError when the boundary is not one closed loop (a body torn in two)."""
     from .model import _edge_shape
@@ -56,7 +59,11 @@ def outline(model, u=None) -> np.ndarray:
     xi = np.arange(EDGE_SAMPLES) / EDGE_SAMPLES
     N, _ = _edge_shape(xi)
     pts = np.einsum("qa,bak->bqk", N, x[edges[order]])
-    return pts.reshape(-1, 2)
+    if keep is None:
+        return pts.reshape(-1, 2)
+    take = np.ones(pts.shape[:2], bool)
+    take[np.asarray(keep, bool)[order], 1:] = False
+    return pts[take]
 
 
 def polygon_area(poly: np.ndarray) -> float:
@@ -631,17 +638,71 @@ def fit_boundary_to(mesh, old_model):
     return type(mesh)(X.T.copy(), mesh.t)
 
 
+KEEP_CONTACT_STRETCH = 1.5  # contact edges longer than this x the local size are resampled
+
+
+def kept_contact_edges(model, size) -> np.ndarray:
+    """Mask over model.boundary_edges of the edges a remesh keeps as they are: those with a
+    contact point in a die, no longer than KEEP_CONTACT_STRETCH local sizes.
+
+    The contact force hangs on ~1e-6 m of penetration (1e-6 m is ~200 MPa at a penalty of
+    10 E / h on a 3 mm mesh), and the old contact face is wavy at that scale (disk at 30 %,
+    3 mm: 0.6 - 2.3 um deep from point to point, and points 42 um off the die between two
+    in it): new edges through it put their contact points elsewhere on it. Measured on that
+    disk, the die force after the re-equilibration: -10.3 % on a new mesh, -0.5 % on the
+    old mesh itself with the same stress transfer; keeping the contact edges is the old
+    mesh's contact discretisation on the new mesh."""
+    c = model.contact
+    if c is None:
+        return np.zeros(len(model.boundary_edges), bool)
+    x = model.positions()
+    _, _, info = c.evaluate(x, x, c.die_disp, tangent=False)
+    touching = info["active"].reshape(-1, 3).any(1)
+    ends = x[model.boundary_edges[:, [0, 2]]]
+    length = np.hypot(*(ends[:, 1] - ends[:, 0]).T)
+    local = size(x[model.boundary_edges[:, 1]])
+    return touching & (length <= KEEP_CONTACT_STRETCH * local)
+
+
+def restore_kept_edges(mesh, model, keep):
+    """The new mesh with the mid-side node of each kept edge (both its ends nodes of the new
+    boundary) put back at the old edge's mid-side node (mesh_outline leaves it on the
+    chord), so the edge's curve, and its contact points, are the old ones."""
+    from scipy.spatial import cKDTree
+
+    x = model.positions()
+    old = model.boundary_edges[np.asarray(keep, bool)]
+    if len(old) == 0:
+        return mesh
+    facets = mesh.boundary_facets()
+    X = mesh.doflocs.T.copy()
+    v0, v1 = mesh.facets[0, facets], mesh.facets[1, facets]
+    tree = cKDTree(X[: mesh.nvertices])
+    d0, a = tree.query(x[old[:, 0]])
+    d1, b = tree.query(x[old[:, 2]])
+    tol = 1e-9 * float(np.ptp(X, axis=0).max())
+    lookup = {(int(p), int(q)): k for k, (p, q) in enumerate(zip(v0, v1, strict=True))}
+    lookup.update({(q, p): k for (p, q), k in list(lookup.items())})
+    for i in np.flatnonzero((d0 < tol) & (d1 < tol)):
+        k = lookup.get((int(a[i]), int(b[i])))
+        if k is not None:
+            X[mesh.nvertices + facets[k]] = x[old[i, 1]]
+    return type(mesh)(X.T.copy(), mesh.t)
+
+
 def remesh_mesh(model, size, dies=None, die_disp=None, algorithm: int = 6):
     """A new P2 mesh of model's deformed outline (clipped to the dies when given; laps
     closed, resolve_laps), its boundary fitted to the old curve (fit_boundary_to), the
     relative area change against the deformed old mesh, and the laps closed (events)."""
     from skfem import Basis, ElementTriP2
 
-    poly = outline(model)
+    keep = kept_contact_edges(model, size)
+    poly = outline(model, keep=keep)
     if dies:
         poly = clip_to_dies(poly, dies, die_disp or {}, model)
     poly, laps = resolve_laps(poly, size)
-    mesh = fit_boundary_to(mesh_outline(poly, size, algorithm), model)
+    mesh = restore_kept_edges(mesh_outline(poly, size, algorithm), model, keep)
+    mesh = fit_boundary_to(mesh, model)
     new_area = float(Basis(mesh, ElementTriP2(), intorder=4).dx.sum())
     old_area = model.area()
     return mesh, (new_area - old_area) / old_area, laps
