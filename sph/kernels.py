@@ -91,6 +91,18 @@ def kernel_values(r, h, kind):
 
 
 @njit(cache=True)
+def max_displacement(x, x0):
+    """max over particles and components of |x - x0|, m (the Verlet-list rebuild test)."""
+    d = 0.0
+    for i in range(x.shape[0]):
+        for c in range(x.shape[1]):
+            a = abs(x[i, c] - x0[i, c])
+            if a > d:
+                d = a
+    return d
+
+
+@njit(cache=True)
 def _cell_sort(x, origin, cell, nx, ny):
     n = x.shape[0]
     cell_of = np.empty(n, np.int64)

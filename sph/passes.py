@@ -204,6 +204,17 @@ def velocity_gradient(x, v, m, rho, nbr, count, h, kind, correct, lam_min, grad,
 
 
 @njit(cache=True, parallel=True)
+def image_power(m, rho, stress, Lg):
+    """sum_i V_i sigma_i : Lg_i, W: the stress power of the mirror images' part of the velocity
+    gradient (internal energy that no particle force pays for: the die's work)."""
+    total = 0.0
+    for i in prange(m.shape[0]):
+        total += m[i] / rho[i] * (stress[i, 0] * Lg[i, 0] + stress[i, 1] * Lg[i, 3]
+                                  + stress[i, 2] * (Lg[i, 1] + Lg[i, 2]))
+    return total
+
+
+@njit(cache=True, parallel=True)
 def artificial_stress_tensor(stress, rho, eps, R):
     """Gray-Monaghan-Swift artificial stress R_i (in-plane), written into R (N, 3).
 

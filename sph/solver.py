@@ -237,7 +237,7 @@ class Body:
 
     def ensure_neighbours(self) -> None:
         if self.x_built is not None:
-            moved = np.max(np.abs(self.x - self.x_built))
+            moved = kernels.max_displacement(self.x, self.x_built)
             if 2.0 * moved < self.skin:
                 return
         radius = 2.0 * self.h + self.skin
@@ -340,9 +340,7 @@ class StressStep(Step):
         sim.elastic_energy = e_el
         if sim.use_ghosts:
             b = sim.workpiece
-            s, lg = b.stress, b.Lg
-            sim.ghost_power = float(np.sum(b.m / b.rho * (s[:, 0] * lg[:, 0] + s[:, 1] * lg[:, 3]
-                                                          + s[:, 2] * (lg[:, 1] + lg[:, 2]))))
+            sim.ghost_power = passes.image_power(b.m, b.rho, b.stress, b.Lg)
 
 
 class ArtificialStressStep(Step):
