@@ -588,7 +588,7 @@ def nearest_on_curve(x_nodes, boundary_edges, points, samples: int = 16,
     return np.einsum("na,nak->nk", N, xe)
 
 
-def fit_boundary_to(mesh, old_model):
+def fit_boundary_to(mesh, old_model, hold=None):
     """The new mesh with its boundary nodes moved so that the Gauss points of its boundary
     edges (the contact points) lie on the old deformed boundary curve.
 
@@ -601,8 +601,10 @@ def fit_boundary_to(mesh, old_model):
     low after it, 4.7 % with the fit). A least-squares fit of the node offsets (3 Gauss
     points per edge on 3 nodes, vertices shared: not exact) brings the new Gauss points
     towards the old curve, those within FIT_MAX_MISS edge lengths of it; the nodes move by
-    ~1e-6 m."""
+    ~1e-6 m. Nodes at the positions `hold` (k, 2) (the kept contact edges' nodes, already
+    on the old curve) are held where they are."""
     import scipy.sparse.linalg as spla
+    from scipy.spatial import cKDTree
 
     from .model import _edge_shape, _gauss3
 
@@ -626,8 +628,12 @@ def fit_boundary_to(mesh, old_model):
     A = sp.csr_matrix((np.tile(N.ravel(), nb) * np.repeat(use, 3), (rows, cols)),
                       shape=(3 * nb, len(nodes)))
     normal = A.T @ A
-    # a node without fitted points stays where it is
-    normal = (normal + 1e-9 * normal.diagonal().max() * sp.identity(len(nodes))).tocsc()
+    # a node without fitted points stays where it is; a held node does
+    pin = np.full(len(nodes), 1e-9)
+    if hold is not None and len(hold):
+        d, _ = cKDTree(np.asarray(hold, float)).query(X[nodes])
+        pin[d <= 1e-9 * float(np.ptp(X, axis=0).max())] = 1e6
+    normal = (normal + normal.diagonal().max() * sp.diags(pin)).tocsc()
     offset = spla.splu(normal).solve(A.T @ ((target - gauss) * use[:, None]))
     # a node the fitted points hardly constrain (its other edge's points unfitted) can be
     # thrown far by the least squares: such nodes are left where they are
@@ -702,7 +708,8 @@ def remesh_mesh(model, size, dies=None, die_disp=None, algorithm: int = 6):
         poly = clip_to_dies(poly, dies, die_disp or {}, model)
     poly, laps = resolve_laps(poly, size)
     mesh = restore_kept_edges(mesh_outline(poly, size, algorithm), model, keep)
-    mesh = fit_boundary_to(mesh, model)
+    mesh = fit_boundary_to(mesh, model, hold=model.positions()[
+        np.unique(model.boundary_edges[keep])])
     new_area = float(Basis(mesh, ElementTriP2(), intorder=4).dx.sum())
     old_area = model.area()
     return mesh, (new_area - old_area) / old_area, laps

@@ -285,6 +285,47 @@ def test_staged_re_equilibration_reaches_the_direct_equilibrium():
     assert forces[1] == pytest.approx(forces[0], rel=1e-8)
 
 
+def test_remesh_keeps_the_contact_discretisation_and_the_die_force():
+    """The plastic disk on a 3 mm mesh pressed to 30 % and remeshed: every contact point of
+    the old boundary that is in a die is a contact point of the new one (the contact edges
+    are kept), and after the re-equilibration at the same die positions the die force is
+    within 1 % of the force before (measured -0.56 %; new edges through the old contact
+    face: -10.3 %). What is left is the state transfer's: -0.5 % when the "new" mesh is the
+    old one itself; on a 4 mm mesh at 20 % both are -1.2 to -1.3 %."""
+    from scipy.spatial import cKDTree
+
+    from fem_reference import forming
+    from fem_reference.model import Loads
+    from fem_reference.solver import Stats, advance, newton
+
+    problem = load_case("disk_compression", ["fem.mesh_size=3e-3", "loading.reduction=0.3",
+                                             "loading.snapshots=[0.3]"]).problem()
+    p = forming.settings(problem)
+    load = problem["loading"]
+    vel = {d["name"]: np.asarray(d["velocity"], float) for d in problem["dies"]}
+
+    def loads(r):
+        return Loads(die_displacement={k: v * r * load["h0"] / load["closing_speed"]
+                                       for k, v in vel.items()})
+
+    old = forming.build_model(problem)
+    forces = []
+    advance(old, 0.0, 0.3, loads, p, Stats(),
+            lambda r, out, it: forces.append(out["contact"]["die_force"]["upper"][1]))
+    size = forming.remesh_size(problem, loads(0.3).die_displacement)
+    mesh, _, _ = remesh.remesh_mesh(old, size)
+    new = forming.build_model(problem, mesh)
+    remesh.transfer_state(old, new)
+    remesh.transfer_contact(old, new)
+    x = old.positions()
+    _, _, info = old.contact.evaluate(x, x, old.contact.die_disp, tangent=False)
+    touching = old.contact.points(x)[info["active"]]
+    d, _ = cKDTree(new.contact.points(new.positions())).query(touching)
+    assert d.max() < 1e-9 * load["h0"]
+    _, out, _, _ = newton(new, loads(0.3), p, Stats())
+    assert out["contact"]["die_force"]["upper"][1] == pytest.approx(forces[-1], rel=1e-2)
+
+
 def test_resume_after_a_remesh_equals_the_uninterrupted_run(tmp_path):
     """Homogeneous compression (4 mm mesh) remeshed at 20 %, a checkpoint after every
     increment, interrupted two rows after the remesh and resumed: the history equals the
