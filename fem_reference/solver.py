@@ -93,6 +93,21 @@ def _line_search(model: Model, loads: Loads, u, du, R0, enabled: bool, tries: in
 EXTRA_ITERATIONS = 4
 
 
+# Iterations granted beyond newton_max_iter to an increment whose relative residual is below
+# STEADY_LEVEL and still falls steadily (halved over the last three iterations): on the 1 mm
+# disk to 50 %, 32 increments failed at 20 iterations, 17 of them at relative residuals of
+# 8e-8 - 1e-2, and each failure cost its 21 iterations and two half increments after it.
+STEADY_EXTRA_ITERATIONS = 10
+STEADY_LEVEL = 1e-1
+
+
+def _steady_fall(history):
+    """The relative residual is below STEADY_LEVEL and at most half what it was three
+    iterations ago."""
+    return (len(history) >= 4 and history[-1] <= STEADY_LEVEL
+            and history[-1] <= 0.5 * history[-4])
+
+
 def _quadratic_tail(history, tol):
     """The last relative residuals are in Newton's quadratic range: below 1e4 tol and each of
     the last two steps reduced the residual at least 10-fold."""
@@ -155,6 +170,9 @@ def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
                 and min(history[-3:]) >= 0.5 * history[-4]):
             return u, out, history, it
         if it == limit and _quadratic_tail(history, tol) and limit < max_iter + EXTRA_ITERATIONS:
+            limit += 1
+        elif (it == limit and _steady_fall(history) and limit < max_iter
+              + params.get("steady_extra_iterations", STEADY_EXTRA_ITERATIONS)):
             limit += 1
         if it == limit:
             break
