@@ -645,11 +645,13 @@ def fit_boundary_to(mesh, old_model, hold=None):
 
 
 KEEP_CONTACT_STRETCH = 1.5  # contact edges longer than this x the local size are resampled
+KEEP_MAX_TURN = 90.0  # deg: contact edges turning more than this along them are resampled
 
 
 def kept_contact_edges(model, size) -> np.ndarray:
     """Mask over model.boundary_edges of the edges a remesh keeps as they are: those with a
-    contact point in a die, no longer than KEEP_CONTACT_STRETCH local sizes.
+    contact point in a die, no longer than KEEP_CONTACT_STRETCH local sizes and turning by
+    no more than KEEP_MAX_TURN.
 
     The contact force hangs on ~1e-6 m of penetration (1e-6 m is ~200 MPa at a penalty of
     10 E / h on a 3 mm mesh), and the old contact face is wavy at that scale (disk at 30 %,
@@ -664,10 +666,18 @@ def kept_contact_edges(model, size) -> np.ndarray:
     x = model.positions()
     _, _, info = c.evaluate(x, x, c.die_disp, tangent=False)
     touching = info["active"].reshape(-1, 3).any(1)
-    ends = x[model.boundary_edges[:, [0, 2]]]
-    length = np.hypot(*(ends[:, 1] - ends[:, 0]).T)
-    local = size(x[model.boundary_edges[:, 1]])
-    return touching & (length <= KEEP_CONTACT_STRETCH * local)
+    a, m, b = (x[model.boundary_edges[:, k]] for k in range(3))
+    length = np.hypot(*(b - a).T)
+    local = size(m)
+    # the tangent turn along the quadratic edge, end to end: a contact edge lies along its
+    # die (under 2 deg on flat faces, ~60 deg round a 2 mm fillet; the 3 mm disk's edges at
+    # the contact front, half on the die, 30-90 deg: resampling them cost 5 % of the die
+    # force); an edge at the contact front of the forging folded back onto itself (174 deg:
+    # a hook the next remesh must not keep)
+    t0, t1 = 4 * m - 3 * a - b, a - 4 * m + 3 * b
+    turn = np.degrees(np.abs(np.arctan2(t0[:, 0] * t1[:, 1] - t0[:, 1] * t1[:, 0],
+                                        (t0 * t1).sum(1))))
+    return touching & (length <= KEEP_CONTACT_STRETCH * local) & (turn <= KEEP_MAX_TURN)
 
 
 def restore_kept_edges(mesh, model, keep):
