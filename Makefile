@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 # The full set writes reports/ and then asserts the default-resolution tolerances (pytest -m
-# slow, reusing the cached runs). QUICK=1: the coarse rung of every case only.
+# slow, reusing the cached runs). QUICK=1: the coarse rung of the cases with [compare] quick = true.
 verify: $(STAMP)
 	$(PY) -m verification verify $(if $(QUICK),--quick,)
 	$(if $(QUICK),,$(PY) -m pytest -q -m slow)

@@ -73,3 +73,16 @@ def test_shortfalls_file_reads():
 
     for (case, check), reason in report.known_shortfalls().items():
         assert case and check.startswith("[") and reason
+
+
+def test_quick_set_leaves_out_the_cases_that_say_so():
+    """`verify --quick` runs the coarse rung of each case with `[compare] quick = true`; a case
+    with quick = false (die_forging, disk_compression_paper) only when the user names it."""
+    from verification.studies import specs_for
+
+    assert specs_for("die_forging", quick=True) == []
+    assert specs_for("disk_compression_paper", quick=True) == []
+    named = specs_for("die_forging", quick=True, named=True)
+    assert sorted(s.solver for s in named) == ["fem", "sph"]
+    assert all(s.label == "coarse" for s in named)
+    assert sorted(s.solver for s in specs_for("disk_compression", quick=True)) == ["fem", "sph"]

@@ -250,6 +250,8 @@ SECTIONS: list[Section] = [
             Key("ladder", "floats", [2.0, 1.5, 1.0, 0.75], "",
                 "resolution ladder: spacing and mesh size times each factor"),
             Key("stability", "bool", False, "", "run the stability matrix on this case"),
+            Key("quick", "bool", True, "",
+                "part of the reduced set of `verify --quick` (`make verify QUICK=1`)"),
         ],
         doc="SPH/FEM agreement tolerances and studies (verification harness)",
         required=False,

@@ -121,10 +121,13 @@ def stability_specs(name: str, sets=()) -> list[RunSpec]:
     return specs
 
 
-def specs_for(name: str, quick: bool, sets=()) -> list[RunSpec]:
-    if quick:
-        return coarse_specs(name, sets)
+def specs_for(name: str, quick: bool, sets=(), named: bool = False) -> list[RunSpec]:
+    """The runs of one case: the coarse rung only when `quick` (nothing for a case whose
+    `[compare] quick` is false, unless the user `named` it), else coarse rung, ladder and the
+    stability matrix."""
     case = load_case(name, list(sets))
+    if quick:
+        return coarse_specs(name, sets) if named or case.resolved["compare"]["quick"] else []
     specs = coarse_specs(name, sets) + ladder_specs(name, sets)
     if case.resolved["compare"]["stability"]:
         specs += stability_specs(name, sets)

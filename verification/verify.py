@@ -22,7 +22,11 @@ def verify(cases, quick: bool = False, sets=(), scheduler: str | None = None,
     from .runner import run_all
 
     names = list(cases) or shipped_cases()
-    specs = [spec for name in names for spec in specs_for(name, quick, sets)]
+    specs = [spec for name in names for spec in specs_for(name, quick, sets, bool(cases))]
+    if quick:
+        left = [n for n in names if not any(s.case == n for s in specs)]
+        if left:
+            print(f"quick set: leaves out {', '.join(left)} ([compare] quick = false)")
     results = run_all(specs, root, scheduler=scheduler, workers=workers)
     report.write_index(root, index_entries(specs, root, results))
     return write_reports(root, reports)
