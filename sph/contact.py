@@ -169,7 +169,7 @@ def closest_on_surface(px, py, seg, normal, origin, cell, nx, ny, start, items, 
     return True, 0.0, mx, my
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def die_geometry(x, F, dcon, seg, normal, origin, cell, nx, ny, start, items, xlo, xhi,
                  ux, uy, reach, found, gap, nrm, deff, candidates):
     """Closest-point geometry of every particle against one rigid die.
@@ -208,7 +208,7 @@ def die_geometry(x, F, dcon, seg, normal, origin, cell, nx, ny, start, items, xl
         The particles that can be within reach (`SegmentGrid` box); the others are not found.
     """
     found[:] = False
-    for c in range(candidates.shape[0]):
+    for c in prange(candidates.shape[0]):  # candidates are distinct: no write conflicts
         i = candidates[c]
         f, g, a, b = closest_on_surface(x[i, 0] - ux, x[i, 1] - uy, seg, normal, origin,
                                         cell, nx, ny, start, items, xlo, xhi)
