@@ -538,12 +538,13 @@ class BodyContactStep(FrictionStateMixin, Step):
 
 class VolumeProjectionStep(Step):
     """The paper's plastic volume projection (`sph.volume_projection`, module `projection`),
-    after the kick: the yielded interior particles' velocity is made divergence-free; the
-    kinetic energy it removes is booked as numerical work. P' = 0 (not an unknown) on every
-    particle whose kernel support is truncated, div r < `projection_min_support` (1.9): with
-    the free-surface test alone (div r < 1.5, particles with die images exempt) the
-    near-surface unknowns, where the Laplacian and the gradient of the correction do not
-    match, drove the homogeneous case unstable (energy error -34 % at 5 % reduction, 2 mm).
+    after the kick: the yielded particles' velocity is made divergence-free; the kinetic
+    energy it removes is booked as numerical work. `sph.projection_operator`: "exact" (the
+    smallest kinetic-energy change that zeroes the solver's own divergence on the unknowns)
+    or "shao_lo" (the paper's Laplacian). The unknowns are the yielded particles with
+    div r >= `projection_min_support` (1.5: all but the free-surface row; use 1.9 with
+    shao_lo: at 1.5 its near-surface unknowns, where its Laplacian and gradient do not match,
+    drove the homogeneous case unstable, energy error -34 % at 5 % reduction, 2 mm).
     Iterations and residual of every solve are kept (`iterations`, `residuals` since the
     last output row; run totals)."""
 
