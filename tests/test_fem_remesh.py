@@ -402,7 +402,9 @@ def test_coarse_disk_to_70_percent_with_remeshing(tmp_path):
 
 @pytest.mark.slow
 def test_disk_to_70_percent_with_remeshing(tmp_path):
-    """The disk on a 2 mm mesh to 70 %, as the coarse test."""
+    """The disk on a 2 mm mesh to 70 %, as the coarse test. Measured: one remesh (at
+    57.4 %, smallest angle), history jump +0.29 %, width jump -2.8e-5 h0, die force after
+    the re-equilibration -0.49 %, outline offset 4e-6 h; 38 s CPU."""
     problem, writer, extras = run_case(tmp_path / "run", "disk_compression", [
         "fem.mesh_size=2e-3", "loading.reduction=0.7", "loading.snapshots=[0.35, 0.7]"])
     check_remeshed_run(problem, writer, extras, 1)
