@@ -76,7 +76,10 @@ def test_disk_to_half(tmp_path):
     """The shipped disk case on a 2 mm mesh reaches 50 % with penetration under 1 % of the
     element size (measured: 189 s, 132 s after the return-map change; since the solver work
     of issue 4: 65 increments, 826 Newton iterations, 20 cutbacks, 97 s of CPU on a machine
-    loaded ~5x over its 2 cores; the 1 mm default mesh: see benchmarks/bench_fem.py)."""
+    loaded ~5x over its 2 cores; with the compiled material kernel, the fixed-order
+    factorisation and the steady-fall iterations: 67 increments, 880 Newton iterations, 19
+    cutbacks, 22 s of CPU and of wall time at load 2; the 1 mm default mesh: see
+    benchmarks/bench_fem.py)."""
     problem, writer, extras = run_disk(tmp_path, ["fem.mesh_size=2e-3"])
     assert writer.rows[-1]["reduction"] == pytest.approx(0.5)
     assert extras["max_penetration_ratio"] < 0.01
