@@ -11,6 +11,12 @@ map inverted at each point), clamped into the nearest old element for points jus
 the old mesh (nearest-point fallback: the new outline differs from the old one by a small
 fraction of the element size).
 
+Before meshing, laps are closed (resolve_laps: a free surface that touches or crosses
+itself becomes one body) and the boundary edges in contact with a die are kept as they are
+(kept_contact_edges: the die force hangs on ~1e-6 m of penetration, which new edges through
+the old contact face do not reproduce); after it, the other boundary nodes are fitted so the
+new contact points lie on the old curve (fit_boundary_to).
+
 Stress after a remesh. The model computes sigma = tau(be) / J_bar with J_bar the volume ratio
 to its reference mesh; the Hencky return keeps det be = J_bar^2, so with the original mesh
 sqrt(det be) is the volume ratio to the stress-free body. After a remesh the volume ratio to
