@@ -33,6 +33,18 @@ class Stats:
     timers: Timers = field(default_factory=Timers)
 
 
+def _dot(a, b) -> float:
+    """a . b without BLAS: OpenBLAS runs dot products of vectors this long (the 1 mm disk's 12 k
+    dofs) on its thread pool, whose threads then spin on the shared 2-core machine: 7 ms per
+    norm, and the factorisation beside them slowed from 0.058 to 0.099 s (1 mm disk to 5 %:
+    28.4 s of CPU against 12.1 s with one BLAS thread, the same iterates)."""
+    return float(np.einsum("i,i->", a, b))
+
+
+def _norm(a) -> float:
+    return float(np.sqrt(_dot(a, a)))
+
+
 def _free_residual(model: Model, R):
     """Out-of-balance force on the free dofs, less the gauge reactions (least squares)."""
     r = R[model.free]
@@ -56,7 +68,7 @@ def _line_search(model: Model, loads: Loads, u, du, R0, enabled: bool, tries: in
     slope_tol |s(0)|; then regula falsi on s(alpha) (Crisfield). Steps that invert an element
     are halved."""
     f = model.free
-    s0 = float(du[f] @ R0[f])
+    s0 = _dot(du[f], R0[f])
     alpha, lo, hi, s_lo, s_hi = 1.0, 0.0, None, s0, None
     best = None
     for _ in range(tries if enabled else 1):
@@ -66,7 +78,7 @@ def _line_search(model: Model, loads: Loads, u, du, R0, enabled: bool, tries: in
             hi, s_hi = alpha, None
             alpha *= 0.5
             continue
-        s = float(du[f] @ Rt[f])
+        s = _dot(du[f], Rt[f])
         if best is None or abs(s) < best[1]:
             best = (alpha, abs(s))
         if abs(s) <= slope_tol * abs(s0) or not enabled:
@@ -151,9 +163,8 @@ def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
             # linearised prescribed-displacement predictor: K_ff du_f = -R_f - K_fp du_p
             R = R + K[:, model.fixed] @ dp
         r = _free_residual(model, R)
-        norm = float(np.linalg.norm(r))
-        ref = max(float(np.linalg.norm(out["fint"])),
-                  float(np.linalg.norm(out["fext"] + out["fcon"])), 1e-300)
+        norm = _norm(r)
+        ref = max(_norm(out["fint"]), _norm(out["fext"] + out["fcon"]), 1e-300)
         history.append(norm / ref)
         if not np.isfinite(norm):
             raise NotConverged(f"non-finite residual at Newton iteration {it}")
