@@ -77,9 +77,9 @@ def test_disk_to_half(tmp_path):
     element size (measured: 189 s, 132 s after the return-map change; since the solver work
     of issue 4: 65 increments, 826 Newton iterations, 20 cutbacks, 97 s of CPU on a machine
     loaded ~5x over its 2 cores; with the compiled material kernel, the fixed-order
-    factorisation and the steady-fall iterations: 67 increments, 880 Newton iterations, 19
-    cutbacks, 22 s of CPU and of wall time at load 2; the 1 mm default mesh: see
-    benchmarks/bench_fem.py)."""
+    factorisation, the steady-fall iterations and BLAS-free norms, benchmarks/bench_fem.py:
+    64 increments, 860 Newton iterations, 15 cutbacks, 20 s of CPU and of wall time at load
+    3; the 1 mm default mesh there: 120 increments, 1517 iterations, 45 cutbacks, 198 s)."""
     problem, writer, extras = run_disk(tmp_path, ["fem.mesh_size=2e-3"])
     assert writer.rows[-1]["reduction"] == pytest.approx(0.5)
     assert extras["max_penetration_ratio"] < 0.01
