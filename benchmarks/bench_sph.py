@@ -82,10 +82,13 @@ def bare_pair_loop(x, v, m, rho, stress, nbr, count, h, acc, L):
 
 
 def interacting_neighbours(x, nbr, count, support):
-    """Mean number of neighbours inside the kernel support (the list also holds the skin)."""
+    """Mean number of neighbours strictly inside the kernel support (the list also holds the
+    skin). At h = 1.5 dx the four lattice neighbours at 3 dx sit on the support's edge, where
+    W = W' = 0; rounding puts some of them a hair inside, so they are left out by a relative
+    margin of 1e-9 (they cost a kernel evaluation and add nothing)."""
     rows = np.arange(nbr.shape[1])[None, :] < count[:, None]
     d = x[:, None, :] - x[np.where(rows, nbr, 0)]
-    inside = rows & ((d ** 2).sum(axis=2) < support * support)
+    inside = rows & ((d ** 2).sum(axis=2) < (support * (1.0 - 1e-9)) ** 2)
     return float(inside.sum(axis=1).mean())
 
 
