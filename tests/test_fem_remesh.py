@@ -413,11 +413,12 @@ def test_disk_to_70_percent_with_remeshing(tmp_path):
 @pytest.mark.slow
 def test_shipped_forging_case_reaches_70_percent(tmp_path):
     """The shipped forging case as shipped (1 mm mesh) reaches 70 % with remeshes, passing
-    check_remeshed_run (no inverted element, counted remeshes). Does not pass yet: the 1 mm
-    run stops at 36.5 % (985 s wall, 5 remeshes; a Newton stall at relative residual 3e-5
-    asks for remesh 6, whose re-equilibration stagnates at 3e-5 - 5e-4 on all three
-    meshes); 2 mm stops at 56.6 % (246 s, 12 remeshes, laps closed from 42 % on: an
-    element at the billet's lateral top corner collapses within one increment), and with
-    fem.die_refinement = 0.5, fem.refinement_band = 3e-3 at 64.6 % (680 s, 16 remeshes)."""
+    check_remeshed_run (no inverted element, counted remeshes). Does not pass yet. At 2 mm
+    (fem.mesh_size=2e-3) it reaches 70 %: 20 remeshes, 13 laps closed (area -3.3e-4 in
+    all), width jumps <= 5.4e-4 h0, outline offset <= 2.5e-3 h, 286 s CPU; but 10 of the
+    20 history jumps exceed 1 % (up to -8.8 %, the force after re-equilibration up to
+    -12 %; by the same measure the rows between remeshes scatter by 2.4 % rms). The 1 mm
+    run stopped at 36.5 % (985 s wall, 5 remeshes; a re-equilibration stagnating at
+    relative residual 3e-5 - 5e-4 on all three meshes), with the solver before 14:36 UTC."""
     problem, writer, extras = run_case(tmp_path / "run", "die_forging")
     check_remeshed_run(problem, writer, extras, 1)
