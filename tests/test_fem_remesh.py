@@ -418,7 +418,7 @@ def test_shipped_forging_case_reaches_70_percent(tmp_path):
     all), width jumps <= 5.4e-4 h0, outline offset <= 2.5e-3 h, 286 s CPU; but 10 of the
     20 history jumps exceed 1 % (up to -8.8 %, the force after re-equilibration up to
     -12 %; by the same measure the rows between remeshes scatter by 2.4 % rms). The 1 mm
-    run stopped at 36.5 % (985 s wall, 5 remeshes; a re-equilibration stagnating at
-    relative residual 3e-5 - 5e-4 on all three meshes), with the solver before 14:36 UTC."""
+    run stops at 35.2 % (580 s CPU, 6 remeshes): a Newton stall asks for remesh 7, whose
+    re-equilibration stagnates at relative residual 4e-5 - 8e-4 on all three meshes."""
     problem, writer, extras = run_case(tmp_path / "run", "die_forging")
     check_remeshed_run(problem, writer, extras, 1)
