@@ -309,6 +309,16 @@ def divergence_operator(x, v, m, rho, nbr, count, h, kind, B, index, gdie, gn, g
     return rows[:e], cols[:e], vals[:e], div
 
 
+def _unknowns(yielded, free):
+    """The projection's unknowns, the yielded particles off the free surface: (mask, unknown
+    number of each particle or -1, count)."""
+    mask = yielded & ~free
+    index = np.full(len(mask), -1, np.int64)
+    nu = int(mask.sum())
+    index[mask] = np.arange(nu)
+    return mask, index, nu
+
+
 def _krylov(A, rhs, tol, maxiter):
     """BiCGSTAB on the Jacobi-scaled system with an incomplete-LU preconditioner; returns
     (solution, iterations, relative residual of the unscaled system)."""
@@ -343,8 +353,9 @@ def project_exact(body, kind, yielded, free, dt, tol, maxiter):
         du = M^-1 D^T lambda,   (D M^-1 D^T) lambda = -D u*,
 
     M the particle masses; D's columns are restricted to the yielded particles (elastic ones
-    are left out). lambda (= -dt P' up to the volume factor) is zero on the free surface
-    (`free`), whose particles are still moved by their neighbours' lambda. The matrix is
+    are left out). lambda (= dt V p, p the pressure whose SPH force D^T (V p) is this
+    impulse, kept as `pressure_correction`) is zero on the free surface (`free`), whose
+    particles are still moved by their neighbours' lambda. The matrix is
     symmetric positive definite and the change is an M-orthogonal projection, so it never
     adds kinetic energy (the paper's Shao-Lo form, `project`, can: its Laplacian is not the
     divergence of its gradient). Returns (dv (N, 2), iterations, relative residual, number of
@@ -352,12 +363,9 @@ def project_exact(body, kind, yielded, free, dt, tol, maxiter):
     import scipy.sparse as sp
 
     n = len(body.x)
-    mask = yielded & ~free
-    index = np.full(n, -1, np.int64)
-    nu = int(mask.sum())
+    mask, index, nu = _unknowns(yielded, free)
     if nu == 0:
         return np.zeros((n, 2)), 0, 0.0, 0
-    index[mask] = np.arange(nu)
     r, c, v, div = divergence_operator(body.x, body.v, body.m, body.rho, body.nbr, body.count,
                                        body.h, kind, body.B, index, body.gdie, body.gn,
                                        body.ggap, body.gvd, body.gw)
@@ -378,42 +386,22 @@ def project(body, kind, yielded, free, dt, eta_ratio, tol, maxiter):
 
     Returns (dv (N, 2), iterations, relative residual, number of unknowns)."""
     import scipy.sparse as sp
-    import scipy.sparse.linalg as spla
 
     n = len(body.x)
-    mask = yielded & ~free
-    index = np.full(n, -1, np.int64)
-    nu = int(mask.sum())
+    mask, index, nu = _unknowns(yielded, free)
     if nu == 0:
         return np.zeros((n, 2)), 0, 0.0, 0
-    index[mask] = np.arange(nu)
     h = body.h
     rows, cols, vals, rhs = assemble(body.x, body.v, body.m, body.rho, body.nbr, body.count,
                                      h, kind, body.B, index, (eta_ratio * h) ** 2, dt,
                                      body.gdie, body.gn, body.ggap, body.gvd, body.gw)
-    norm_b = float(np.linalg.norm(rhs))
-    if norm_b == 0.0:
+    if float(np.linalg.norm(rhs)) == 0.0:
         return np.zeros((n, 2)), 0, 0.0, nu
     A = sp.csr_matrix((vals, (rows, cols)), shape=(nu, nu))
-    scale = 1.0 / A.diagonal()
-    As = sp.diags(scale) @ A  # Jacobi-scaled rows, then ILU
-    bs = scale * rhs
-    try:
-        ilu = spla.spilu(As.tocsc(), drop_tol=1e-5, fill_factor=10)
-        M = spla.LinearOperator((nu, nu), ilu.solve)
-    except RuntimeError:
-        M = None
-    its = [0]
-
-    def count_it(_):
-        its[0] += 1
-
-    sol, info = spla.bicgstab(As, bs, rtol=tol, atol=0.0, maxiter=maxiter, M=M,
-                              callback=count_it)
-    res = float(np.linalg.norm(A @ sol - rhs) / norm_b)
+    sol, its, res = _krylov(A, rhs, tol, maxiter)
     P = np.zeros(n)
     P[mask] = sol
     dv = correct(body.x, body.v, body.m, body.rho, body.nbr, body.count, h, kind, P, index,
                  dt, body.gdie, body.gn, body.ggap, body.gw)
     body.pressure_correction = P
-    return dv, its[0], res, nu
+    return dv, its, res, nu
