@@ -246,13 +246,25 @@ def test_forced_remesh_of_the_homogeneous_compression(tmp_path):
     assert max(abs(row["energy_error"]) for row in writer.rows[1:]) < 0.02
 
 
+def die_loads(problem):
+    """Loads(reduction): the die displacements of the case's dies at that reduction."""
+    from fem_reference.model import Loads
+
+    load = problem["loading"]
+    vel = {d["name"]: np.asarray(d["velocity"], float) for d in problem["dies"]}
+
+    def loads(r):
+        return Loads(die_displacement={k: v * r * load["h0"] / load["closing_speed"]
+                                       for k, v in vel.items()})
+    return loads
+
+
 def test_staged_re_equilibration_reaches_the_direct_equilibrium():
     """An elastic disk (4 mm mesh) pressed by 0.5 % and remeshed: releasing the
     out-of-balance force in 4 committed steps ends at the equilibrium the direct Newton
     finds (die force equal to 1e-8; elastic, so the path does not matter; a plastic body
     may flow differently on the way, 3e-4 of the force for the plastic disk at 5 %)."""
     from fem_reference import forming
-    from fem_reference.model import Loads
     from fem_reference.solver import Stats, advance, newton
 
     problem = load_case("disk_compression", ["fem.mesh_size=4e-3", "loading.reduction=0.05",
@@ -260,12 +272,7 @@ def test_staged_re_equilibration_reaches_the_direct_equilibrium():
     problem["workpiece"]["material"].update(yield_stress=None, plastic=False,
                                             hardening="none")
     p = forming.settings(problem)
-    load = problem["loading"]
-    vel = {d["name"]: np.asarray(d["velocity"], float) for d in problem["dies"]}
-
-    def loads(r):
-        return Loads(die_displacement={k: v * r * load["h0"] / load["closing_speed"]
-                                       for k, v in vel.items()})
+    loads = die_loads(problem)
 
     old = forming.build_model(problem)
     advance(old, 0.0, 0.005, loads, p, Stats())
@@ -295,18 +302,12 @@ def test_remesh_keeps_the_contact_discretisation_and_the_die_force():
     from scipy.spatial import cKDTree
 
     from fem_reference import forming
-    from fem_reference.model import Loads
     from fem_reference.solver import Stats, advance, newton
 
     problem = load_case("disk_compression", ["fem.mesh_size=3e-3", "loading.reduction=0.3",
                                              "loading.snapshots=[0.3]"]).problem()
     p = forming.settings(problem)
-    load = problem["loading"]
-    vel = {d["name"]: np.asarray(d["velocity"], float) for d in problem["dies"]}
-
-    def loads(r):
-        return Loads(die_displacement={k: v * r * load["h0"] / load["closing_speed"]
-                                       for k, v in vel.items()})
+    loads = die_loads(problem)
 
     old = forming.build_model(problem)
     forces = []
@@ -321,7 +322,7 @@ def test_remesh_keeps_the_contact_discretisation_and_the_die_force():
     _, _, info = old.contact.evaluate(x, x, old.contact.die_disp, tangent=False)
     touching = old.contact.points(x)[info["active"]]
     d, _ = cKDTree(new.contact.points(new.positions())).query(touching)
-    assert d.max() < 1e-9 * load["h0"]
+    assert d.max() < 1e-9 * problem["loading"]["h0"]
     _, out, _, _ = newton(new, loads(0.3), p, Stats())
     assert out["contact"]["die_force"]["upper"][1] == pytest.approx(forces[-1], rel=1e-2)
 
