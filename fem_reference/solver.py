@@ -62,22 +62,61 @@ def _free_residual(model: Model, R):
 LINE_SEARCH_TOL = 0.2
 
 
-def _line_search(model: Model, loads: Loads, u, du, R0, enabled: bool, tries: int = 4,
+# Largest nodal move of one Newton step, in units of the smallest element at that node. The
+# plastic tangent is soft along the flow (Swift hardening at eqps ~ 1 is ~5e-4 E), so a residual
+# left by elastic/plastic switching near the contact edge can produce steps of 10 mm on the
+# 1 mm disk at 45 %: every one of 4 halvings inverted an element and the increment was cut back
+# (33 of its 45 cutbacks to 50 %). 1 mm disk to 50 %, CPU s / increments / cutbacks: 189.5 /
+# 120 / 45 before; 174.6 / 88 / 21 with the cap and up to 8 halvings; 143.2 / 75 / 11 with 8
+# line-search evaluations as well (LINE_SEARCH_TRIES). The cap at 0.25 or 1.0 did worse.
+STEP_CAP = 0.5
+INVERSION_HALVINGS = 8
+
+
+def _step_cap(model: Model, u, du) -> float:
+    """The largest alpha <= 1 that moves no node by more than STEP_CAP x the smallest
+    element (vertex triangle, current configuration, size sqrt(2 area)) it belongs to."""
+    x = model.positions(u)
+    p = x[model.mesh.t.T]
+    a = p[:, 1] - p[:, 0]
+    b = p[:, 2] - p[:, 0]
+    size = np.sqrt(np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
+    node_size = np.full(model.nn, np.inf)
+    np.minimum.at(node_size, model.enodes.ravel(), np.repeat(size, model.enodes.shape[1]))
+    move = np.hypot(*du.reshape(-1, 2).T)
+    ratio = float((move / node_size).max())
+    return 1.0 if ratio <= STEP_CAP else STEP_CAP / ratio
+
+
+# Energy-slope evaluations of the line search (inversion halvings not counted): the 1 mm disk to
+# 50 % in 143 s CPU with 8, 175 s with 4 (11 against 21 cutbacks).
+LINE_SEARCH_TRIES = 8
+
+
+def _line_search(model: Model, loads: Loads, u, du, R0, enabled: bool,
+                 tries: int = LINE_SEARCH_TRIES,
                  slope_tol: float = LINE_SEARCH_TOL):
-    """Step length along du: the full step unless it leaves the energy slope s = du . R above
-    slope_tol |s(0)|; then regula falsi on s(alpha) (Crisfield). Steps that invert an element
-    are halved."""
+    """Step length along du: the full step (capped at STEP_CAP elements of nodal move) unless
+    it leaves the energy slope s = du . R above slope_tol |s(0)|; then regula falsi on s(alpha)
+    (Crisfield), at most `tries` evaluations. Steps that invert an element are halved, up to
+    INVERSION_HALVINGS times."""
     f = model.free
     s0 = _dot(du[f], R0[f])
-    alpha, lo, hi, s_lo, s_hi = 1.0, 0.0, None, s0, None
+    alpha = _step_cap(model, u, du) if enabled else 1.0
+    lo, hi, s_lo, s_hi = 0.0, None, s0, None
     best = None
-    for _ in range(tries if enabled else 1):
+    evaluations = halvings = 0
+    while evaluations < (tries if enabled else 1):
         try:
             Rt, _, _ = model.evaluate(u + alpha * du, loads, tangent=False)
         except Inverted:
+            halvings += 1
+            if halvings > INVERSION_HALVINGS:
+                break
             hi, s_hi = alpha, None
             alpha *= 0.5
             continue
+        evaluations += 1
         s = _dot(du[f], Rt[f])
         if best is None or abs(s) < best[1]:
             best = (alpha, abs(s))
@@ -86,7 +125,7 @@ def _line_search(model: Model, loads: Loads, u, du, R0, enabled: bool, tries: in
         if s < 0:  # still descending: the root lies beyond alpha
             lo, s_lo = alpha, s
             if hi is None:
-                return alpha  # the full step undershoots: take it
+                return alpha  # the (capped) full step undershoots: take it
         else:
             hi, s_hi = alpha, s
         if s_hi is None:
@@ -200,7 +239,7 @@ def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
             raise NotConverged(f"singular tangent at Newton iteration {it}")
         near = norm <= 1e3 * tol * ref  # quadratic range: the slope test is round-off there
         last_du = _line_search(model, loads, u, du, R, params["line_search"] and not near,
-                               params.get("line_search_tries", 4),
+                               params.get("line_search_tries", LINE_SEARCH_TRIES),
                                params.get("line_search_tol", LINE_SEARCH_TOL)) * du
         u = u + last_du
     worst = np.argmax(np.abs(R.reshape(-1, 2)).sum(1))
