@@ -16,6 +16,11 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+# Largest kink (angle between adjacent segment normals) of a die polyline that the contact
+# normal is blended across: a sampled arc (chord angles of a few degrees) is smoothed, a
+# designed corner is not.
+SMOOTH_KINK_DEG = 15.0
+
 
 class RigidContact:
     def __init__(self, edges, X, dies, friction, k_normal, friction_ratio, size):
@@ -41,7 +46,14 @@ class RigidContact:
         self.die_disp = {d["name"]: np.zeros(2) for d in self.dies}
 
     def gaps(self, x, die_disp):
-        """Signed gap, normal, tangent and die index of each point x (nearest die)."""
+        """Signed gap, normal, tangent and die index of each point x (nearest die).
+
+        The normal is the nearest segment's, blended towards the vertex normal (the mean of the
+        two segment normals) within half the shorter adjacent segment of each vertex whose kink
+        is under SMOOTH_KINK_DEG: a sampled fillet then has a continuous normal, where the
+        segment normal jumped by the chord angle (2 degrees on the forging's 2 mm fillets) each
+        time a contact point's nearest segment changed, and Newton cycled at relative
+        residuals of 1e-5 - 1e-3. Sharp corners keep their jump; a straight die is unchanged."""
         n = len(x)
         best = np.full(n, np.inf)
         gap = np.full(n, np.inf)
@@ -50,28 +62,55 @@ class RigidContact:
         which = np.full(n, -1)
         for k, die in enumerate(self.dies):
             surf = die["surface"] + np.asarray(die_disp.get(die["name"], (0.0, 0.0)))
-            p0, p1 = surf[:-1], surf[1:]
-            t = p1 - p0
-            length = np.hypot(*t.T)
-            that = t / length[:, None]
-            nrm = np.column_stack([that[:, 1], -that[:, 0]])  # points out of an "above" die
-            if die["side"] == "below":
-                nrm = -nrm
+            p0 = surf[:-1]
+            t, length, nrm, vertex_normal, blend = self._segments(k, surf)
             rel = x[:, None, :] - p0[None]
             s = np.clip((rel * t[None]).sum(-1) / length**2, 0.0, 1.0)
             d = rel - s[..., None] * t[None]
             dist = (d * d).sum(-1)
             j = dist.argmin(1)
             i = np.arange(n)
+            # distance along the segment from its start and from its end, over the blend lengths
+            along = s[i, j] * length[j]
+            b0, b1 = blend[j], blend[j + 1]
+            w0 = np.where(b0 > 0.0, np.clip(1.0 - along / np.maximum(b0, 1e-300), 0.0, 1.0), 0.0)
+            w1 = np.where(b1 > 0.0, np.clip(1.0 - (length[j] - along) / np.maximum(b1, 1e-300),
+                                            0.0, 1.0), 0.0)
+            nj = (nrm[j] + w0[:, None] * (vertex_normal[j] - nrm[j])
+                  + w1[:, None] * (vertex_normal[j + 1] - nrm[j]))
+            nj /= np.hypot(*nj.T)[:, None]
+            sign = 1.0 if die["side"] != "below" else -1.0
+            tj = sign * np.column_stack([-nj[:, 1], nj[:, 0]])
             inside = (x[:, 0] >= surf[0, 0]) & (x[:, 0] <= surf[-1, 0])
-            g = (d[i, j] * nrm[j]).sum(1)
+            g = (d[i, j] * nj).sum(1)
             take = inside & (np.sqrt(dist[i, j]) < best)
             best = np.where(take, np.sqrt(dist[i, j]), best)
             gap = np.where(take, g, gap)
-            normal[take] = nrm[j[take]]
-            tangent[take] = that[j[take]]
+            normal[take] = nj[take]
+            tangent[take] = tj[take]
             which[take] = k
         return gap, normal, tangent, which
+
+    def _segments(self, k, surf):
+        """Segment vectors, lengths, normals (out of the die), vertex normals and blend lengths
+        of die k's surface (translation-invariant, so computed once)."""
+        die = self.dies[k]
+        if "segments" not in die:
+            t = surf[1:] - surf[:-1]
+            length = np.hypot(*t.T)
+            that = t / length[:, None]
+            nrm = np.column_stack([that[:, 1], -that[:, 0]])  # points out of an "above" die
+            if die["side"] == "below":
+                nrm = -nrm
+            m = len(length)
+            vertex_normal = np.vstack([nrm[:1], nrm[:-1] + nrm[1:], nrm[-1:]])
+            vertex_normal /= np.hypot(*vertex_normal.T)[:, None]
+            kink = np.degrees(np.arccos(np.clip((nrm[:-1] * nrm[1:]).sum(1), -1.0, 1.0)))
+            blend = np.zeros(m + 1)  # 0: no blending (the ends, sharp corners, straight joints)
+            smooth = (kink > 0.0) & (kink < SMOOTH_KINK_DEG)
+            blend[1:-1] = np.where(smooth, 0.5 * np.minimum(length[:-1], length[1:]), 0.0)
+            die["segments"] = (t, length, nrm, vertex_normal, blend)
+        return die["segments"]
 
     def evaluate(self, x_nodes, x_committed, die_disp, tangent=True, as_blocks=False):
         """Contact forces on the workpiece (ndof) and K_c = -d f_c / d u, at positions x.
