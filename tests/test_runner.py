@@ -86,3 +86,15 @@ def test_quick_set_leaves_out_the_cases_that_say_so():
     assert sorted(s.solver for s in named) == ["fem", "sph"]
     assert all(s.label == "coarse" for s in named)
     assert sorted(s.solver for s in specs_for("disk_compression", quick=True)) == ["fem", "sph"]
+
+
+def test_full_set_leaves_out_the_cases_that_say_so():
+    """`verify` without case names runs every case with `[compare] full = true`
+    (disk_compression_paper says false: its default SPH rung at the paper's 1 m/s takes about
+    an hour); naming the case runs its whole set."""
+    from verification.studies import specs_for
+
+    assert specs_for("disk_compression_paper", quick=False) == []
+    named = specs_for("disk_compression_paper", quick=False, named=True)
+    assert {s.study for s in named} >= {"coarse", "default"}
+    assert specs_for("disk_compression", quick=False)

@@ -252,6 +252,9 @@ SECTIONS: list[Section] = [
             Key("stability", "bool", False, "", "run the stability matrix on this case"),
             Key("quick", "bool", True, "",
                 "part of the reduced set of `verify --quick` (`make verify QUICK=1`)"),
+            Key("full", "bool", True, "",
+                "part of the default set of `verify` without case names (`make verify`); a "
+                "case with false runs only when named"),
         ],
         doc="SPH/FEM agreement tolerances and studies (verification harness)",
         required=False,

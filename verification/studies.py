@@ -124,10 +124,12 @@ def stability_specs(name: str, sets=()) -> list[RunSpec]:
 def specs_for(name: str, quick: bool, sets=(), named: bool = False) -> list[RunSpec]:
     """The runs of one case: the coarse rung only when `quick` (nothing for a case whose
     `[compare] quick` is false, unless the user `named` it), else coarse rung, ladder and the
-    stability matrix."""
+    stability matrix (nothing for a case whose `[compare] full` is false, unless named)."""
     case = load_case(name, list(sets))
     if quick:
         return coarse_specs(name, sets) if named or case.resolved["compare"]["quick"] else []
+    if not (named or case.resolved["compare"]["full"]):
+        return []
     specs = coarse_specs(name, sets) + ladder_specs(name, sets)
     if case.resolved["compare"]["stability"]:
         specs += stability_specs(name, sets)

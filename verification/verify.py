@@ -23,10 +23,11 @@ def verify(cases, quick: bool = False, sets=(), scheduler: str | None = None,
 
     names = list(cases) or shipped_cases()
     specs = [spec for name in names for spec in specs_for(name, quick, sets, bool(cases))]
-    if quick:
-        left = [n for n in names if not any(s.case == n for s in specs)]
-        if left:
-            print(f"quick set: leaves out {', '.join(left)} ([compare] quick = false)")
+    left = [n for n in names if not any(s.case == n for s in specs)]
+    if left:
+        key = "quick" if quick else "full"
+        print(f"{key} set: leaves out {', '.join(left)} ([compare] {key} = false; name a case "
+              "to run it)")
     results = run_all(specs, root, scheduler=scheduler, workers=workers)
     report.write_index(root, index_entries(specs, root, results))
     return write_reports(root, reports)
