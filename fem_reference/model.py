@@ -138,6 +138,11 @@ def first_piola_tangent(material: dict, F, jbar, state: State, fbar: bool):
     return P, L, Nj, out
 
 
+# Smallest det / mean^2 of a trial elastic left Cauchy-Green tensor's in-plane block that the
+# kernel accepts (an eigenvalue ratio of ~1e-12; the log map's series needs det > 0).
+INADMISSIBLE = 1e-12
+
+
 @njit(cache=True)
 def _piola_kernel(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L, Nj, tau, be,
                   eqps, dgamma, plastic, Fb):
@@ -153,7 +158,8 @@ def _piola_kernel(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L, Nj, 
         (n, 2, 2), (n, 4), (n, 4), (n,), (n,), (n,) bool, (n, 2, 2); L and Nj only when
         tangent.
 
-    Returns the index of a point whose return map did not converge, or -1.
+    Returns the index of a point whose return map did not converge, -2 - i when point i's
+    trial state is inadmissible (a singular trial be), or -1.
     """
     bad = -1
     dtau = np.zeros((4, 3))
@@ -183,6 +189,13 @@ def _piola_kernel(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L, Nj, 
         trial[1] = r10 * h10 + r11 * h11
         trial[2] = r00 * h10 + r01 * h11
         trial[3] = be_n[i, 3]
+        mean = 0.5 * (trial[0] + trial[1])
+        if not (mean > 0.0 and trial[3] > 0.0
+                and trial[0] * trial[1] - trial[2] * trial[2] > INADMISSIBLE * mean * mean):
+            # the trial be has (to round-off) a zero eigenvalue: its logarithm divides by
+            # zero. Only a wild trial configuration (a far line-search point, a predictor
+            # moved onto a new mesh) gets here: treated as an inverted element
+            return -2 - i
         e, dg, pl, ok = mat.hencky_point(mp, trial, eqps_n[i], tp, bp, dtau, dlog,
                                             tangent)
         if not ok:
@@ -292,6 +305,10 @@ def piola_compiled(material: dict, F, jbar, state: State, fbar: bool, tangent: b
                         np.ascontiguousarray(np.broadcast_to(state.eqps, shape)).reshape(n),
                         np.ascontiguousarray(state.fbar_inv).reshape(n, 2, 2), fbar, tangent,
                         P, L, Nj, tau, be, eqps, dg, plastic, Fb)
+    if bad <= -2:
+        point = -2 - bad
+        element = int(np.unravel_index(point, shape)[0]) if len(shape) > 1 else point
+        raise Inverted(element, float(np.linalg.det(Fr[point])))
     if bad >= 0:
         raise FloatingPointError("local return-map Newton did not converge")
     J = Fr[:, 0, 0] * Fr[:, 1, 1] - Fr[:, 0, 1] * Fr[:, 1, 0]

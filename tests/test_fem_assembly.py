@@ -144,3 +144,25 @@ def test_chain_rule_tangent_equals_complex_steps_through_the_whole_chain(fbar, l
     assert np.abs(Nj - N0).max() <= 1e-10 * np.abs(L0).max()
     if fbar:
         assert np.abs(N0).max() > 1e-3 * np.abs(L0).max()  # the J_bar coupling is there
+
+
+@pytest.mark.parametrize("tangent", [True, False])
+def test_singular_trial_state_is_an_inverted_element_not_a_crash(tangent):
+    """A trial configuration with J > 0 but stretches of 1e9 and 1e-9 (a far line-search
+    point) makes the trial be singular to round-off, where its logarithm divides by zero:
+    the kernel reports the element as inverted (what the line search halves on and Newton
+    cuts back on) instead of raising ZeroDivisionError from the compiled code. The 1 mm
+    forging run stopped at 51 % on that error."""
+    from fem_reference import model as fm
+
+    material = dict(compression()["workpiece"]["material"])
+    ne, nq = 3, 6
+    state = fm.State.initial(ne, nq)
+    F = np.broadcast_to(np.eye(2), (ne, nq, 2, 2)).copy()
+    F[1, 4] = [[1e9, 0.0], [0.0, 1e-9]]
+    J = F[..., 0, 0] * F[..., 1, 1]
+    with pytest.raises(fm.Inverted) as info:
+        fm.piola_compiled(material, F, J, state, False, tangent)
+    assert info.value.element == 1
+    F[1, 4] = [[1.5, 0.2], [0.0, 0.8]]  # strongly strained but admissible: evaluated
+    fm.piola_compiled(material, F, F[..., 0, 0] * F[..., 1, 1], state, False, tangent)
