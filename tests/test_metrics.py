@@ -109,3 +109,29 @@ def test_kernel_is_normalised():
     w = metrics.cubic_spline_2d(q, h)
     integral = np.trapezoid(w * 2 * math.pi * q, q)
     assert integral == pytest.approx(1.0, rel=1e-6)
+
+
+def test_linear_sampling_on_overlapping_triangles():
+    """A linear field is reproduced exactly (1e-12) by linear_on_triangles on a mesh with an
+    extra triangle overlapping two others (matplotlib's finder refuses such a triangulation:
+    the FEM forging mesh at 70 % between remeshes), and equals matplotlib's interpolation on
+    the valid mesh; points outside every triangle get NaN."""
+    import matplotlib.tri as mtri
+
+    from verification.metrics import linear_on_triangles
+
+    xs, ys = np.meshgrid(np.linspace(0, 1, 6), np.linspace(0, 1, 5))
+    points = np.column_stack([xs.ravel(), ys.ravel()])
+    valid = mtri.Triangulation(points[:, 0], points[:, 1]).triangles
+    overlapping = np.vstack([valid, [[0, 7, 13]]])
+    value = 2.0 + 3.0 * points[:, 0] - 1.5 * points[:, 1]
+    rng = np.random.default_rng(3)
+    where = rng.uniform(0.0, 1.0, (400, 2))
+    exact = 2.0 + 3.0 * where[:, 0] - 1.5 * where[:, 1]
+    got = linear_on_triangles(points, overlapping, value, where)
+    np.testing.assert_allclose(got, exact, atol=1e-12)
+    mpl = mtri.LinearTriInterpolator(mtri.Triangulation(points[:, 0], points[:, 1], valid),
+                                     value)(where[:, 0], where[:, 1])
+    np.testing.assert_allclose(linear_on_triangles(points, valid, value, where),
+                               np.ma.filled(mpl, np.nan), atol=1e-12)
+    assert np.isnan(linear_on_triangles(points, valid, value, np.array([[1.5, 0.5]]))).all()

@@ -135,6 +135,32 @@ def bulge_difference(test: Run, ref: Run, h0: float) -> dict:
 # --------------------------------------------------------------------------- fields
 
 
+def linear_on_triangles(points, triangles, value, where, candidates: int = 24):
+    """Linear interpolation of nodal `value` at `where` on any triangle set (overlapping or
+    degenerate triangles allowed): each point takes the first of the triangles with the
+    nearest centroids that contains it (barycentric coordinates >= -1e-9), NaN when none."""
+    tri = np.asarray(triangles)
+    corners = points[tri]  # (T, 3, 2)
+    centroid = corners.mean(1)
+    k = min(candidates, len(tri))
+    _, near = cKDTree(centroid).query(where, k=k)
+    near = near.reshape(len(where), k)
+    a, b, c = corners[near, 0], corners[near, 1], corners[near, 2]  # (n, k, 2)
+    v0, v1, v2 = b - a, c - a, where[:, None, :] - a
+    det = v0[..., 0] * v1[..., 1] - v0[..., 1] * v1[..., 0]
+    safe = np.where(np.abs(det) > 1e-300, det, np.inf)
+    l1 = (v2[..., 0] * v1[..., 1] - v2[..., 1] * v1[..., 0]) / safe
+    l2 = (v0[..., 0] * v2[..., 1] - v0[..., 1] * v2[..., 0]) / safe
+    l0 = 1.0 - l1 - l2
+    inside = (l0 >= -1e-9) & (l1 >= -1e-9) & (l2 >= -1e-9) & np.isfinite(safe)
+    first = inside.argmax(1)
+    rows = np.arange(len(where))
+    t = near[rows, first]
+    f = value[tri[t]]
+    out = (l0[rows, first] * f[:, 0] + l1[rows, first] * f[:, 1] + l2[rows, first] * f[:, 2])
+    return np.where(inside.any(1), out, np.nan)
+
+
 def cubic_spline_2d(q: np.ndarray, h: float) -> np.ndarray:
     """Cubic B-spline kernel (support 2h, 2D normalisation 10 / (7 pi h^2)), for
     post-processing only; the solvers carry their own."""
@@ -206,7 +232,12 @@ class FieldSampler:
         import matplotlib.tri as mtri
 
         triangulation = mtri.Triangulation(self.points[:, 0], self.points[:, 1], self.triangles)
-        out = mtri.LinearTriInterpolator(triangulation, value)(where[:, 0], where[:, 1])
+        try:
+            out = mtri.LinearTriInterpolator(triangulation, value)(where[:, 0], where[:, 1])
+        except RuntimeError:
+            # matplotlib's trapezoid-map finder refuses triangles that overlap (a strongly
+            # distorted FEM mesh: the forging at 70 % between remeshes)
+            return linear_on_triangles(self.points, self.triangles, value, where)
         return np.ma.filled(out, np.nan)
 
     def outline(self) -> np.ndarray:
