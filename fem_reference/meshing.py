@@ -99,14 +99,18 @@ def project_to_outline(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     return p0[j] + s[i, j][:, None] * t[j]
 
 
-def mesh_outline(polygon: np.ndarray, size, algorithm: int = 6):
-    """A scikit-fem MeshTri2 of the region inside the CCW polygon, sized by size(points)."""
-    import gmsh
-    import meshio
-    from skfem.io.meshio import from_meshio
+# Wall-clock limit of one gmsh mesh generation. A remesh of the 1.5 mm forging at 59 % (an
+# element of 0.07 degrees in the outline it came from) never returned from gmsh's 2D
+# generation; with the limit it fails as a RuntimeError, and the remesh tries its next gmsh
+# algorithm. Normal generations here take well under a second.
+GMSH_TIMEOUT_S = 60.0
 
-    boundary = resample_outline(polygon, size)
-    lc = size(boundary)
+
+def _generate(boundary, lc, size, algorithm):
+    """gmsh: the P2 mesh of the closed polyline `boundary` (sizes lc at its points, size(x)
+    inside); (node tags, coordinates, element types, connectivity)."""
+    import gmsh
+
     started = gmsh.isInitialized()
     if not started:
         # interruptible=False: no SIGINT handler (installing one raises outside the main
@@ -142,6 +146,58 @@ def mesh_outline(polygon: np.ndarray, size, algorithm: int = 6):
         gmsh.model.remove()
         if not started:
             gmsh.finalize()
+    return node_tags, xyz, list(types), [np.asarray(c) for c in conn]
+
+
+def _generate_in_child(pipe, *args):
+    try:
+        pipe.send(_generate(*args))
+    except Exception as exc:  # reported to the parent, which raises it as a RuntimeError
+        pipe.send(f"{type(exc).__name__}: {exc}")
+    finally:
+        pipe.close()
+
+
+def _generate_with_timeout(boundary, lc, size, algorithm, timeout: float = GMSH_TIMEOUT_S):
+    """_generate in a forked process, killed after `timeout` s (RuntimeError): gmsh offers
+    no way to interrupt a generation that does not end. Where fork is unavailable, in
+    process without the limit."""
+    import multiprocessing
+
+    if "fork" not in multiprocessing.get_all_start_methods():
+        return _generate(boundary, lc, size, algorithm)
+    context = multiprocessing.get_context("fork")
+    receive, send = context.Pipe(duplex=False)
+    child = context.Process(target=_generate_in_child,
+                            args=(send, boundary, lc, size, algorithm), daemon=True)
+    child.start()
+    send.close()
+    try:
+        if not receive.poll(timeout):
+            raise RuntimeError(f"gmsh (algorithm {algorithm}) did not finish meshing the "
+                               f"outline ({len(boundary)} points) in {timeout:g} s")
+        result = receive.recv()
+    except EOFError:
+        raise RuntimeError(f"gmsh (algorithm {algorithm}) died meshing the outline "
+                           f"(exit code {child.exitcode})") from None
+    finally:
+        if child.is_alive():
+            child.kill()
+        child.join()
+        receive.close()
+    if isinstance(result, str):
+        raise RuntimeError(f"gmsh (algorithm {algorithm}): {result}")
+    return result
+
+
+def mesh_outline(polygon: np.ndarray, size, algorithm: int = 6):
+    """A scikit-fem MeshTri2 of the region inside the CCW polygon, sized by size(points)."""
+    import meshio
+    from skfem.io.meshio import from_meshio
+
+    boundary = resample_outline(polygon, size)
+    lc = size(boundary)
+    node_tags, xyz, types, conn = _generate_with_timeout(boundary, lc, size, algorithm)
     if list(types) != [9]:
         raise RuntimeError(f"gmsh returned element types {list(types)}, expected 6-node tri")
     index = np.zeros(int(node_tags.max()) + 1, dtype=np.int64)
