@@ -414,12 +414,14 @@ def test_disk_to_70_percent_with_remeshing(tmp_path):
 @pytest.mark.slow
 def test_shipped_forging_case_reaches_70_percent(tmp_path):
     """The shipped forging case as shipped (1 mm mesh) reaches 70 % with remeshes, passing
-    check_remeshed_run (no inverted element, counted remeshes). Does not pass yet. At 2 mm
-    (fem.mesh_size=2e-3) it reaches 70 %: 20 remeshes, 13 laps closed (area -3.3e-4 in
-    all), width jumps <= 5.4e-4 h0, outline offset <= 2.5e-3 h, 286 s CPU; but 10 of the
-    20 history jumps exceed 1 % (up to -8.8 %, the force after re-equilibration up to
-    -12 %; by the same measure the rows between remeshes scatter by 2.4 % rms). The 1 mm
-    run stops at 35.2 % (580 s CPU, 6 remeshes): a Newton stall asks for remesh 7, whose
-    re-equilibration stagnates at relative residual 4e-5 - 8e-4 on all three meshes."""
+    check_remeshed_run (no inverted element, counted remeshes). Does not pass yet. Measured in
+    make verify (2026-12-15, code at a84535d): it reaches 70 % with 22 remeshes (1312 s wall,
+    two runs on 2 cores), no inverted element, penetration <= 0.39 % of h, width jumps
+    <= 2.1e-4 h0, laps -2.0e-4 of the area; but the first row after 6 of the 22 remeshes is
+    more than 1 % off the force extrapolated from the rows before (+8.2 % and +5.5 % at 9 and
+    19 %, where the force rises steeply; the direct jumps there are -0.3 % and -2.9 %), and
+    one row was written with a Jacobian ratio of 3.3e-8 just before a remesh. (Cutting back
+    such an increment instead was tried: that run failed at 63 %, a re-equilibration that did
+    not converge on any of the three meshes.)"""
     problem, writer, extras = run_case(tmp_path / "run", "die_forging")
     check_remeshed_run(problem, writer, extras, 1)
