@@ -22,6 +22,24 @@ import scipy.sparse as sp
 SMOOTH_KINK_DEG = 15.0
 
 
+def _segments(surface, side):
+    """Segment vectors, lengths, normals (out of the die), vertex normals and blend lengths of
+    a die surface polyline (translation-invariant: computed once per die)."""
+    t = surface[1:] - surface[:-1]
+    length = np.hypot(*t.T)
+    that = t / length[:, None]
+    nrm = np.column_stack([that[:, 1], -that[:, 0]])  # points out of an "above" die
+    if side == "below":
+        nrm = -nrm
+    vertex_normal = np.vstack([nrm[:1], nrm[:-1] + nrm[1:], nrm[-1:]])
+    vertex_normal /= np.hypot(*vertex_normal.T)[:, None]
+    kink = np.degrees(np.arccos(np.clip((nrm[:-1] * nrm[1:]).sum(1), -1.0, 1.0)))
+    blend = np.zeros(len(length) + 1)  # 0: no blending (the ends, sharp corners, straight joints)
+    smooth = (kink > 0.0) & (kink < SMOOTH_KINK_DEG)
+    blend[1:-1] = np.where(smooth, 0.5 * np.minimum(length[:-1], length[1:]), 0.0)
+    return t, length, nrm, vertex_normal, blend
+
+
 class RigidContact:
     def __init__(self, edges, X, dies, friction, k_normal, friction_ratio, size):
         from .model import _edge_shape, _gauss3
@@ -36,6 +54,8 @@ class RigidContact:
         self.nodes = self.edges.reshape(-1).copy()
         self.dies = [dict(name=d["name"], side=d["side"],
                           surface=np.asarray(d["surface"], float)) for d in dies]
+        for die in self.dies:
+            die["segments"] = _segments(die["surface"], die["side"])
         self.mu = float(friction)
         self.kn = float(k_normal)
         self.kt = float(k_normal * friction_ratio)
@@ -63,7 +83,7 @@ class RigidContact:
         for k, die in enumerate(self.dies):
             surf = die["surface"] + np.asarray(die_disp.get(die["name"], (0.0, 0.0)))
             p0 = surf[:-1]
-            t, length, nrm, vertex_normal, blend = self._segments(k, surf)
+            t, length, nrm, vertex_normal, blend = die["segments"]
             rel = x[:, None, :] - p0[None]
             s = np.clip((rel * t[None]).sum(-1) / length**2, 0.0, 1.0)
             d = rel - s[..., None] * t[None]
@@ -90,27 +110,6 @@ class RigidContact:
             tangent[take] = tj[take]
             which[take] = k
         return gap, normal, tangent, which
-
-    def _segments(self, k, surf):
-        """Segment vectors, lengths, normals (out of the die), vertex normals and blend lengths
-        of die k's surface (translation-invariant, so computed once)."""
-        die = self.dies[k]
-        if "segments" not in die:
-            t = surf[1:] - surf[:-1]
-            length = np.hypot(*t.T)
-            that = t / length[:, None]
-            nrm = np.column_stack([that[:, 1], -that[:, 0]])  # points out of an "above" die
-            if die["side"] == "below":
-                nrm = -nrm
-            m = len(length)
-            vertex_normal = np.vstack([nrm[:1], nrm[:-1] + nrm[1:], nrm[-1:]])
-            vertex_normal /= np.hypot(*vertex_normal.T)[:, None]
-            kink = np.degrees(np.arccos(np.clip((nrm[:-1] * nrm[1:]).sum(1), -1.0, 1.0)))
-            blend = np.zeros(m + 1)  # 0: no blending (the ends, sharp corners, straight joints)
-            smooth = (kink > 0.0) & (kink < SMOOTH_KINK_DEG)
-            blend[1:-1] = np.where(smooth, 0.5 * np.minimum(length[:-1], length[1:]), 0.0)
-            die["segments"] = (t, length, nrm, vertex_normal, blend)
-        return die["segments"]
 
     def evaluate(self, x_nodes, x_committed, die_disp, tangent=True, as_blocks=False):
         """Contact forces on the workpiece (ndof) and K_c = -d f_c / d u, at positions x.

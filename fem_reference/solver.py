@@ -66,9 +66,10 @@ LINE_SEARCH_TOL = 0.2
 # plastic tangent is soft along the flow (Swift hardening at eqps ~ 1 is ~5e-4 E), so a residual
 # left by elastic/plastic switching near the contact edge can produce steps of 12 mm (2 mm disk,
 # near its centre at 45 %): every one of 4 halvings inverted an element and the increment was
-# cut back (33 of the 1 mm disk's 45 cutbacks to 50 % were such). 1 mm disk to 50 %, CPU s / increments / cutbacks: 189.5 /
-# 120 / 45 before; 174.6 / 88 / 21 with the cap and up to 8 halvings; 143.2 / 75 / 11 with 8
-# line-search evaluations as well (LINE_SEARCH_TRIES). The cap at 0.25 or 1.0 did worse.
+# cut back (33 of the 1 mm disk's 45 cutbacks to 50 % were such). 1 mm disk to 50 %, CPU s /
+# increments / cutbacks: 189.5 / 120 / 45 before; 174.6 / 88 / 21 with the cap and up to 8
+# halvings; 143.2 / 75 / 11 with 8 line-search evaluations as well (LINE_SEARCH_TRIES). The
+# cap at 0.25 or 1.0 did worse.
 STEP_CAP = 0.5
 INVERSION_HALVINGS = 8
 

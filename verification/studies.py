@@ -126,10 +126,10 @@ def specs_for(name: str, quick: bool, sets=(), named: bool = False) -> list[RunS
     `[compare] quick` is false, unless the user `named` it), else coarse rung, ladder and the
     stability matrix (nothing for a case whose `[compare] full` is false, unless named)."""
     case = load_case(name, list(sets))
-    if quick:
-        return coarse_specs(name, sets) if named or case.resolved["compare"]["quick"] else []
-    if not (named or case.resolved["compare"]["full"]):
+    if not (named or case.resolved["compare"]["quick" if quick else "full"]):
         return []
+    if quick:
+        return coarse_specs(name, sets)
     specs = coarse_specs(name, sets) + ladder_specs(name, sets)
     if case.resolved["compare"]["stability"]:
         specs += stability_specs(name, sets)
