@@ -155,9 +155,10 @@ def remesh_size(problem: dict, die_disp: dict):
     return size_function(p["mesh_size"], surfaces, p["die_refinement"], p["refinement_band"])
 
 
-def jacobian_ratio(model: Model):
-    """min / mean of J over each element's quadrature points (relative to its mesh)."""
-    F = model.deformation_gradient(model.u)
+def jacobian_ratio(model: Model, u=None):
+    """min / mean of J over each element's quadrature points (relative to its mesh), at u
+    (default: the committed displacement)."""
+    F = model.deformation_gradient(model.u if u is None else u)
     J = F[..., 0, 0] * F[..., 1, 1] - F[..., 0, 1] * F[..., 1, 0]
     return J.min(1) / J.mean(1)
 
@@ -419,11 +420,22 @@ def run(problem: dict, writer) -> dict:
             remesh.transfer_contact(old, new)
             try:
                 u, out, hist, it = re_equilibrate(new, loads, stages, len(remesh_log) + 1)
+                # a remesh must hand on a mesh that can go on: a re-equilibration that
+                # folds an element past the hard limits failed (the forging at 51 %: a fresh
+                # mesh came out of it at a Jacobian ratio of ~3e-8, eqps 3.8 -> 12.7). Past
+                # the remesh triggers only, the next increment remeshes again.
+                j_new = float(jacobian_ratio(new, u).min())
+                angle_new = float(new.quality(u).min())
+                if j_new < p["min_jacobian_ratio"] or angle_new < p["min_angle"]:
+                    raise NotConverged(
+                        f"its equilibrium distorts the new mesh (Jacobian ratio {j_new:.3g},"
+                        f" fem.min_jacobian_ratio = {p['min_jacobian_ratio']:g}; smallest "
+                        f"angle {angle_new:.3g} deg, fem.min_angle = {p['min_angle']:g})")
                 break
             except NotConverged as exc:
                 acc["plastic"] = plastic_before  # the failed attempt's stages do not count
-                failure = (f"the re-equilibration on the new mesh ({new.ne} elements) did "
-                           f"not converge: {exc.args[0]}")
+                failure = (f"the re-equilibration on the new mesh ({new.ne} elements) "
+                           f"failed: {exc.args[0]}")
                 if attempt + 1 < len(REMESH_ATTEMPTS):
                     a, _, s = REMESH_ATTEMPTS[attempt + 1]
                     writer.log(f"fem: remesh {len(remesh_log) + 1}: {failure}; meshing "
@@ -471,6 +483,7 @@ def run(problem: dict, writer) -> dict:
                      eqps_max_before=last["eqps_max"],
                      eqps_max_after=float(model.state.eqps.max()),
                      width_before=last["width"], width_after=width_of(model),
+                     jacobian_ratio_after=j_new, min_angle_after=angle_new,
                      newton_iterations=it, wall_s=time.perf_counter() - t0)
         entry["eqps_max_jump"] = entry["eqps_max_after"] - entry["eqps_max_before"]
         entry["width_jump_over_h0"] = (entry["width_after"] - entry["width_before"]) / h0

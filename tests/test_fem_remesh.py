@@ -246,6 +246,20 @@ def test_forced_remesh_of_the_homogeneous_compression(tmp_path):
     assert max(abs(row["energy_error"]) for row in writer.rows[1:]) < 0.02
 
 
+def test_a_remesh_whose_equilibrium_distorts_the_new_mesh_fails_with_a_diagnosis(tmp_path):
+    """A re-equilibration that leaves an element past the hard limits (here fem.min_angle =
+    50 deg, above any generated mesh's smallest angle) is a failed remesh attempt: after the
+    last attempt the run stops with a PhysicalFailure that names the limit, instead of going
+    on from the distorted mesh (the old code wrote its rows and remeshed again)."""
+    with pytest.raises(fem_reference.PhysicalFailure) as err:
+        run_case(tmp_path / "run", "homogeneous_compression",
+                 ["fem.min_angle=50", "fem.remesh_min_angle=50", "fem.remesh_at=0.25"])
+    message = str(err.value)
+    assert "remesh 1 at reduction" in message
+    assert "its equilibrium distorts the new mesh" in message
+    assert "fem.min_angle = 50" in message
+
+
 def die_loads(problem):
     """Loads(reduction): the die displacements of the case's dies at that reduction."""
     from fem_reference.model import Loads
