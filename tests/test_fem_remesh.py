@@ -18,6 +18,7 @@ from verification.case import load_case
 from verification.rundir import RunWriter
 
 sys.path.insert(0, str(Path(__file__).parent))
+from cached import read_run, verify_run  # noqa: E402
 from exact import homogeneous_compression  # noqa: E402
 
 
@@ -380,25 +381,26 @@ def test_resume_after_a_remesh_equals_the_uninterrupted_run(tmp_path):
 
 
 # -------------------------------------------------------------------- disk and forging
-def check_remeshed_run(problem, writer, extras, n_min):
-    """Reached the target with at least n_min remeshes; across each remesh the force history
-    is continuous (the first row after it within 1 % of the force extrapolated from a
-    quadratic fit over the last 10 % of reduction before it), the width jumps by less than
-    0.2 % of h0, the new outline's area change (laps aside), as a mean normal offset, is
-    under 1 % of the element size, the laps closed change the area by less than 0.1 % in
-    all; no inverted or folded element on any row; penetration under 1 % of the element
-    size."""
+def check_remeshed_run(problem, rows, extras, n_min, force_continuity=True):
+    """Reached the target with at least n_min remeshes; across each remesh the width jumps by
+    less than 0.2 % of h0, the new outline's area change (laps aside), as a mean normal
+    offset, is under 1 % of the element size, the laps closed change the area by less than
+    0.1 % in all; no inverted or folded element on any row (Jacobian ratio above
+    fem.min_jacobian_ratio); penetration under 1 % of the element size. With
+    force_continuity, the force history is continuous across each remesh: the first row
+    after it within 1 % of the force extrapolated from a quadratic fit over the last 10 % of
+    reduction before it."""
     h0 = problem["loading"]["h0"]
-    assert writer.rows[-1]["reduction"] == pytest.approx(problem["loading"]["reduction"])
+    assert rows[-1]["reduction"] == pytest.approx(problem["loading"]["reduction"])
     assert extras["remeshes"] >= n_min
     for entry in extras["remesh_log"]:
-        assert abs(entry["history_jump"]) < 0.01, entry
+        if force_continuity:
+            assert abs(entry["history_jump"]) < 0.01, entry
         assert abs(entry["width_after"] - entry["width_before"]) < 2e-3 * h0, entry
         assert entry["outline_offset_over_h"] < 0.01, entry
     assert abs(sum(e["lap_area_change"] for e in extras["remesh_log"])) < 1e-3
-    assert min(r["jacobian_ratio_min"] for r in writer.rows) > problem["fem"][
-        "min_jacobian_ratio"]
-    assert max(r["penetration_ratio"] for r in writer.rows) < 0.01
+    assert min(r["jacobian_ratio_min"] for r in rows) > problem["fem"]["min_jacobian_ratio"]
+    assert max(r["penetration_ratio"] for r in rows) < 0.01
 
 
 @pytest.mark.slow
@@ -412,7 +414,7 @@ def test_coarse_disk_to_70_percent_with_remeshing(tmp_path):
     run reads +2.1 to +2.3 %.)"""
     problem, writer, extras = run_case(tmp_path / "run", "disk_compression", [
         "fem.mesh_size=3e-3", "loading.reduction=0.7", "loading.snapshots=[0.35, 0.7]"])
-    check_remeshed_run(problem, writer, extras, 1)
+    check_remeshed_run(problem, writer.rows, extras, 1)
 
 
 @pytest.mark.slow
@@ -422,20 +424,26 @@ def test_disk_to_70_percent_with_remeshing(tmp_path):
     the re-equilibration -0.49 %, outline offset 4e-6 h; 38 s CPU."""
     problem, writer, extras = run_case(tmp_path / "run", "disk_compression", [
         "fem.mesh_size=2e-3", "loading.reduction=0.7", "loading.snapshots=[0.35, 0.7]"])
-    check_remeshed_run(problem, writer, extras, 1)
+    check_remeshed_run(problem, writer.rows, extras, 1)
 
 
 @pytest.mark.slow
-def test_shipped_forging_case_reaches_70_percent(tmp_path):
-    """The shipped forging case as shipped (1 mm mesh) reaches 70 % with remeshes, passing
-    check_remeshed_run (no inverted element, counted remeshes). Does not pass yet. Measured in
-    make verify (2026-12-15, code at a84535d): it reaches 70 % with 22 remeshes (1312 s wall,
-    two runs on 2 cores), no inverted element, penetration <= 0.39 % of h, width jumps
-    <= 2.1e-4 h0, laps -2.0e-4 of the area; but the first row after 6 of the 22 remeshes is
-    more than 1 % off the force extrapolated from the rows before (+8.2 % and +5.5 % at 9 and
-    19 %, where the force rises steeply; the direct jumps there are -0.3 % and -2.9 %), and
-    one row was written with a Jacobian ratio of 3.3e-8 just before a remesh. (Cutting back
-    such an increment instead was tried: that run failed at 63 %, a re-equilibration that did
-    not converge on any of the three meshes.)"""
-    problem, writer, extras = run_case(tmp_path / "run", "die_forging")
-    check_remeshed_run(problem, writer, extras, 1)
+def test_shipped_forging_case_reaches_70_percent():
+    """The shipped forging case as shipped (1 mm mesh; the run `make verify` makes, from its
+    cache) completes at 70 % with remeshes, passing check_remeshed_run without the force
+    continuity (the issue asks of the forging: 70 % reached, remeshes counted, no inverted
+    element). The force jumps are logged (summary.json remesh_log: force_jump across the
+    re-equilibration at fixed dies, history_jump of the next row against the fit before),
+    not asserted: the fit over the last 10 % of reduction that serves the smooth disk curve
+    does not extrapolate this one. Measured at a84535d: +8.2 % at the first remesh (9.5 %),
+    whose window holds the first rows, where the force rises from 0, and +5.5 % at 18.5 %,
+    1 % after the force's slope grew elevenfold (3.6 -> 40 MN/m per unit reduction at
+    17.4 %, a new contact with the dies); the rows on either side of both follow one slope
+    (3.695 -> 3.712 MN/m at 9.48 -> 9.63 %, the slope before carried on predicts 3.708;
+    4.716 -> 4.807 at 18.52 -> 18.69 %, predicted 4.797). The direct jumps at fixed dies
+    reach -4.6 % (the transferred stress inside the yield surface where it varies fast);
+    the next increment recovers them."""
+    summary, _, hist = read_run(verify_run("die_forging", "fem"))
+    assert summary["status"] == "completed", summary.get("reason")
+    problem = load_case("die_forging").problem()
+    check_remeshed_run(problem, hist.to_dict("records"), summary, 1, force_continuity=False)

@@ -13,26 +13,22 @@ from __future__ import annotations
 
 import json
 import math
-import os
+import sys
 import tomllib
 from pathlib import Path
 
 import pandas as pd
 import pytest
 
-from verification.runner import run_all
-from verification.studies import default_specs
-from verification.verify import RUN_ROOT
+sys.path.insert(0, str(Path(__file__).parent))
+from cached import verify_run  # noqa: E402
 
 CASE = "disk_compression_paper"
 
 
 def paper_run() -> Path:
     """The finished default-resolution SPH run of the paper case (cached or made now)."""
-    root = Path(os.environ.get("WORKBENCH_RUN_ROOT", RUN_ROOT))
-    spec = next(s for s in default_specs(CASE) if s.solver == "sph")
-    results = run_all([spec], root, workers=1, progress=False)
-    return Path(results[spec]["directory"])
+    return verify_run(CASE, "sph")
 
 
 @pytest.mark.slow

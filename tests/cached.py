@@ -1,0 +1,36 @@
+"""The runs `make verify` makes, for the slow tests that assert on them.
+
+A slow test of a shipped case at its default resolution reads the run from the verify run
+cache (`WORKBENCH_RUN_ROOT`, default runs/verify/) when a finished run of the same resolved
+case and the same code is there, and makes (and caches) it otherwise: `make verify` then
+runs each such case once, not once for its report and again for the test.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tomllib
+from pathlib import Path
+
+import pandas as pd
+
+from verification.runner import run_all
+from verification.studies import default_specs
+from verification.verify import RUN_ROOT
+
+
+def verify_run(case: str, solver: str) -> Path:
+    """Directory of the finished default-resolution run of `case` with `solver`."""
+    root = Path(os.environ.get("WORKBENCH_RUN_ROOT", RUN_ROOT))
+    spec = next(s for s in default_specs(case) if s.solver == solver)
+    results = run_all([spec], root, workers=1, progress=False)
+    return Path(results[spec]["directory"])
+
+
+def read_run(directory: Path) -> tuple[dict, dict, pd.DataFrame]:
+    """(summary, resolved case, history) of a run directory."""
+    directory = Path(directory)
+    summary = json.loads((directory / "summary.json").read_text())
+    resolved = tomllib.loads((directory / "resolved_case.toml").read_text())
+    return summary, resolved, pd.read_csv(directory / "history.csv")
