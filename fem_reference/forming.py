@@ -37,6 +37,12 @@ def check(problem: dict) -> None:
     if p["remesh_at"] >= problem["loading"]["reduction"]:
         raise InputError("fem.remesh_at", "must be < loading.reduction "
                          f"({problem['loading']['reduction']:g}), or 0 for none")
+    if p["linear_solver"] == "pardiso":
+        from .linear import pardiso_available
+
+        if not pardiso_available():
+            raise InputError("fem.linear_solver", "\"pardiso\" needs pypardiso and MKL "
+                             "(x86-64), not importable here; use \"superlu\" or \"auto\"")
     h0 = problem["loading"]["h0"]
     if p["mesh_size"] > 0.5 * h0:
         raise InputError("fem.mesh_size", f"must be <= h0 / 2 = {0.5 * h0:.4g} m")
@@ -73,7 +79,7 @@ def build_model(problem: dict, m=None) -> Model:
                  fbar=p["volumetric"] == "mean_dilatation", dies=dies,
                  friction=problem["contact"]["friction"], contact_penalty=p["contact_penalty"],
                  friction_penalty=p["friction_penalty"], contact_size=contact_size(problem),
-                 gauge=p["gauge"])
+                 gauge=p["gauge"], linear_solver=p["linear_solver"])
 
 
 def marker_map(model: Model, markers: np.ndarray):
@@ -636,6 +642,7 @@ def run(problem: dict, writer) -> dict:
         increments=stats.increments,
         newton_iterations_mean=float(np.mean(stats.iterations)) if stats.iterations else 0.0,
         cutbacks=stats.cutbacks, remeshes=len(remesh_log), remesh_log=remesh_log,
+        linear_solver=model.linear_solver,
         max_penetration_ratio=acc["pen"],
         max_penetration=acc.get("pen_m", 0.0),
         min_angle_deg=acc["min_angle"], jacobian_ratio_min=acc.get("jratio", 1.0),

@@ -338,8 +338,11 @@ class Model:
     def __init__(self, mesh, material: dict, *, intorder: int = 4, fbar: bool = True,
                  fixed_dofs=None, pressure_facets=None, dies=None, friction: float = 0.0,
                  contact_penalty: float = 10.0, friction_penalty: float = 1.0,
-                 contact_size: float | None = None, gauge: bool = False):
+                 contact_size: float | None = None, gauge: bool = False,
+                 linear_solver: str = "auto"):
         from skfem import Basis, ElementTriP2
+
+        from .linear import resolve
 
         self.mesh = mesh
         self.material = dict(material)
@@ -382,6 +385,7 @@ class Model:
         self.gauge = self._gauge_rows() if gauge else None
         self.contact_time = 0.0  # wall time spent in contact evaluation (for the benchmark)
         self._pattern = None  # fixed sparsity of K and of the bordered solve (built on use)
+        self.linear_solver = resolve(linear_solver)  # "superlu" | "pardiso"
 
     # ------------------------------------------------------------------- boundary geometry
     def _boundary(self):
@@ -537,7 +541,7 @@ class Model:
                 d = np.stack([2 * e, 2 * e + 1], axis=-1).reshape(len(e), 6)
                 edge_blocks = (np.repeat(d, 6, axis=1), np.tile(d, (1, 6)))
             self._pattern = Sparsity(self.ndof, self._rows, self._cols, edge_blocks,
-                                     self.free, self.gauge)
+                                     self.free, self.gauge, self.linear_solver)
         return self._pattern
 
     def solve_linear(self, K, rhs):
@@ -647,8 +651,10 @@ class Sparsity:
     a CSC matrix whose data is gathered from K's data and C's nonzeros by one precomputed
     index. Same matrices as the general path (up to the summation order of duplicates)."""
 
-    def __init__(self, ndof, rows, cols, edge_blocks, free, gauge):
+    def __init__(self, ndof, rows, cols, edge_blocks, free, gauge, backend="superlu"):
         self.ndof = ndof
+        self.backend = backend
+        self._pardiso = None
         r, c = [np.asarray(rows).ravel()], [np.asarray(cols).ravel()]
         n_elem = r[0].size
         if edge_blocks is not None:
@@ -726,6 +732,13 @@ class Sparsity:
 
     def solve(self, data, rhs):
         """Free-dof solution of the bordered system with K's data (CSR of this pattern)."""
+        if self.backend == "pardiso":
+            if self._pardiso is None:
+                from .linear import PardisoLU
+
+                self._pardiso = PardisoLU()
+            self._pardiso.factor(self.bordered(data))
+            return self._pardiso.solve(self.bordered_rhs(rhs))[: len(self.free)]
         if self.order is None:
             self._reorder(data)
         values = self.p_const.copy()

@@ -20,6 +20,10 @@ PARAMETERS = [
     dict(name="volumetric", kind="choice", default="mean_dilatation", unit="",
          doc="locking treatment: element-mean dilatation (F-bar, P2/P0) or none (locks)",
          choices=["mean_dilatation", "none"]),
+    dict(name="linear_solver", kind="choice", default="auto", unit="",
+         doc="sparse LU of the Newton tangent: MKL PARDISO (pypardiso; pattern analysed once, "
+             "~2x faster), SciPy's SuperLU, or auto (PARDISO where installed); the one used "
+             "is in summary.json", choices=["auto", "pardiso", "superlu"]),
     dict(name="increment", kind="float", default=0.01, unit="",
          doc="first reduction increment (stroke / h0)", min=0.0, max=0.1, min_exclusive=True),
     dict(name="max_increment", kind="float", default=0.02, unit="",

@@ -1,0 +1,98 @@
+"""Sparse LU of the bordered Newton tangent, whose pattern is fixed for a mesh.
+
+Two back ends behind one small interface (`factor(A)`, then `solve(b)`):
+
+- SuperLU (SciPy): the matrix is ordered once by the caller (see model.Sparsity) and factored
+  in that order with diagonal pivoting on every call;
+- MKL PARDISO through pypardiso (x86-64, where the `mkl` wheel exists): the analysis (METIS
+  ordering, symbolic factorisation) is done once for the pattern, each Newton iteration pays
+  the numeric factorisation only. On the 1 mm disk's tangent (12 072 unknowns) that costs
+  ~24 ms against SuperLU's ~50 ms, the same solution to ~1e-10 (benchmarks/bench_fem.py).
+
+With PARDISO's default settings (weighted matching and scaling on, two refinement steps) the
+disk's tangents came out wrong: the first tangent of the 3 mm disk solved to a residual of
+1.05 |b|, and the 2 mm disk to 50 % took 3644 Newton iterations instead of 754. Matching
+and scaling are off here; pivots below 1e-13 |A| are perturbed, and up to REFINEMENT_STEPS
+of iterative refinement restore the accuracy (residuals ~1e-13 |b|,
+tests/test_fem_linear.py).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+REFINEMENT_STEPS = 4
+
+
+def pardiso_available() -> bool:
+    """pypardiso imports and finds MKL's runtime library."""
+    try:
+        import pypardiso
+
+        pypardiso.PyPardisoSolver()
+    except (ImportError, OSError):
+        return False
+    return True
+
+
+def resolve(name: str) -> str:
+    """The back end a run uses for fem.linear_solver = name ("auto": PARDISO if available)."""
+    if name == "auto":
+        return "pardiso" if pardiso_available() else "superlu"
+    return name
+
+
+class PardisoLU:
+    """Numeric LU of matrices of one fixed pattern (CSC, sorted indices) by MKL PARDISO."""
+
+    def __init__(self):
+        import pypardiso
+
+        solver = pypardiso.PyPardisoSolver(mtype=11)  # real, nonsymmetric
+        for iparm, value in ((1, 1),  # the values below, not PARDISO's defaults
+                             (2, 2),  # METIS nested dissection
+                             (8, REFINEMENT_STEPS),
+                             (10, 13),  # perturb pivots below 1e-13 |A|
+                             (11, 0),  # no scaling
+                             (13, 0)):  # no weighted matching (the module docstring says why)
+            solver.set_iparm(iparm, value)
+        if "MKL_NUM_THREADS" not in os.environ:
+            # one thread unless asked: MKL's idle threads spin, and make verify runs two
+            # solver processes on the 2 cores (2 mm disk to 50 % beside another run: 32.3 s
+            # of CPU with MKL's default 2 threads, 17.5 s with one, the same iterates; a
+            # PARDISO-only limit, MKL_Domain_Set_Num_Threads, left it at 30.4 s)
+            solver.libmkl.MKL_Set_Num_Threads(1)
+        self._solver = solver
+        self._analysed = False
+        self._matrix = None
+
+    def _call(self, phase: int, A, b):
+        self._solver.set_phase(phase)
+        return self._solver._call_pardiso(A, b)
+
+    def factor(self, A):
+        """Factor A (CSC); the first call also analyses its pattern."""
+        s = self._solver
+        s._check_A(A)  # CSC: solve with A as stored (PARDISO's transposed CSR), sorted
+        empty = np.zeros((A.shape[0], 1))
+        self._call(22 if self._analysed else 12, A, empty)
+        self._analysed = True
+        self._matrix = A
+
+    def __deepcopy__(self, memo):
+        # PARDISO's handle addresses its internal memory: a copy sharing it would overwrite
+        # the original's factors and free them twice. A copy analyses afresh
+        return PardisoLU()
+
+    def __del__(self):
+        try:
+            self._solver.free_memory(everything=True)
+        except Exception:  # interpreter shutdown: MKL may be gone already
+            pass
+
+    def solve(self, b):
+        """Solution of A x = b for the last factored A."""
+        x = self._call(33, self._matrix, np.asfortranarray(b, dtype=float))
+        return np.ascontiguousarray(x).ravel()

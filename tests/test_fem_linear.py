@@ -1,0 +1,101 @@
+"""The FEM tangent's two sparse LU back ends (fem_reference/linear.py): MKL PARDISO, its
+pattern analysed once on the first tangent, against SuperLU on the tangents that follow."""
+
+import copy
+
+import numpy as np
+import pytest
+
+import fem_reference
+from fem_reference import forming, linear, solver
+from fem_reference.model import Loads
+from verification.case import load_case
+from verification.rundir import RunWriter
+
+pytestmark = pytest.mark.skipif(not linear.pardiso_available(),
+                                reason="pypardiso / MKL not installed (x86-64 only)")
+
+
+def loaded(name, backend, size, friction=0.3):
+    case = load_case(name, [f"fem.mesh_size={size}", f"fem.linear_solver={backend}"])
+    problem = case.problem()
+    problem["contact"]["friction"] = friction
+    model = forming.build_model(problem)
+    h0, vc = problem["loading"]["h0"], problem["loading"]["closing_speed"]
+    vel = {d["name"]: np.asarray(d["velocity"]) for d in problem["dies"]}
+
+    def load_at(r):
+        return Loads(die_displacement={k: v * r * h0 / vc for k, v in vel.items()})
+
+    return case, problem, model, load_at
+
+
+def test_pardiso_solves_what_superlu_solves_on_later_tangents():
+    """One PARDISO factorisation object, its pattern analysed on the first tangent (0.5 %),
+    then tangents of plastic flow with sticking and sliding friction (values unlike the
+    first: the end of the next increment seen from each converged state, as in
+    test_fem_assembly), each with a random right-hand side: each solution within
+    1e-9 of SuperLU's (max norm, relative to its largest entry), and the bordered system's
+    residual |A x - b| within 1e-10 |b| (2-norm, gauge multipliers included). The disk on a
+    3 mm mesh, friction 0.3, the gauge rows on. (With PARDISO's default settings the first
+    of these residuals was 1.05 |b|.)"""
+    _, problem, model, load_at = loaded("disk_compression", "pardiso", 3e-3)
+    params = forming.settings(problem)
+    errors, residuals = [], []
+    rng = np.random.default_rng(7)
+    done = 0.0
+    for r in (0.0, 0.05, 0.1, 0.2):
+        if r > done:
+            solver.advance(model, done, r, load_at, params, solver.Stats())
+            done = r
+        ahead = copy.deepcopy(model)  # a fresh PARDISO object: analysed on its own
+        solver.advance(ahead, r, r + 0.005, load_at, params, solver.Stats())
+        _, K, out = model.evaluate(ahead.u, load_at(r + 0.005))
+        rhs = rng.standard_normal(model.ndof)
+        pattern = model._pattern
+        assert pattern.backend == "pardiso"
+        x_pardiso = pattern.solve(K.data, rhs)
+        A, b = pattern.bordered(K.data), pattern.bordered_rhs(rhs)
+        full = pattern._pardiso.solve(b)  # the same factors, multipliers included
+        residuals.append(np.linalg.norm(A @ full - b) / np.linalg.norm(b))
+        pattern.backend = "superlu"
+        x_superlu = pattern.solve(K.data, rhs)
+        pattern.backend = "pardiso"
+        errors.append(np.abs(x_pardiso - x_superlu).max() / np.abs(x_superlu).max())
+    contact = out["contact"]
+    assert out["dgamma"].max() > 0
+    assert contact["stick"].any() and (contact["active"] & ~contact["stick"]).any()
+    assert pattern.ngauge > 0
+    assert max(errors) <= 1e-9, errors
+    assert max(residuals) <= 1e-10, residuals
+
+
+def test_a_run_is_the_same_with_either_back_end(tmp_path):
+    """The homogeneous compression (4 mm mesh, friction 0.3) to 10 %: the same increments and
+    Newton iterations, and every row's force within 1e-9 of the other (relative); the summary
+    names the back end."""
+    rows, extras = {}, {}
+    for backend in ("pardiso", "superlu"):
+        case, problem, _, _ = loaded("homogeneous_compression", backend, 4e-3)
+        problem["loading"]["reduction"] = 0.1
+        problem["loading"]["snapshots"] = [0.1]
+        writer = RunWriter(tmp_path / backend, "fem", case.resolved_toml(), quiet=True)
+        extras[backend] = fem_reference.run(problem, writer)
+        rows[backend] = writer.rows
+    assert extras["pardiso"]["linear_solver"] == "pardiso"
+    assert extras["superlu"]["linear_solver"] == "superlu"
+    assert [r["newton_iterations"] for r in rows["pardiso"]] == \
+        [r["newton_iterations"] for r in rows["superlu"]]
+    force_p = np.array([r["force"] for r in rows["pardiso"]])
+    force_s = np.array([r["force"] for r in rows["superlu"]])
+    assert np.abs(force_p - force_s).max() <= 1e-9 * np.abs(force_s).max()
+
+
+def test_pardiso_asked_for_where_it_is_missing_is_an_input_error(monkeypatch):
+    """fem.linear_solver = "pardiso" without pypardiso: an InputError naming the key, before
+    any output."""
+    monkeypatch.setattr(linear, "pardiso_available", lambda: False)
+    _, problem, _, _ = loaded("homogeneous_compression", "pardiso", 4e-3)
+    with pytest.raises(fem_reference.InputError) as err:
+        fem_reference.check(problem)
+    assert err.value.key == "fem.linear_solver"
