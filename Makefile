@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 export NUMBA_CACHE_DIR
 
-.PHONY: verify test bench lint venv clean
+.PHONY: verify paper test bench lint venv clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,9 +19,15 @@ venv: $(STAMP)
 
 # The full set writes reports/ and then asserts the default-resolution tolerances (pytest -m
 # slow, reusing the cached runs). QUICK=1: the coarse rung of the cases with [compare] quick = true.
+# The paper's own setting (disk_compression_paper, ~1 h of SPH) is left out of both: `make paper`.
+# The tests run after the reports even when a check failed; either failing fails the target.
 verify: $(STAMP)
-	$(PY) -m verification verify $(if $(QUICK),--quick,)
-	$(if $(QUICK),,$(PY) -m pytest -q -m slow)
+	status=0; $(PY) -m verification verify $(if $(QUICK),--quick,) || status=$$?; \
+	$(if $(QUICK),,$(PY) -m pytest -q -m 'slow and not paper' || status=$$?;) exit $$status
+
+paper: $(STAMP)
+	status=0; $(PY) -m verification verify disk_compression_paper || status=$$?; \
+	$(PY) -m pytest -q -m paper || status=$$?; exit $$status
 
 test: $(STAMP)
 	$(PY) -m pytest -q

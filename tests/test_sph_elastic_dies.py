@@ -165,6 +165,7 @@ def test_plastic_die_material_is_refused():
 
 
 @pytest.mark.slow
+@pytest.mark.paper
 def test_paper_setting_disk_reaches_50_percent_coarse_rung():
     """The paper's setting (disk_compression_paper: elastic steel plates at 1 m/s) on its
     coarse rung (2.28 mm) runs to 50 % without a stop; energy error (relative to the

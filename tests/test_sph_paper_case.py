@@ -32,6 +32,7 @@ def paper_run() -> Path:
 
 
 @pytest.mark.slow
+@pytest.mark.paper
 def test_paper_setting_disk_reaches_50_percent_without_a_stop():
     """Status "completed" (no PhysicalFailure: no penetration, non-finite value, speed or
     energy stop), the last history row at 50 % (abs 1e-9), every row finite, the force
