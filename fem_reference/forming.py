@@ -161,6 +161,28 @@ def remesh_size(problem: dict, die_disp: dict):
     return size_function(p["mesh_size"], surfaces, p["die_refinement"], p["refinement_band"])
 
 
+# An element's smallest angle triggers a remesh only once it has also lost this share of the
+# angle it had when its mesh was made: where the outline itself has a sharp corner (a fold
+# pressed against a die), every fresh mesh has a small angle there, and a remesh on the
+# absolute threshold alone came back after every increment (the 1 mm forging at 57 %: 9
+# remeshes in 6e-4 of reduction, each new mesh at 9.4 deg < 10, until a re-equilibration
+# failed on all three meshes).
+ANGLE_LOSS = 0.2
+
+
+def angle_remesh_element(model: Model, threshold: float):
+    """The element (index, smallest angle) whose smallest angle is below `threshold` and
+    below (1 - ANGLE_LOSS) x its angle on the undeformed mesh, the lowest such; None if none."""
+    if getattr(model, "_meshed_angles", None) is None:
+        model._meshed_angles = model.quality(np.zeros(model.ndof))
+    q = model.quality()
+    worn = (q < threshold) & (q < (1.0 - ANGLE_LOSS) * model._meshed_angles)
+    if not worn.any():
+        return None
+    e = int(np.flatnonzero(worn)[np.argmin(q[worn])])
+    return e, float(q[e])
+
+
 def jacobian_ratio(model: Model, u=None):
     """min / mean of J over each element's quadrature points (relative to its mesh), at u
     (default: the committed displacement)."""
@@ -338,7 +360,8 @@ def run(problem: dict, writer) -> dict:
         ratio = jacobian_ratio(model)
         ej = int(np.argmin(ratio))
         forced = p["remesh_at"] > 0 and abs(r - p["remesh_at"]) < 1e-9
-        remesh_now = can_remesh(r) and (q[e] < p["remesh_min_angle"] or forced
+        worn = angle_remesh_element(model, p["remesh_min_angle"])
+        remesh_now = can_remesh(r) and (worn is not None or forced
                                         or ratio[ej] < p["remesh_min_jacobian_ratio"])
         if q[e] < p["min_angle"] and not remesh_now:
             raise PhysicalFailure(
@@ -378,8 +401,8 @@ def run(problem: dict, writer) -> dict:
         if remesh_now:
             if forced:
                 raise RemeshNeeded(f"forced at fem.remesh_at = {p['remesh_at']:g}")
-            if q[e] < p["remesh_min_angle"]:
-                raise RemeshNeeded(f"element {e}: smallest angle {q[e]:.2f} deg < "
+            if worn is not None:
+                raise RemeshNeeded(f"element {worn[0]}: smallest angle {worn[1]:.2f} deg < "
                                    f"fem.remesh_min_angle = {p['remesh_min_angle']:g}")
             raise RemeshNeeded(f"element {ej}: Jacobian ratio {ratio[ej]:.3g} < "
                                f"fem.remesh_min_jacobian_ratio = "

@@ -64,7 +64,9 @@ PARAMETERS = [
              "stall after the last cutback fails the run)", min=0, max=1000),
     dict(name="remesh_min_angle", kind="float", default=10.0, unit="deg",
          doc="remesh when an element's smallest interior angle (of its vertex triangle) "
-             "drops below this (must be >= min_angle)", min=0.0, max=60.0),
+             "drops below this and below 0.8 x its angle when its mesh was made (a sharp "
+             "outline corner keeps a small angle in every new mesh; must be >= min_angle)",
+         min=0.0, max=60.0),
     dict(name="remesh_min_jacobian_ratio", kind="float", default=0.3, unit="",
          doc="remesh when min/mean of J over an element's quadrature points (relative to "
              "the last mesh) drops below this (must be >= min_jacobian_ratio)",

@@ -249,16 +249,41 @@ def test_forced_remesh_of_the_homogeneous_compression(tmp_path):
 
 def test_a_remesh_whose_equilibrium_distorts_the_new_mesh_fails_with_a_diagnosis(tmp_path):
     """A re-equilibration that leaves an element past the hard limits (here fem.min_angle =
-    50 deg, above any generated mesh's smallest angle) is a failed remesh attempt: after the
-    last attempt the run stops with a PhysicalFailure that names the limit, instead of going
-    on from the distorted mesh (the old code wrote its rows and remeshed again)."""
+    50 deg, above any generated mesh's smallest angle; the remesh forced at the first
+    increment, before that limit stops the run) is a failed remesh attempt: after the last
+    attempt the run stops with a PhysicalFailure that names the limit, instead of going on
+    from the distorted mesh (the old code wrote its rows and remeshed again)."""
     with pytest.raises(fem_reference.PhysicalFailure) as err:
         run_case(tmp_path / "run", "homogeneous_compression",
-                 ["fem.min_angle=50", "fem.remesh_min_angle=50", "fem.remesh_at=0.25"])
+                 ["fem.min_angle=50", "fem.remesh_min_angle=50", "fem.remesh_at=0.01"])
     message = str(err.value)
     assert "remesh 1 at reduction" in message
     assert "its equilibrium distorts the new mesh" in message
     assert "fem.min_angle = 50" in message
+
+
+def test_a_small_angle_that_every_new_mesh_has_does_not_remesh_each_increment(tmp_path):
+    """fem.remesh_min_angle = 45 deg, above the smallest angle of any generated mesh of the
+    block: a remesh waits until an element has also lost 20 % of its angle since its mesh
+    was made (forming.ANGLE_LOSS). The compression reaches 50 % with remeshes at least two
+    increments apart, each triggered by an element worn that far, and the force within
+    0.5 % of the exact path (max norm over the rows after the first remesh). (The absolute
+    threshold alone remeshed after every increment from the first on, used up
+    fem.max_remeshes = 20 by 36 % and stopped at 43 % with a folded element.)"""
+    problem, writer, extras = run_case(tmp_path / "run", "homogeneous_compression",
+                                       ["fem.remesh_min_angle=45"])
+    assert writer.rows[-1]["reduction"] == pytest.approx(0.5)
+    log = extras["remesh_log"]
+    assert 1 <= len(log) < problem["fem"]["max_remeshes"]
+    increments = [e["increment"] for e in log]
+    assert (np.diff(increments) >= 2).all(), increments
+    assert all("smallest angle" in e["reason"] for e in log)
+    rows = [r for r in writer.rows if r["reduction"] > log[0]["reduction"] + 1e-9]
+    load = problem["loading"]
+    r = np.array([row["reduction"] for row in rows])
+    ex = homogeneous_compression(problem["workpiece"]["material"], load["h0"], load["width0"], r)
+    force = np.array([row["force"] for row in rows])
+    assert np.abs(force / ex["force"] - 1).max() <= 5e-3
 
 
 def die_loads(problem):
