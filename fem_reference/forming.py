@@ -101,7 +101,8 @@ REMESH_ATTEMPTS = ((6, 8, 1.0), (5, 32, 1.0), (6, 32, 0.75))
 
 class RemeshNeeded(Exception):
     """Raised from the increment callback, after the row is written, when the committed mesh
-    is too distorted to go on (a remesh follows)."""
+    is too distorted to go on, or from the screen of a converged increment, which then is
+    not committed (a remesh of the committed state follows)."""
 
     def __init__(self, reason: str):
         self.reason = reason
@@ -181,6 +182,11 @@ def angle_remesh_element(model: Model, threshold: float):
         return None
     e = int(np.flatnonzero(worn)[np.argmin(q[worn])])
     return e, float(q[e])
+
+
+def solve_fallbacks(model: Model) -> int:
+    """PARDISO solves of this model redone by SuperLU (model.Sparsity.solve)."""
+    return model._pattern.fallbacks if model._pattern is not None else 0
 
 
 def jacobian_ratio(model: Model, u=None):
@@ -477,6 +483,7 @@ def run(problem: dict, writer) -> dict:
         poly = remesh.outline(old)
         perimeter = float(np.hypot(*(np.roll(poly, -1, axis=0) - poly).T).sum())
         acc["contact_time"] += old.contact_time
+        acc["fallbacks"] = acc.get("fallbacks", 0) + solve_fallbacks(old)
         model, j0 = new, j0_new
         add_dissipation(out)
         model.commit(u, out)
@@ -555,6 +562,7 @@ def run(problem: dict, writer) -> dict:
                      plastic=acc["plastic"], friction=acc["friction"],
                      min_angle=acc["min_angle"], pen=acc["pen"], pen_m=acc.get("pen_m", 0.0),
                      jratio=acc.get("jratio", 1.0), reduction_now=acc["reduction"],
+                     fallbacks=acc.get("fallbacks", 0) + solve_fallbacks(model),
                      last_remesh_increment=acc["last_remesh_increment"],
                      remesh_log=json.dumps(remesh_log),
                      # the current mesh (a remesh replaces the generated one), its weights
@@ -605,6 +613,7 @@ def run(problem: dict, writer) -> dict:
             acc[k] = float(state[k])
         acc["reduction"] = float(state["reduction_now"])
         acc["last_remesh_increment"] = int(state["last_remesh_increment"])
+        acc["fallbacks"] = int(state["fallbacks"]) if "fallbacks" in state else 0
         for k in velocity:
             acc["die_force"][k] = np.array(state[f"die_force_{k}"], float)
             acc["die_disp"][k] = np.array(state[f"die_disp_{k}"], float)
@@ -626,6 +635,30 @@ def run(problem: dict, writer) -> dict:
         record(0.0, None)
         snapshot(0.0)
 
+    def screen(r, u, out):
+        """A converged increment that leaves an element past the hard limits (fem.min_angle,
+        fem.min_jacobian_ratio) is not committed while a remesh is possible: no row is
+        written from a nearly folded element and no state is moved off it. The last committed
+        state is remeshed instead, or, right after a remesh (remeshing it again changes
+        nothing), the increment is cut back."""
+        if acc["reduction"] <= 0.0 or not can_remesh(acc["reduction"]):
+            # nothing committed yet (a remesh of the undeformed mesh changes nothing), or no
+            # remesh left: on_converged judges the increment
+            return
+        q = model.quality(u)
+        ratio = jacobian_ratio(model, u)
+        e, ej = int(np.argmin(q)), int(np.argmin(ratio))
+        if q[e] >= p["min_angle"] and ratio[ej] >= p["min_jacobian_ratio"]:
+            return
+        what = (f"element {e}: smallest angle {q[e]:.2f} deg < fem.min_angle = "
+                f"{p['min_angle']:g}" if q[e] < p["min_angle"] else
+                f"element {ej}: Jacobian ratio {ratio[ej]:.3g} < fem.min_jacobian_ratio = "
+                f"{p['min_jacobian_ratio']:g}")
+        if stats.increments > acc["last_remesh_increment"]:
+            raise RemeshNeeded(f"the increment to {r:.5f} would leave {what}: the state at "
+                               f"{acc['reduction']:.5f} remeshed instead")
+        raise NotConverged(f"the increment to {r:.5f} would leave {what} (just remeshed)", ej)
+
     def on_converged_and_checkpoint(r, out, it):
         on_converged(r, out, it)
         if hasattr(writer, "checkpoint_due") and writer.checkpoint_due() and r < target:
@@ -635,7 +668,7 @@ def run(problem: dict, writer) -> dict:
         try:
             advance(model, start, target, load_at, p, stats, on_converged_and_checkpoint,
                     stops=snaps + ([p["remesh_at"]] if p["remesh_at"] > 0 else []),
-                    controller=controller)
+                    controller=controller, screen=screen)
             break
         except RemeshNeeded as exc:
             reason = exc.reason
@@ -666,6 +699,8 @@ def run(problem: dict, writer) -> dict:
         newton_iterations_mean=float(np.mean(stats.iterations)) if stats.iterations else 0.0,
         cutbacks=stats.cutbacks, remeshes=len(remesh_log), remesh_log=remesh_log,
         linear_solver=model.linear_solver,
+        # PARDISO solutions whose residual was above linear.PARDISO_RESIDUAL, redone by SuperLU
+        linear_solver_fallbacks=acc.get("fallbacks", 0) + solve_fallbacks(model),
         max_penetration_ratio=acc["pen"],
         max_penetration=acc.get("pen_m", 0.0),
         min_angle_deg=acc["min_angle"], jacobian_ratio_min=acc.get("jratio", 1.0),

@@ -25,6 +25,11 @@ import numpy as np
 
 REFINEMENT_STEPS = 4
 
+# Largest relative residual |A x - b| / |b| (2-norm) of a PARDISO solution that is used; one
+# above it (a perturbed pivot that refinement did not recover) is solved again by SuperLU
+# (model.Sparsity.solve), and counted. Typical residuals here are ~1e-13.
+PARDISO_RESIDUAL = 1e-9
+
 
 def pardiso_available() -> bool:
     """pypardiso imports and finds MKL's runtime library."""

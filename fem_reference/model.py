@@ -655,6 +655,7 @@ class Sparsity:
         self.ndof = ndof
         self.backend = backend
         self._pardiso = None
+        self.fallbacks = 0  # PARDISO solves redone by SuperLU (residual above the bound)
         r, c = [np.asarray(rows).ravel()], [np.asarray(cols).ravel()]
         n_elem = r[0].size
         if edge_blocks is not None:
@@ -733,12 +734,19 @@ class Sparsity:
     def solve(self, data, rhs):
         """Free-dof solution of the bordered system with K's data (CSR of this pattern)."""
         if self.backend == "pardiso":
-            if self._pardiso is None:
-                from .linear import PardisoLU
+            from .linear import PARDISO_RESIDUAL, PardisoLU
 
+            if self._pardiso is None:
                 self._pardiso = PardisoLU()
-            self._pardiso.factor(self.bordered(data))
-            return self._pardiso.solve(self.bordered_rhs(rhs))[: len(self.free)]
+            A, b = self.bordered(data), self.bordered_rhs(rhs)
+            self._pardiso.factor(A)
+            x = self._pardiso.solve(b)
+            r = A @ x - b
+            # a perturbed pivot that refinement did not recover: SuperLU's pivoting instead
+            if np.sqrt(np.einsum("i,i->", r, r)) <= PARDISO_RESIDUAL * np.sqrt(
+                    np.einsum("i,i->", b, b)):
+                return x[: len(self.free)]
+            self.fallbacks += 1
         if self.order is None:
             self._reorder(data)
         values = self.p_const.copy()

@@ -276,7 +276,8 @@ def _next_step(step: float, taken: float, it: int, params: dict) -> float:
 
 
 def advance(model: Model, start: float, stop: float, load_at, params: dict, stats: Stats,
-            on_converged=None, step: float | None = None, stops=(), controller=None):
+            on_converged=None, step: float | None = None, stops=(), controller=None,
+            screen=None):
     """Step the load parameter from start to stop with cutback on failure.
 
     load_at(lam) -> Loads. Steps grow by 1.5 after easy increments up to params
@@ -286,6 +287,10 @@ def advance(model: Model, start: float, stop: float, load_at, params: dict, stat
 
     controller: an optional dict holding the controller state (step, last_du, last_step), read
     at the start (a resumed run) and updated before each on_converged call (a checkpoint).
+
+    screen(lam, u, out): an optional check of a converged increment before it is committed; it
+    may raise NotConverged (the increment is cut back) or any other exception (propagated,
+    nothing committed).
     """
     lam = start
     step = step or params["increment"]
@@ -304,6 +309,8 @@ def advance(model: Model, start: float, stop: float, load_at, params: dict, stat
             pred = last_du * (trial_step / last_step)
         try:
             u, out, hist, it = newton(model, load_at(new), params, stats, predictor=pred)
+            if screen is not None:
+                screen(new, u, out)
         except NotConverged as exc:
             stats.cutbacks += 1
             cuts += 1

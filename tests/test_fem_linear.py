@@ -99,3 +99,25 @@ def test_pardiso_asked_for_where_it_is_missing_is_an_input_error(monkeypatch):
     with pytest.raises(fem_reference.InputError) as err:
         fem_reference.check(problem)
     assert err.value.key == "fem.linear_solver"
+
+
+def test_a_pardiso_solution_above_the_residual_bound_is_solved_again_by_superlu(
+        tmp_path, monkeypatch):
+    """With the residual bound below any residual, every PARDISO solve is redone by SuperLU:
+    the run counts them (linear_solver_fallbacks, one per linear solve at least) and its
+    forces equal a SuperLU run's to 1e-12 (relative, max norm)."""
+    monkeypatch.setattr(linear, "PARDISO_RESIDUAL", -1.0)
+    rows, extras = {}, {}
+    for backend in ("pardiso", "superlu"):
+        case, problem, _, _ = loaded("homogeneous_compression", backend, 4e-3)
+        problem["loading"]["reduction"] = 0.05
+        problem["loading"]["snapshots"] = [0.05]
+        writer = RunWriter(tmp_path / backend, "fem", case.resolved_toml(), quiet=True)
+        extras[backend] = fem_reference.run(problem, writer)
+        rows[backend] = writer.rows
+    solves = extras["pardiso"]["newton_iterations_mean"] * extras["pardiso"]["increments"]
+    assert extras["pardiso"]["linear_solver_fallbacks"] >= solves > 0
+    assert extras["superlu"]["linear_solver_fallbacks"] == 0
+    force_p = np.array([r["force"] for r in rows["pardiso"]])
+    force_s = np.array([r["force"] for r in rows["superlu"]])
+    assert np.abs(force_p - force_s).max() <= 1e-12 * np.abs(force_s).max()

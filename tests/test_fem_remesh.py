@@ -286,6 +286,32 @@ def test_a_small_angle_that_every_new_mesh_has_does_not_remesh_each_increment(tm
     assert np.abs(force / ex["force"] - 1).max() <= 5e-3
 
 
+def test_an_increment_past_the_hard_limit_is_not_committed_while_a_remesh_is_possible(
+        tmp_path):
+    """fem.min_angle = fem.remesh_min_angle = 25 deg on the homogeneous compression: an
+    increment that would take an element below 25 deg is not committed (no row from it); the
+    last committed state is remeshed and the run goes on to 50 %. Every row's smallest angle
+    is at least fem.min_angle, each remesh sits at a written row and says so, and the force
+    after the first remesh stays within 0.5 % of the exact path (max norm). (The old code
+    wrote the row at 23.5 deg, then remeshed from it.)"""
+    problem, writer, extras = run_case(tmp_path / "run", "homogeneous_compression",
+                                       ["fem.min_angle=25", "fem.remesh_min_angle=25"])
+    assert writer.rows[-1]["reduction"] == pytest.approx(0.5)
+    log = extras["remesh_log"]
+    assert len(log) >= 1
+    assert min(r["min_angle_deg"] for r in writer.rows) >= 25.0
+    written = [r["reduction"] for r in writer.rows]
+    for e in log:
+        assert "remeshed instead" in e["reason"], e["reason"]
+        assert min(abs(np.array(written) - e["reduction"])) < 1e-12
+    rows = [r for r in writer.rows if r["reduction"] > log[0]["reduction"] + 1e-9]
+    load = problem["loading"]
+    r = np.array([row["reduction"] for row in rows])
+    ex = homogeneous_compression(problem["workpiece"]["material"], load["h0"], load["width0"], r)
+    force = np.array([row["force"] for row in rows])
+    assert np.abs(force / ex["force"] - 1).max() <= 5e-3
+
+
 def die_loads(problem):
     """Loads(reduction): the die displacements of the case's dies at that reduction."""
     from fem_reference.model import Loads
