@@ -16,14 +16,16 @@ from pathlib import Path
 import pandas as pd
 
 from verification.runner import run_all
-from verification.studies import default_specs
+from verification.studies import coarse_specs, default_specs
 from verification.verify import RUN_ROOT
 
 
-def verify_run(case: str, solver: str) -> Path:
-    """Directory of the finished default-resolution run of `case` with `solver`."""
+def verify_run(case: str, solver: str, rung: str = "default") -> Path:
+    """Directory of the finished run of `case` with `solver` at verify's default (or coarse)
+    rung."""
     root = Path(os.environ.get("WORKBENCH_RUN_ROOT", RUN_ROOT))
-    spec = next(s for s in default_specs(case) if s.solver == solver)
+    specs = default_specs(case) if rung == "default" else coarse_specs(case)
+    spec = next(s for s in specs if s.solver == solver)
     results = run_all([spec], root, workers=1, progress=False)
     return Path(results[spec]["directory"])
 

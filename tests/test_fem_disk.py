@@ -1,11 +1,17 @@
 """FEM reference on the disk case: Hertz contact width (elastic) and the plastic run."""
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 import fem_reference
 from verification.case import load_case
 from verification.rundir import RunWriter
+
+sys.path.insert(0, str(Path(__file__).parent))
+from cached import read_run, verify_run  # noqa: E402
 
 
 def run_disk(tmp_path, overrides, elastic=False):
@@ -86,16 +92,19 @@ def test_disk_to_half(tmp_path):
 
 
 @pytest.mark.slow
-def test_forging_runs_until_the_mesh_needs_remeshing(tmp_path):
-    """The shipped forging case on a 2 mm mesh: it runs past 12 % reduction (measured: 15.5 %,
-    then an element at the boss fillet folds) and, if it stops before 70 %, it stops with a
-    PhysicalFailure that names the element and asks for a remesh (issue 6), after the last
-    converged row."""
-    case = load_case("die_forging", ["fem.mesh_size=2e-3"])
-    writer = RunWriter(tmp_path / "run", "fem", case.resolved_toml(), quiet=True)
-    try:
-        fem_reference.run(case.problem(), writer)
-    except fem_reference.PhysicalFailure as exc:
-        assert "element" in str(exc) and "reduction" in str(exc)
-    assert writer.rows[-1]["reduction"] > 0.12
-    assert max(r["penetration_ratio"] for r in writer.rows) < 0.01
+def test_coarse_forging_completes_or_stops_with_a_diagnosis():
+    """The forging case on its coarse rung (2 mm mesh; the run `make verify` makes, from its
+    cache): it runs past 12 % reduction (where the billet first folds at the boss fillets)
+    and either completes at 70 % or stops with a PhysicalFailure whose reason names the
+    reduction and the element or node, after its last converged row; every row finite,
+    penetration under 1 % of the element size (max norm over the rows)."""
+    summary, _, hist = read_run(verify_run("die_forging", "fem", "coarse"))
+    assert hist.reduction.iloc[-1] > 0.12
+    if summary["status"] == "completed":
+        assert hist.reduction.iloc[-1] == pytest.approx(0.7)
+    else:
+        assert summary["status"] == "failed", summary
+        reason = summary["reason"]
+        assert "reduction" in reason and ("element" in reason or "node" in reason), reason
+    assert np.isfinite(hist[["force", "width", "height", "area"]].to_numpy()).all()
+    assert hist.penetration_ratio.max() < 0.01

@@ -493,7 +493,10 @@ def test_shipped_forging_case_reaches_70_percent():
     (3.695 -> 3.712 MN/m at 9.48 -> 9.63 %, the slope before carried on predicts 3.708;
     4.716 -> 4.807 at 18.52 -> 18.69 %, predicted 4.797). The direct jumps at fixed dies
     reach -4.6 % (the transferred stress inside the yield surface where it varies fast);
-    the next increment recovers them."""
+    the next increment recovers them. Does not pass at 4e64cc3 (2026-12-15): the run fails
+    at 60.4 %, a re-equilibration after its 23rd remesh converging on none of the three
+    meshes; at 3776a02 it reached 70 % (23 remeshes, 1111 s) but wrote a row at a Jacobian
+    ratio of 0.029, which 4e64cc3 no longer commits (verification/shortfalls.toml)."""
     summary, _, hist = read_run(verify_run("die_forging", "fem"))
     assert summary["status"] == "completed", summary.get("reason")
     problem = load_case("die_forging").problem()
