@@ -95,8 +95,11 @@ def marker_map(model: Model, markers: np.ndarray):
 # (gmsh algorithm, re-equilibration stages, element size factor) tried in turn at a
 # remesh: another mesh of the same outline when the first one's re-equilibration fails
 # (the forging at 2 mm, 56 %: the frontal-Delaunay mesh's did, relative residual 0.03),
-# then a finer one (for this remesh only)
-REMESH_ATTEMPTS = ((6, 8, 1.0), (5, 32, 1.0), (6, 32, 0.75))
+# then finer ones (for this remesh only; the next remesh goes back to the case's size). The
+# half-size mesh: the 1 mm forging at 60.4 % (4e64cc3) failed on the first three (relative
+# residual 1.3e-4 on the 0.75 x mesh) and, resumed from its checkpoint with this fourth,
+# re-equilibrated on 20 856 elements and reached 70 % (32 remeshes)
+REMESH_ATTEMPTS = ((6, 8, 1.0), (5, 32, 1.0), (6, 32, 0.75), (5, 64, 0.5))
 
 
 class RemeshNeeded(Exception):

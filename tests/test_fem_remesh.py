@@ -496,7 +496,10 @@ def test_shipped_forging_case_reaches_70_percent():
     the next increment recovers them. Does not pass at 4e64cc3 (2026-12-15): the run fails
     at 60.4 %, a re-equilibration after its 23rd remesh converging on none of the three
     meshes; at 3776a02 it reached 70 % (23 remeshes, 1111 s) but wrote a row at a Jacobian
-    ratio of 0.029, which 4e64cc3 no longer commits (verification/shortfalls.toml)."""
+    ratio of 0.029, which 4e64cc3 no longer commits (verification/shortfalls.toml). With the
+    fourth remesh attempt (half-size mesh) the 4e64cc3 run, resumed from its checkpoint at
+    59.1 %, reaches 70 % with 32 remeshes and passes these checks (every row's Jacobian ratio
+    >= 0.074, penetration <= 0.50 % of h)."""
     summary, _, hist = read_run(verify_run("die_forging", "fem"))
     assert summary["status"] == "completed", summary.get("reason")
     problem = load_case("die_forging").problem()
