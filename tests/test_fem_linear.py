@@ -70,25 +70,37 @@ def test_pardiso_solves_what_superlu_solves_on_later_tangents():
     assert max(residuals) <= 1e-10, residuals
 
 
+def compression_with_each_back_end(tmp_path, reduction):
+    """(rows, extras) by back end of the homogeneous compression (4 mm mesh, friction 0.3)
+    to `reduction`."""
+    rows, extras = {}, {}
+    for backend in ("pardiso", "superlu"):
+        case, problem, _, _ = loaded("homogeneous_compression", backend, 4e-3)
+        problem["loading"]["reduction"] = reduction
+        problem["loading"]["snapshots"] = [reduction]
+        writer = RunWriter(tmp_path / backend, "fem", case.resolved_toml(), quiet=True)
+        extras[backend] = fem_reference.run(problem, writer)
+        rows[backend] = writer.rows
+    return rows, extras
+
+
+def force_difference(rows) -> float:
+    """Largest |F_pardiso - F_superlu| over the rows / largest |F_superlu|."""
+    force_p = np.array([r["force"] for r in rows["pardiso"]])
+    force_s = np.array([r["force"] for r in rows["superlu"]])
+    return float(np.abs(force_p - force_s).max() / np.abs(force_s).max())
+
+
 def test_a_run_is_the_same_with_either_back_end(tmp_path):
     """The homogeneous compression (4 mm mesh, friction 0.3) to 10 %: the same increments and
     Newton iterations, and every row's force within 1e-9 of the other (relative); the summary
     names the back end."""
-    rows, extras = {}, {}
-    for backend in ("pardiso", "superlu"):
-        case, problem, _, _ = loaded("homogeneous_compression", backend, 4e-3)
-        problem["loading"]["reduction"] = 0.1
-        problem["loading"]["snapshots"] = [0.1]
-        writer = RunWriter(tmp_path / backend, "fem", case.resolved_toml(), quiet=True)
-        extras[backend] = fem_reference.run(problem, writer)
-        rows[backend] = writer.rows
+    rows, extras = compression_with_each_back_end(tmp_path, 0.1)
     assert extras["pardiso"]["linear_solver"] == "pardiso"
     assert extras["superlu"]["linear_solver"] == "superlu"
     assert [r["newton_iterations"] for r in rows["pardiso"]] == \
         [r["newton_iterations"] for r in rows["superlu"]]
-    force_p = np.array([r["force"] for r in rows["pardiso"]])
-    force_s = np.array([r["force"] for r in rows["superlu"]])
-    assert np.abs(force_p - force_s).max() <= 1e-9 * np.abs(force_s).max()
+    assert force_difference(rows) <= 1e-9
 
 
 def test_pardiso_asked_for_where_it_is_missing_is_an_input_error(monkeypatch):
@@ -107,17 +119,8 @@ def test_a_pardiso_solution_above_the_residual_bound_is_solved_again_by_superlu(
     the run counts them (linear_solver_fallbacks, one per linear solve at least) and its
     forces equal a SuperLU run's to 1e-12 (relative, max norm)."""
     monkeypatch.setattr(linear, "PARDISO_RESIDUAL", -1.0)
-    rows, extras = {}, {}
-    for backend in ("pardiso", "superlu"):
-        case, problem, _, _ = loaded("homogeneous_compression", backend, 4e-3)
-        problem["loading"]["reduction"] = 0.05
-        problem["loading"]["snapshots"] = [0.05]
-        writer = RunWriter(tmp_path / backend, "fem", case.resolved_toml(), quiet=True)
-        extras[backend] = fem_reference.run(problem, writer)
-        rows[backend] = writer.rows
+    rows, extras = compression_with_each_back_end(tmp_path, 0.05)
     solves = extras["pardiso"]["newton_iterations_mean"] * extras["pardiso"]["increments"]
     assert extras["pardiso"]["linear_solver_fallbacks"] >= solves > 0
     assert extras["superlu"]["linear_solver_fallbacks"] == 0
-    force_p = np.array([r["force"] for r in rows["pardiso"]])
-    force_s = np.array([r["force"] for r in rows["superlu"]])
-    assert np.abs(force_p - force_s).max() <= 1e-12 * np.abs(force_s).max()
+    assert force_difference(rows) <= 1e-12
