@@ -175,8 +175,9 @@ ANGLE_LOSS = 0.2
 
 
 def angle_remesh_element(model: Model, threshold: float):
-    """The element (index, smallest angle) whose smallest angle is below `threshold` and
-    below (1 - ANGLE_LOSS) x its angle on the undeformed mesh, the lowest such; None if none."""
+    """The element (index, smallest angle, that angle when its mesh was made) whose smallest
+    angle is below `threshold` and below (1 - ANGLE_LOSS) x its angle on the undeformed mesh,
+    the lowest such; None if none."""
     if getattr(model, "_meshed_angles", None) is None:
         model._meshed_angles = model.quality(np.zeros(model.ndof))
     q = model.quality()
@@ -184,7 +185,7 @@ def angle_remesh_element(model: Model, threshold: float):
     if not worn.any():
         return None
     e = int(np.flatnonzero(worn)[np.argmin(q[worn])])
-    return e, float(q[e])
+    return e, float(q[e]), float(model._meshed_angles[e])
 
 
 def solve_fallbacks(model: Model) -> int:
@@ -411,8 +412,9 @@ def run(problem: dict, writer) -> dict:
             if forced:
                 raise RemeshNeeded(f"forced at fem.remesh_at = {p['remesh_at']:g}")
             if worn is not None:
-                raise RemeshNeeded(f"element {worn[0]}: smallest angle {worn[1]:.2f} deg < "
-                                   f"fem.remesh_min_angle = {p['remesh_min_angle']:g}")
+                raise RemeshNeeded(f"element {worn[0]}: smallest angle {worn[1]:.2f} deg "
+                                   f"({worn[2]:.2f} deg when meshed) < fem.remesh_min_angle = "
+                                   f"{p['remesh_min_angle']:g}")
             raise RemeshNeeded(f"element {ej}: Jacobian ratio {ratio[ej]:.3g} < "
                                f"fem.remesh_min_jacobian_ratio = "
                                f"{p['remesh_min_jacobian_ratio']:g}")

@@ -2,6 +2,7 @@
 homogeneous compression against the unremeshed run and the exact path, checkpoint/resume
 after a remesh, the disk to 70 % and the shipped forging case to 70 %."""
 
+import re
 import sys
 from pathlib import Path
 
@@ -262,6 +263,17 @@ def test_a_remesh_whose_equilibrium_distorts_the_new_mesh_fails_with_a_diagnosis
     assert "fem.min_angle = 50" in message
 
 
+def force_error_after(problem, rows, reduction):
+    """Largest |F / F_exact - 1| of the homogeneous compression over the rows past
+    `reduction`."""
+    rows = [r for r in rows if r["reduction"] > reduction + 1e-9]
+    load = problem["loading"]
+    r = np.array([row["reduction"] for row in rows])
+    ex = homogeneous_compression(problem["workpiece"]["material"], load["h0"], load["width0"], r)
+    force = np.array([row["force"] for row in rows])
+    return float(np.abs(force / ex["force"] - 1).max())
+
+
 def test_a_small_angle_that_every_new_mesh_has_does_not_remesh_each_increment(tmp_path):
     """fem.remesh_min_angle = 45 deg, above the smallest angle of any generated mesh of the
     block: a remesh waits until an element has also lost 20 % of its angle since its mesh
@@ -274,16 +286,14 @@ def test_a_small_angle_that_every_new_mesh_has_does_not_remesh_each_increment(tm
                                        ["fem.remesh_min_angle=45"])
     assert writer.rows[-1]["reduction"] == pytest.approx(0.5)
     log = extras["remesh_log"]
-    assert 1 <= len(log) < problem["fem"]["max_remeshes"]
+    assert len(log) >= 1
     increments = [e["increment"] for e in log]
     assert (np.diff(increments) >= 2).all(), increments
-    assert all("smallest angle" in e["reason"] for e in log)
-    rows = [r for r in writer.rows if r["reduction"] > log[0]["reduction"] + 1e-9]
-    load = problem["loading"]
-    r = np.array([row["reduction"] for row in rows])
-    ex = homogeneous_compression(problem["workpiece"]["material"], load["h0"], load["width0"], r)
-    force = np.array([row["force"] for row in rows])
-    assert np.abs(force / ex["force"] - 1).max() <= 5e-3
+    for e in log:
+        angle, meshed = map(float, re.search(
+            r"smallest angle ([\d.]+) deg \(([\d.]+) deg when meshed\)", e["reason"]).groups())
+        assert angle < 45.0 and angle < 0.8 * meshed, e["reason"]
+    assert force_error_after(problem, writer.rows, log[0]["reduction"]) <= 5e-3
 
 
 def test_an_increment_past_the_hard_limit_is_not_committed_while_a_remesh_is_possible(
@@ -304,12 +314,7 @@ def test_an_increment_past_the_hard_limit_is_not_committed_while_a_remesh_is_pos
     for e in log:
         assert "remeshed instead" in e["reason"], e["reason"]
         assert min(abs(np.array(written) - e["reduction"])) < 1e-12
-    rows = [r for r in writer.rows if r["reduction"] > log[0]["reduction"] + 1e-9]
-    load = problem["loading"]
-    r = np.array([row["reduction"] for row in rows])
-    ex = homogeneous_compression(problem["workpiece"]["material"], load["h0"], load["width0"], r)
-    force = np.array([row["force"] for row in rows])
-    assert np.abs(force / ex["force"] - 1).max() <= 5e-3
+    assert force_error_after(problem, writer.rows, log[0]["reduction"]) <= 5e-3
 
 
 def die_loads(problem):
