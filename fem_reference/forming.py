@@ -174,23 +174,15 @@ def remesh_size(problem: dict, die_disp: dict):
 ANGLE_LOSS = 0.2
 
 
-def angle_remesh_element(model: Model, threshold: float):
+def angle_remesh_element(model: Model, q, threshold: float):
     """The element (index, smallest angle, that angle when its mesh was made) whose smallest
-    angle is below `threshold` and below (1 - ANGLE_LOSS) x its angle on the undeformed mesh,
-    the lowest such; None if none."""
-    if getattr(model, "_meshed_angles", None) is None:
-        model._meshed_angles = model.quality(np.zeros(model.ndof))
-    q = model.quality()
-    worn = (q < threshold) & (q < (1.0 - ANGLE_LOSS) * model._meshed_angles)
+    angle q (model.quality()) is below `threshold` and below (1 - ANGLE_LOSS) x its angle on
+    the undeformed mesh, the lowest such; None if none."""
+    worn = (q < threshold) & (q < (1.0 - ANGLE_LOSS) * model.meshed_angles)
     if not worn.any():
         return None
     e = int(np.flatnonzero(worn)[np.argmin(q[worn])])
-    return e, float(q[e]), float(model._meshed_angles[e])
-
-
-def solve_fallbacks(model: Model) -> int:
-    """PARDISO solves of this model redone by SuperLU (model.Sparsity.solve)."""
-    return model._pattern.fallbacks if model._pattern is not None else 0
+    return e, float(q[e]), float(model.meshed_angles[e])
 
 
 def jacobian_ratio(model: Model, u=None):
@@ -370,7 +362,7 @@ def run(problem: dict, writer) -> dict:
         ratio = jacobian_ratio(model)
         ej = int(np.argmin(ratio))
         forced = p["remesh_at"] > 0 and abs(r - p["remesh_at"]) < 1e-9
-        worn = angle_remesh_element(model, p["remesh_min_angle"])
+        worn = angle_remesh_element(model, q, p["remesh_min_angle"])
         remesh_now = can_remesh(r) and (worn is not None or forced
                                         or ratio[ej] < p["remesh_min_jacobian_ratio"])
         if q[e] < p["min_angle"] and not remesh_now:
@@ -488,7 +480,7 @@ def run(problem: dict, writer) -> dict:
         poly = remesh.outline(old)
         perimeter = float(np.hypot(*(np.roll(poly, -1, axis=0) - poly).T).sum())
         acc["contact_time"] += old.contact_time
-        acc["fallbacks"] = acc.get("fallbacks", 0) + solve_fallbacks(old)
+        acc["fallbacks"] = acc.get("fallbacks", 0) + old.solve_fallbacks
         model, j0 = new, j0_new
         add_dissipation(out)
         model.commit(u, out)
@@ -567,7 +559,7 @@ def run(problem: dict, writer) -> dict:
                      plastic=acc["plastic"], friction=acc["friction"],
                      min_angle=acc["min_angle"], pen=acc["pen"], pen_m=acc.get("pen_m", 0.0),
                      jratio=acc.get("jratio", 1.0), reduction_now=acc["reduction"],
-                     fallbacks=acc.get("fallbacks", 0) + solve_fallbacks(model),
+                     fallbacks=acc.get("fallbacks", 0) + model.solve_fallbacks,
                      last_remesh_increment=acc["last_remesh_increment"],
                      remesh_log=json.dumps(remesh_log),
                      # the current mesh (a remesh replaces the generated one), its weights
@@ -705,7 +697,7 @@ def run(problem: dict, writer) -> dict:
         cutbacks=stats.cutbacks, remeshes=len(remesh_log), remesh_log=remesh_log,
         linear_solver=model.linear_solver,
         # PARDISO solutions whose residual was above linear.PARDISO_RESIDUAL, redone by SuperLU
-        linear_solver_fallbacks=acc.get("fallbacks", 0) + solve_fallbacks(model),
+        linear_solver_fallbacks=acc.get("fallbacks", 0) + model.solve_fallbacks,
         max_penetration_ratio=acc["pen"],
         max_penetration=acc.get("pen_m", 0.0),
         min_angle_deg=acc["min_angle"], jacobian_ratio_min=acc.get("jratio", 1.0),

@@ -19,6 +19,7 @@ tests/test_fem_linear.py).
 
 from __future__ import annotations
 
+import functools
 import os
 
 import numpy as np
@@ -31,8 +32,10 @@ REFINEMENT_STEPS = 4
 PARDISO_RESIDUAL = 1e-9
 
 
+@functools.cache
 def pardiso_available() -> bool:
-    """pypardiso imports and finds MKL's runtime library."""
+    """pypardiso imports and finds MKL's runtime library (looked up once: ctypes' library
+    search runs a subprocess, and every model, one per remesh, asks)."""
     try:
         import pypardiso
 

@@ -386,6 +386,8 @@ class Model:
         self.contact_time = 0.0  # wall time spent in contact evaluation (for the benchmark)
         self._pattern = None  # fixed sparsity of K and of the bordered solve (built on use)
         self.linear_solver = resolve(linear_solver)  # "superlu" | "pardiso"
+        # smallest angle of each element as meshed (the remesh trigger measures its loss)
+        self.meshed_angles = self.quality(np.zeros(self.ndof))
 
     # ------------------------------------------------------------------- boundary geometry
     def _boundary(self):
@@ -529,6 +531,11 @@ class Model:
         return fint - fext - fcon, K, out
 
     # ----------------------------------------------------------------------- linear solve
+    @property
+    def solve_fallbacks(self) -> int:
+        """PARDISO solves of this model redone by SuperLU (Sparsity.solve)."""
+        return self._pattern.fallbacks if self._pattern is not None else 0
+
     def _sparsity(self):
         """The fixed pattern of K (element blocks and every boundary edge's contact block),
         built once: assembly is then a bincount into it, and the bordered free-dof matrix of
