@@ -61,6 +61,8 @@ def one(size: float, reduction: float) -> dict:
                 share_other=shares.get("line_search_and_output"),
                 force_final=last["force"], width_final=last["width"],
                 eqps_max_final=last["eqps_max"],
+                threads=extras.get("threads"), linear_solver=extras.get("linear_solver"),
+                mkl_threads=os.environ.get("MKL_NUM_THREADS", "1"),
                 max_penetration_ratio=extras.get("max_penetration_ratio"),
                 min_angle_deg=extras.get("min_angle_deg"))
 

@@ -696,6 +696,7 @@ def run(problem: dict, writer) -> dict:
         newton_iterations_mean=float(np.mean(stats.iterations)) if stats.iterations else 0.0,
         cutbacks=stats.cutbacks, remeshes=len(remesh_log), remesh_log=remesh_log,
         linear_solver=model.linear_solver,
+        threads=model.threads,  # of the compiled element passes (model.choose_threads)
         # PARDISO solutions whose residual was above linear.PARDISO_RESIDUAL, redone by SuperLU
         linear_solver_fallbacks=acc.get("fallbacks", 0) + model.solve_fallbacks,
         max_penetration_ratio=acc["pen"],

@@ -24,6 +24,10 @@ import os
 
 import numpy as np
 
+# Fewer do not pay: the 1 mm disk's tangent at 2 % took 3 steps (6.6 ms of solve phase against
+# 1.7 ms with none, the residual 4e-16 |b| either way, beside a 20 ms factorisation), but with
+# 0 or 1 the re-equilibration after a remesh of test_fem_remesh's small-angle compression
+# failed, with 2 or 4 it converges.
 REFINEMENT_STEPS = 4
 
 # Largest relative residual |A x - b| / |b| (2-norm) of a PARDISO solution that is used; one
@@ -55,7 +59,7 @@ def resolve(name: str) -> str:
 class PardisoLU:
     """Numeric LU of matrices of one fixed pattern (CSC, sorted indices) by MKL PARDISO."""
 
-    def __init__(self):
+    def __init__(self, threads: int = 1):
         import pypardiso
 
         solver = pypardiso.PyPardisoSolver(mtype=11)  # real, nonsymmetric
@@ -67,11 +71,13 @@ class PardisoLU:
                              (13, 0)):  # no weighted matching (the module docstring says why)
             solver.set_iparm(iparm, value)
         if "MKL_NUM_THREADS" not in os.environ:
-            # one thread unless asked: MKL's idle threads spin, and make verify runs two
-            # solver processes on the 2 cores (2 mm disk to 50 % beside another run: 32.3 s
-            # of CPU with MKL's default 2 threads, 17.5 s with one, the same iterates; a
-            # PARDISO-only limit, MKL_Domain_Set_Num_Threads, left it at 30.4 s)
-            solver.libmkl.MKL_Set_Num_Threads(1)
+            # the model's thread count (model.choose_threads; 1 where make verify runs two
+            # solver processes on the 2 cores: MKL's idle threads spin, and the 2 mm disk to
+            # 50 % beside another run took 32.3 s of CPU with 2 threads, 17.5 s with one).
+            # The factors' round-off depends on it (1.5e-13 of a 1 mm disk solution between
+            # 1 and 2 threads): FEM_NUM_THREADS=1 for runs equal to the last bit
+            solver.libmkl.MKL_Set_Num_Threads(int(threads))
+        self.threads = int(threads)
         self._solver = solver
         self._analysed = False
         self._matrix = None
@@ -92,7 +98,7 @@ class PardisoLU:
     def __deepcopy__(self, memo):
         # PARDISO's handle addresses its internal memory: a copy sharing it would overwrite
         # the original's factors and free them twice. A copy analyses afresh
-        return PardisoLU()
+        return PardisoLU(self.threads)
 
     def __del__(self):
         try:

@@ -13,21 +13,24 @@ Consistent tangent: the first Piola stress P(F, J_bar) and its exact derivatives
 components of F and J_bar come from one compiled pass per quadrature point (the material
 differentiated in closed form, the kinematics by the chain rule; tests hold it to complex steps
 through the vectorised first_piola to 1e-10); the F-bar coupling through J_bar is then
-assembled element by element, vectorised over elements and quadrature points.
+assembled element by element.
 
 Scikit-fem supplies the mesh, the P2 basis (gradients, quadrature weights, dof numbering) and
-the L2 forms used for recovery; the element integrals here are small named einsum forms.
+the L2 forms used for recovery. The passes over quadrature points and elements (F, the stress,
+the element forces and tangents) are compiled loops on numba's threads (choose_threads), each
+point and element done by one thread, so their numbers do not depend on the thread count.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from numba import njit
+from numba import njit, prange
 
 from . import material as mat
 
@@ -143,10 +146,16 @@ def first_piola_tangent(material: dict, F, jbar, state: State, fbar: bool):
 INADMISSIBLE = 1e-12
 
 
-@njit(cache=True)
+# Points per chunk of the parallel loops: each chunk allocates its scratch once (an allocation
+# per point would cost as much as the point).
+CHUNK = 256
+
+
+@njit(cache=True, parallel=True)
 def _piola_kernel(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L, Nj, tau, be,
                   eqps, dgamma, plastic, Fb):
-    """first_piola / first_piola_tangent at every point, compiled: one pass per point.
+    """first_piola / first_piola_tangent at every point, compiled and threaded over chunks of
+    points (each point's result is independent of the thread count).
 
     Parameters
     ----------
@@ -158,16 +167,37 @@ def _piola_kernel(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L, Nj, 
         (n, 2, 2), (n, 4), (n, 4), (n,), (n,), (n,) bool, (n, 2, 2); L and Nj only when
         tangent.
 
-    Returns the index of a point whose return map did not converge, -2 - i when point i's
-    trial state is inadmissible (a singular trial be), or -1.
+    Returns -2 - i for the first point i whose trial state is inadmissible (a singular trial
+    be), else the last point whose return map did not converge, else -1.
     """
+    n = F.shape[0]
+    chunks = (n + CHUNK - 1) // CHUNK
+    status = np.full(chunks, -1, dtype=np.int64)
+    for c in prange(chunks):
+        status[c] = _piola_points(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L,
+                                  Nj, tau, be, eqps, dgamma, plastic, Fb, c * CHUNK,
+                                  min(n, (c + 1) * CHUNK))
+    for c in range(chunks):
+        if status[c] <= -2:
+            return status[c]
+    bad = -1
+    for c in range(chunks):
+        bad = max(bad, status[c])
+    return bad
+
+
+@njit(cache=True)
+def _piola_points(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L, Nj, tau, be,
+                  eqps, dgamma, plastic, Fb, start, stop):
+    """_piola_kernel on the points start..stop-1 (one pass per point); returns that range's
+    status as _piola_kernel defines it."""
     bad = -1
     dtau = np.zeros((4, 3))
     dlog = np.empty((3, 3))
     trial = np.empty(4)
     tp = np.empty(4)
     bp = np.empty(4)
-    for i in range(F.shape[0]):
+    for i in range(start, stop):
         f00, f01, f10, f11 = F[i, 0, 0], F[i, 0, 1], F[i, 1, 0], F[i, 1, 1]
         J = f00 * f11 - f01 * f10
         # F^-T
@@ -286,6 +316,93 @@ def _piola_kernel(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L, Nj, 
     return bad
 
 
+@njit(cache=True, parallel=True)
+def _gradients(dN, ue, F):
+    """F[e, q] = I + sum_a ue[e, a] (x) dN[e, q, a]: the deformation gradient at every point.
+
+    Parameters
+    ----------
+    dN : (E, Q, 6, 2) reference shape-function gradients; ue : (E, 6, 2) element displacements
+    F : (E, Q, 2, 2) output
+    """
+    for e in prange(dN.shape[0]):
+        for q in range(dN.shape[1]):
+            for i in range(2):
+                for j in range(2):
+                    acc = 1.0 if i == j else 0.0
+                    for a in range(6):
+                        acc += ue[e, a, i] * dN[e, q, a, j]
+                    F[e, q, i, j] = acc
+
+
+@njit(cache=True, parallel=True)
+def _element_forces(dN, wP, re):
+    """re[e, 2a + k] = sum_q sum_j wP[e, q, k, j] dN[e, q, a, j]: int P : Grad(N_a e_k) dV.
+
+    Parameters
+    ----------
+    dN : (E, Q, 6, 2); wP : (E, Q, 2, 2) first Piola stress times the quadrature weight
+    re : (E, 12) output
+    """
+    for e in prange(dN.shape[0]):
+        for a in range(6):
+            for k in range(2):
+                acc = 0.0
+                for q in range(dN.shape[1]):
+                    acc += wP[e, q, k, 0] * dN[e, q, a, 0] + wP[e, q, k, 1] * dN[e, q, a, 1]
+                re[e, 2 * a + k] = acc
+
+
+@njit(cache=True, parallel=True)
+def _element_stiffness(dN, w, L, Nj, cof, volume, fbar, ke):
+    """Element tangents ke[e, 2a + k, 2b + l] = sum_q w dN_a,j L[k, j, l, n] dN_b,n, plus with
+    F-bar the coupling through the element-mean J: g h^T, g[2a + k] = sum_q w Nj[k, j] dN_a,j
+    (dP / dJ_bar) and h[2b + l] = sum_q w cof[l, n] dN_b,n / volume (dJ_bar / du).
+
+    Parameters
+    ----------
+    dN : (E, Q, 6, 2); w : (E, Q) quadrature weights; L : (E, Q, 2, 2, 2, 2) dP/dF
+    Nj, cof : (E, Q, 2, 2) dP/dJ_bar and the cofactor of F; volume : (E,); fbar : bool
+    ke : (E, 12, 12) output
+    """
+    nq = dN.shape[1]
+    for e in prange(dN.shape[0]):
+        wl = np.empty((2, 2, 2, 2))
+        g = np.zeros(12)
+        h = np.zeros(12)
+        for r in range(12):
+            for c in range(12):
+                ke[e, r, c] = 0.0
+        for q in range(nq):
+            wq = w[e, q]
+            for k in range(2):
+                for j in range(2):
+                    for l in range(2):
+                        for n in range(2):
+                            wl[k, j, l, n] = wq * L[e, q, k, j, l, n]
+            for a in range(6):
+                da0, da1 = dN[e, q, a, 0], dN[e, q, a, 1]
+                for k in range(2):
+                    # row (a, k) of B^T (w L): t[l, n] = sum_j dN_a,j w L[k, j, l, n]
+                    t00 = da0 * wl[k, 0, 0, 0] + da1 * wl[k, 1, 0, 0]
+                    t01 = da0 * wl[k, 0, 0, 1] + da1 * wl[k, 1, 0, 1]
+                    t10 = da0 * wl[k, 0, 1, 0] + da1 * wl[k, 1, 1, 0]
+                    t11 = da0 * wl[k, 0, 1, 1] + da1 * wl[k, 1, 1, 1]
+                    r = 2 * a + k
+                    for b in range(6):
+                        db0, db1 = dN[e, q, b, 0], dN[e, q, b, 1]
+                        ke[e, r, 2 * b] += t00 * db0 + t01 * db1
+                        ke[e, r, 2 * b + 1] += t10 * db0 + t11 * db1
+                    if fbar:
+                        g[r] += wq * (Nj[e, q, k, 0] * da0 + Nj[e, q, k, 1] * da1)
+                        h[r] += wq * (cof[e, q, k, 0] * da0 + cof[e, q, k, 1] * da1) \
+                            / volume[e]
+        if fbar:
+            for r in range(12):
+                for c in range(12):
+                    ke[e, r, c] += g[r] * h[c]
+
+
 def piola_compiled(material: dict, F, jbar, state: State, fbar: bool, tangent: bool):
     """P (and dP/dF, dP/dJ_bar when tangent) and the trial state by the compiled kernel: the
     same values as first_piola / first_piola_tangent (tests hold them to 1e-10)."""
@@ -320,6 +437,26 @@ def piola_compiled(material: dict, F, jbar, state: State, fbar: bool, tangent: b
         return P.reshape(shape + (2, 2)), out
     return (P.reshape(shape + (2, 2)), L.reshape(shape + (2, 2, 2, 2)),
             Nj.reshape(shape + (2, 2)), out)
+
+
+# Quadrature points from which the compiled element passes run on numba's threads: below it
+# a parallel region's fork and join cost more than the pass saves.
+PARALLEL_FROM = 4000
+
+
+def choose_threads(n_points: int) -> int:
+    """Threads of the compiled element passes: FEM_NUM_THREADS if set, else 1 below
+    PARALLEL_FROM quadrature points, else numba's thread count (NUMBA_NUM_THREADS, the cores).
+    Every point is computed by one thread alone and the sums over elements are serial, so the
+    numbers do not depend on the count. PARDISO's factorisation uses as many (linear.py), unless
+    MKL_NUM_THREADS says otherwise; its round-off does depend on the count."""
+    import numba
+
+    top = numba.config.NUMBA_NUM_THREADS
+    env = os.environ.get("FEM_NUM_THREADS")
+    if env:
+        return max(1, min(top, int(env)))
+    return top if n_points >= PARALLEL_FROM else 1
 
 
 # ----------------------------------------------------------------------------- the model
@@ -359,11 +496,6 @@ class Model:
         self.dN = np.stack([b.basis[a][0].grad for a in range(6)], axis=0)  # (6, 2, E, Q)
         self.dN = np.ascontiguousarray(np.transpose(self.dN, (2, 3, 0, 1)))  # (E, Q, 6, 2)
         self.volume = self.w.sum(1)  # (E,)
-        # B[e, q, (i, j), (a, k)] = delta_ik dN_a/dX_j: Grad u = B u_e (TL: built once)
-        B = np.zeros((self.ne, self.nq, 2, 2, 6, 2))
-        for i in range(2):
-            B[:, :, i, :, :, i] = np.swapaxes(self.dN, -1, -2)
-        self.B = B.reshape(self.ne, self.nq * 4, 12)
         edofs = np.stack([2 * self.enodes, 2 * self.enodes + 1], axis=-1).reshape(self.ne, 12)
         self.edofs = edofs
         self._rows = np.repeat(edofs, 12, axis=1).ravel()
@@ -387,6 +519,7 @@ class Model:
         self._pattern = None  # fixed sparsity of K and of the bordered solve (built on use)
         self.linear_solver = resolve(linear_solver)  # "superlu" | "pardiso"
         # smallest angle of each element as meshed (the remesh trigger measures its loss)
+        self.threads = choose_threads(self.ne * self.nq)
         self.meshed_angles = self.quality(np.zeros(self.ndof))
 
     # ------------------------------------------------------------------- boundary geometry
@@ -452,10 +585,22 @@ class Model:
 
     # -------------------------------------------------------------------------- kinematics
     def deformation_gradient(self, u):
-        F = (self.B @ u[self.edofs][:, :, None]).reshape(self.ne, self.nq, 2, 2)
-        F[..., 0, 0] += 1.0
-        F[..., 1, 1] += 1.0
+        import numba
+
+        numba.set_num_threads(self.threads)  # per calling thread: another model may differ
+        F = np.empty((self.ne, self.nq, 2, 2))
+        _gradients(self.dN, np.ascontiguousarray(u.reshape(-1, 2)[self.enodes]), F)
         return F
+
+    def deformation_gradient_checked(self, u):
+        """F and J = det F at every point; raises Inverted where J <= 0 (or not finite)."""
+        F = self.deformation_gradient(u)
+        J = F[..., 0, 0] * F[..., 1, 1] - F[..., 0, 1] * F[..., 1, 0]
+        if not np.all(J > 0) or not np.all(np.isfinite(J)):
+            bad = np.where(np.isfinite(J), J, -np.inf)
+            e = int(np.unravel_index(np.argmin(bad), J.shape)[0])
+            raise Inverted(e, float(J.min()))
+        return F, J
 
     def element_mean_j(self, J):
         return (self.w * J).sum(1) / self.volume
@@ -468,12 +613,7 @@ class Model:
     def evaluate(self, u, loads: Loads, tangent: bool = True, state: State | None = None):
         """Residual (and tangent) at displacement u under loads; trial state in `out`."""
         state = self.state if state is None else state
-        F = self.deformation_gradient(u)
-        J = F[..., 0, 0] * F[..., 1, 1] - F[..., 0, 1] * F[..., 1, 0]
-        if not np.all(J > 0) or not np.all(np.isfinite(J)):
-            bad = np.where(np.isfinite(J), J, -np.inf)
-            e = int(np.unravel_index(np.argmin(bad), J.shape)[0])
-            raise Inverted(e, float(J.min()))
+        F, J = self.deformation_gradient_checked(u)
         jbar_e = self.element_mean_j(J)
         jbar = np.broadcast_to(jbar_e[:, None], J.shape)
         if tangent:
@@ -482,23 +622,18 @@ class Model:
             P, out = piola_compiled(self.material, F, jbar, state, self.fbar, False)
         out.pop("yielding")
         out["F"] = F
-        wP = (self.w[..., None, None] * P).reshape(self.ne, 1, self.nq * 4)
-        re = (wP @ self.B)[:, 0]
+        re = np.empty((self.ne, 12))
+        _element_forces(self.dN, self.w[..., None, None] * P, re)
         fint = np.bincount(self.edofs.ravel(), re.ravel(), minlength=self.ndof)
         fext = np.zeros(self.ndof)
         K = None
         if tangent:
-            Lw = self.w[..., None, None] * L.reshape(self.ne, self.nq, 4, 4)
-            T = (Lw @ self.B.reshape(self.ne, self.nq, 4, 12)).reshape(self.ne, self.nq * 4, 12)
-            ke = np.swapaxes(self.B, 1, 2) @ T
-            if self.fbar:
-                cof = np.empty_like(F)
-                cof[..., 0, 0], cof[..., 1, 1] = F[..., 1, 1], F[..., 0, 0]
-                cof[..., 0, 1], cof[..., 1, 0] = -F[..., 1, 0], -F[..., 0, 1]
-                wc = ((self.w / self.volume[:, None])[..., None, None] * cof)
-                h = (wc.reshape(self.ne, 1, -1) @ self.B)[:, 0]
-                g = ((self.w[..., None, None] * Nj).reshape(self.ne, 1, -1) @ self.B)[:, 0]
-                ke += g[:, :, None] * h[:, None, :]
+            cof = np.empty_like(F)
+            cof[..., 0, 0], cof[..., 1, 1] = F[..., 1, 1], F[..., 0, 0]
+            cof[..., 0, 1], cof[..., 1, 0] = -F[..., 1, 0], -F[..., 0, 1]
+            ke = np.empty((self.ne, 12, 12))
+            _element_stiffness(self.dN, self.w, np.ascontiguousarray(L), np.ascontiguousarray(Nj),
+                               cof, self.volume, self.fbar, ke)
             pattern = self._sparsity() if self.pressure_matrix is None else None
             if pattern is None:
                 K = sp.csr_matrix((ke.ravel(), (self._rows, self._cols)),
@@ -548,7 +683,7 @@ class Model:
                 d = np.stack([2 * e, 2 * e + 1], axis=-1).reshape(len(e), 6)
                 edge_blocks = (np.repeat(d, 6, axis=1), np.tile(d, (1, 6)))
             self._pattern = Sparsity(self.ndof, self._rows, self._cols, edge_blocks,
-                                     self.free, self.gauge, self.linear_solver)
+                                     self.free, self.gauge, self.linear_solver, self.threads)
         return self._pattern
 
     def solve_linear(self, K, rhs):
@@ -658,9 +793,11 @@ class Sparsity:
     a CSC matrix whose data is gathered from K's data and C's nonzeros by one precomputed
     index. Same matrices as the general path (up to the summation order of duplicates)."""
 
-    def __init__(self, ndof, rows, cols, edge_blocks, free, gauge, backend="superlu"):
+    def __init__(self, ndof, rows, cols, edge_blocks, free, gauge, backend="superlu",
+                 threads=1):
         self.ndof = ndof
         self.backend = backend
+        self.threads = threads  # of PARDISO's factorisation
         self._pardiso = None
         self.fallbacks = 0  # PARDISO solves redone by SuperLU (residual above the bound)
         r, c = [np.asarray(rows).ravel()], [np.asarray(cols).ravel()]
@@ -744,7 +881,7 @@ class Sparsity:
             from .linear import PARDISO_RESIDUAL, PardisoLU
 
             if self._pardiso is None:
-                self._pardiso = PardisoLU()
+                self._pardiso = PardisoLU(self.threads)
             A, b = self.bordered(data), self.bordered_rhs(rhs)
             self._pardiso.factor(A)
             x = self._pardiso.solve(b)

@@ -139,6 +139,18 @@ def _line_search(model: Model, loads: Loads, u, du, R0, enabled: bool,
     return best[0]
 
 
+def _full_step(model: Model, u, du):
+    """du, halved (up to INVERSION_HALVINGS times) while it inverts an element: the check of
+    a step taken without a line search, by the deformation gradient alone."""
+    for _ in range(INVERSION_HALVINGS + 1):
+        try:
+            model.deformation_gradient_checked(u + du)
+            return du
+        except Inverted:
+            du = 0.5 * du
+    raise NotConverged("every step inverts an element")
+
+
 # Iterations granted beyond newton_max_iter to an increment that is converging quadratically
 # when it reaches the limit: on the 2 mm disk most cutbacks came at a relative residual of
 # 3e-7 - 5e-7 after 20 iterations, one iteration short, and each cost 20 wasted iterations.
@@ -180,12 +192,11 @@ def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
         trial = u + predictor
         if dp is not None:
             trial[model.fixed] = loads.prescribed
-            dp = None
         try:
-            model.deformation_gradient(trial)
-            u = trial
+            model.deformation_gradient_checked(trial)
+            u, dp = trial, None
         except Inverted:
-            pass
+            pass  # from the committed state, the prescribed dofs by the linearised predictor
     history = []
     last_du = None
     limit = max_iter
@@ -239,9 +250,14 @@ def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
         if not np.all(np.isfinite(du)):
             raise NotConverged(f"singular tangent at Newton iteration {it}")
         near = norm <= 1e3 * tol * ref  # quadratic range: the slope test is round-off there
-        last_du = _line_search(model, loads, u, du, R, params["line_search"] and not near,
-                               params.get("line_search_tries", LINE_SEARCH_TRIES),
-                               params.get("line_search_tol", LINE_SEARCH_TOL)) * du
+        if near or not params["line_search"]:
+            # the full step; the next iteration's evaluation is the only one at this point
+            # (a separate one here only looked for inversion)
+            last_du = _full_step(model, u, du)
+        else:
+            last_du = _line_search(model, loads, u, du, R, True,
+                                   params.get("line_search_tries", LINE_SEARCH_TRIES),
+                                   params.get("line_search_tol", LINE_SEARCH_TOL)) * du
         u = u + last_du
     worst = np.argmax(np.abs(R.reshape(-1, 2)).sum(1))
     raise NotConverged(f"no convergence in {it} Newton iterations (relative residual "

@@ -166,3 +166,57 @@ def test_singular_trial_state_is_an_inverted_element_not_a_crash(tangent):
     assert info.value.element == 1
     F[1, 4] = [[1.5, 0.2], [0.0, 0.8]]  # strongly strained but admissible: evaluated
     fm.piola_compiled(material, F, F[..., 0, 0] * F[..., 1, 1], state, False, tangent)
+
+
+def test_threaded_passes_give_the_same_numbers_as_one_thread():
+    """The compiled element passes run on numba's threads, every point and element by one
+    thread: residual, tangent and trial state at a plastic, contacting state of the
+    compression are bitwise those of one thread (max-norm difference 0)."""
+    import numba
+
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("one thread only on this machine")
+    model, u, loads = mid_increment_state(compression(["fem.mesh_size=2e-3"]), 0.02, 0.025)
+    results = []
+    for threads in (1, 2):
+        model.threads = threads
+        R, K, out = model.evaluate(u, loads)
+        results.append((R, K.data, out["tau"], out["eqps"]))
+    assert (results[0][3] > 0).any()
+    for one, two in zip(*results):
+        assert np.array_equal(one, two)
+
+
+def test_kernel_status_names_the_first_inadmissible_point_across_chunks():
+    """With points spread over several threaded chunks, the kernel still reports the first
+    inadmissible point in point order (the element Newton's message names), whichever
+    chunk finishes first."""
+    from fem_reference import model as fm
+
+    material = dict(compression()["workpiece"]["material"])
+    ne, nq = 1000, 6  # 6000 points: 24 chunks
+    state = fm.State.initial(ne, nq)
+    F = np.broadcast_to(np.eye(2), (ne, nq, 2, 2)).copy()
+    for e in (950, 400, 700):
+        F[e, 2] = [[1e9, 0.0], [0.0, 1e-9]]
+    J = F[..., 0, 0] * F[..., 1, 1]
+    with pytest.raises(fm.Inverted) as info:
+        fm.piola_compiled(material, F, J, state, False, True)
+    assert info.value.element == 400
+
+
+def test_fem_threads_follow_the_environment(monkeypatch):
+    """FEM_NUM_THREADS sets the thread count (capped at numba's); unset, small meshes run on
+    one thread and large ones on numba's count."""
+    import numba
+
+    from fem_reference.model import PARALLEL_FROM, choose_threads
+
+    top = numba.config.NUMBA_NUM_THREADS
+    monkeypatch.setenv("FEM_NUM_THREADS", "1")
+    assert choose_threads(10 * PARALLEL_FROM) == 1
+    monkeypatch.setenv("FEM_NUM_THREADS", str(top + 5))
+    assert choose_threads(10) == top
+    monkeypatch.delenv("FEM_NUM_THREADS")
+    assert choose_threads(PARALLEL_FROM - 1) == 1
+    assert choose_threads(PARALLEL_FROM) == top

@@ -98,3 +98,23 @@ def test_full_set_leaves_out_the_cases_that_say_so():
     named = specs_for("disk_compression_paper", quick=False, named=True)
     assert {s.study for s in named} >= {"coarse", "default"}
     assert specs_for("disk_compression", quick=False)
+
+
+def test_runs_sharing_the_machine_get_their_share_of_fem_threads(tmp_path, monkeypatch):
+    """execute hands FEM_NUM_THREADS to the run's process, unless the user's environment
+    already sets it."""
+    import subprocess
+
+    seen = []
+
+    def fake_run(command, **kwargs):
+        seen.append(kwargs["env"].get("FEM_NUM_THREADS"))
+        return subprocess.CompletedProcess(command, 0, "", "")
+
+    monkeypatch.setattr(subprocess, "run", fake_run)
+    spec = RunSpec("homogeneous_compression", "fem", (), "coarse", "coarse")
+    monkeypatch.delenv("FEM_NUM_THREADS", raising=False)
+    runner.execute(spec, str(tmp_path / "a"), 1)
+    monkeypatch.setenv("FEM_NUM_THREADS", "2")
+    runner.execute(spec, str(tmp_path / "b"), 1)
+    assert seen == ["1", "2"]

@@ -62,13 +62,16 @@ def read_summary(directory: Path) -> dict | None:
         return None
 
 
-def execute(spec: RunSpec, directory: str) -> dict:
+def execute(spec: RunSpec, directory: str, fem_threads: int | None = None) -> dict:
     """Run one spec into `directory` (from a dask worker); returns its summary.
 
     Each run is its own process (`python -m verification run`): a solver that crashes, leaks
     or installs signal handlers (gmsh does) cannot take the worker down with it. Input the
     harness refuses (e.g. a time step above the stability bound) is a result too: the summary
     says "refused" with the message, and no solver output is written.
+
+    fem_threads: FEM_NUM_THREADS for the run's process, unless the environment sets it (the
+    FEM's numbers do not depend on it; its threads would only contend with the other runs').
     """
     import subprocess
 
@@ -82,7 +85,10 @@ def execute(spec: RunSpec, directory: str) -> dict:
     interrupted = read_summary(directory) or {}
     if interrupted.get("status") == "running" and (directory / "checkpoint.npz").exists():
         command.append("--resume")  # an interrupted sweep picks up where this run stopped
-    done = subprocess.run(command, capture_output=True, text=True, cwd=os.getcwd())
+    env = dict(os.environ)
+    if fem_threads and "FEM_NUM_THREADS" not in env:
+        env["FEM_NUM_THREADS"] = str(fem_threads)
+    done = subprocess.run(command, capture_output=True, text=True, cwd=os.getcwd(), env=env)
     summary = read_summary(directory)
     if done.returncode == 2:
         directory.mkdir(parents=True, exist_ok=True)
@@ -130,11 +136,14 @@ def run_pending(todo, results, scheduler, workers, progress) -> None:
     from dask.distributed import Client, LocalCluster, as_completed
     from tqdm import tqdm
 
+    fem_threads = None
     if scheduler:
         client = Client(scheduler)
         cluster = None
     else:
         n = workers or min(len(todo), os.cpu_count() or 1)
+        # the runs share this machine's cores: an FEM run's compiled passes take its share
+        fem_threads = max(1, (os.cpu_count() or 1) // n)
         # Workers only wait on run subprocesses (see execute), so threads are enough.
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=False,
                                dashboard_address=None, silence_logs=40)
@@ -144,8 +153,8 @@ def run_pending(todo, results, scheduler, workers, progress) -> None:
         # Longest first, so the last worker does not start the biggest job at the end.
         todo.sort(key=lambda item: -expected_cost(item[0]))
         for spec, directory in todo:
-            future = client.submit(execute, spec, str(directory), key=f"run-{directory.name}",
-                                   pure=False)
+            future = client.submit(execute, spec, str(directory), fem_threads,
+                                   key=f"run-{directory.name}", pure=False)
             futures[future] = spec
         started = time.time()
         bar = tqdm(total=len(futures), desc="runs", unit="run", file=sys.stderr,
