@@ -62,7 +62,8 @@ def one(size: float, reduction: float) -> dict:
                 force_final=last["force"], width_final=last["width"],
                 eqps_max_final=last["eqps_max"],
                 threads=extras.get("threads"), linear_solver=extras.get("linear_solver"),
-                mkl_threads=os.environ.get("MKL_NUM_THREADS", "1"),
+                # PARDISO's threads: MKL_NUM_THREADS, else the FEM's (linear.PardisoLU)
+                mkl_threads=int(os.environ.get("MKL_NUM_THREADS", extras.get("threads") or 1)),
                 max_penetration_ratio=extras.get("max_penetration_ratio"),
                 min_angle_deg=extras.get("min_angle_deg"))
 
