@@ -354,15 +354,15 @@ def _element_forces(dN, wP, re):
 
 
 @njit(cache=True, parallel=True)
-def _element_stiffness(dN, w, L, Nj, cof, volume, fbar, ke):
+def _element_stiffness(dN, w, L, Nj, F, volume, fbar, ke):
     """Element tangents ke[e, 2a + k, 2b + l] = sum_q w dN_a,j L[k, j, l, n] dN_b,n, plus with
     F-bar the coupling through the element-mean J: g h^T, g[2a + k] = sum_q w Nj[k, j] dN_a,j
-    (dP / dJ_bar) and h[2b + l] = sum_q w cof[l, n] dN_b,n / volume (dJ_bar / du).
+    (dP / dJ_bar) and h[2b + l] = sum_q w cof(F)[l, n] dN_b,n / volume (dJ_bar / du).
 
     Parameters
     ----------
     dN : (E, Q, 6, 2); w : (E, Q) quadrature weights; L : (E, Q, 2, 2, 2, 2) dP/dF
-    Nj, cof : (E, Q, 2, 2) dP/dJ_bar and the cofactor of F; volume : (E,); fbar : bool
+    Nj, F : (E, Q, 2, 2) dP/dJ_bar and the deformation gradient; volume : (E,); fbar : bool
     ke : (E, 12, 12) output
     """
     nq = dN.shape[1]
@@ -395,8 +395,12 @@ def _element_stiffness(dN, w, L, Nj, cof, volume, fbar, ke):
                         ke[e, r, 2 * b + 1] += t10 * db0 + t11 * db1
                     if fbar:
                         g[r] += wq * (Nj[e, q, k, 0] * da0 + Nj[e, q, k, 1] * da1)
-                        h[r] += wq * (cof[e, q, k, 0] * da0 + cof[e, q, k, 1] * da1) \
-                            / volume[e]
+                        # cofactor of F: row k is (F11, -F10) for k = 0, (-F01, F00) for 1
+                        if k == 0:
+                            c0, c1 = F[e, q, 1, 1], -F[e, q, 1, 0]
+                        else:
+                            c0, c1 = -F[e, q, 0, 1], F[e, q, 0, 0]
+                        h[r] += wq * (c0 * da0 + c1 * da1) / volume[e]
         if fbar:
             for r in range(12):
                 for c in range(12):
@@ -628,12 +632,9 @@ class Model:
         fext = np.zeros(self.ndof)
         K = None
         if tangent:
-            cof = np.empty_like(F)
-            cof[..., 0, 0], cof[..., 1, 1] = F[..., 1, 1], F[..., 0, 0]
-            cof[..., 0, 1], cof[..., 1, 0] = -F[..., 1, 0], -F[..., 0, 1]
             ke = np.empty((self.ne, 12, 12))
             _element_stiffness(self.dN, self.w, np.ascontiguousarray(L), np.ascontiguousarray(Nj),
-                               cof, self.volume, self.fbar, ke)
+                               F, self.volume, self.fbar, ke)
             pattern = self._sparsity() if self.pressure_matrix is None else None
             if pattern is None:
                 K = sp.csr_matrix((ke.ravel(), (self._rows, self._cols)),

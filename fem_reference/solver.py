@@ -94,8 +94,7 @@ def _step_cap(model: Model, u, du) -> float:
 LINE_SEARCH_TRIES = 8
 
 
-def _line_search(model: Model, loads: Loads, u, du, R0, enabled: bool,
-                 tries: int = LINE_SEARCH_TRIES,
+def _line_search(model: Model, loads: Loads, u, du, R0, tries: int = LINE_SEARCH_TRIES,
                  slope_tol: float = LINE_SEARCH_TOL):
     """Step length along du: the full step (capped at STEP_CAP elements of nodal move) unless
     it leaves the energy slope s = du . R above slope_tol |s(0)|; then regula falsi on s(alpha)
@@ -103,11 +102,11 @@ def _line_search(model: Model, loads: Loads, u, du, R0, enabled: bool,
     INVERSION_HALVINGS times."""
     f = model.free
     s0 = _dot(du[f], R0[f])
-    alpha = _step_cap(model, u, du) if enabled else 1.0
+    alpha = _step_cap(model, u, du)
     lo, hi, s_lo, s_hi = 0.0, None, s0, None
     best = None
     evaluations = halvings = 0
-    while evaluations < (tries if enabled else 1):
+    while evaluations < tries:
         try:
             Rt, _, _ = model.evaluate(u + alpha * du, loads, tangent=False)
         except Inverted:
@@ -121,7 +120,7 @@ def _line_search(model: Model, loads: Loads, u, du, R0, enabled: bool,
         s = _dot(du[f], Rt[f])
         if best is None or abs(s) < best[1]:
             best = (alpha, abs(s))
-        if abs(s) <= slope_tol * abs(s0) or not enabled:
+        if abs(s) <= slope_tol * abs(s0):
             return alpha
         if s < 0:  # still descending: the root lies beyond alpha
             lo, s_lo = alpha, s
@@ -255,7 +254,7 @@ def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
             # (a separate one here only looked for inversion)
             last_du = _full_step(model, u, du)
         else:
-            last_du = _line_search(model, loads, u, du, R, True,
+            last_du = _line_search(model, loads, u, du, R,
                                    params.get("line_search_tries", LINE_SEARCH_TRIES),
                                    params.get("line_search_tol", LINE_SEARCH_TOL)) * du
         u = u + last_du

@@ -1,6 +1,7 @@
 """FEM reference, assembled: patch test and the tangent against finite differences."""
 
 import copy
+import os
 
 import numpy as np
 import pytest
@@ -168,23 +169,38 @@ def test_singular_trial_state_is_an_inverted_element_not_a_crash(tangent):
     fm.piola_compiled(material, F, F[..., 0, 0] * F[..., 1, 1], state, False, tangent)
 
 
+THREADED_CHECK = """
+import numpy as np
+from tests.test_fem_assembly import compression, mid_increment_state
+
+model, u, loads = mid_increment_state(compression(["fem.mesh_size=2e-3"]), 0.02, 0.025)
+results = []
+for threads in (1, 2):
+    model.threads = threads
+    R, K, out = model.evaluate(u, loads)
+    results.append((R, K.data, out["tau"], out["eqps"]))
+assert (results[0][3] > 0).any()
+for one, two in zip(*results):
+    assert np.array_equal(one, two)
+print("equal")
+"""
+
+
 def test_threaded_passes_give_the_same_numbers_as_one_thread():
     """The compiled element passes run on numba's threads, every point and element by one
     thread: residual, tangent and trial state at a plastic, contacting state of the
-    compression are bitwise those of one thread (max-norm difference 0)."""
-    import numba
+    compression are bitwise those of one thread (max-norm difference 0). Run in a process
+    with NUMBA_NUM_THREADS=2, so that two threads exist on any machine."""
+    import subprocess
+    import sys
+    from pathlib import Path
 
-    if numba.config.NUMBA_NUM_THREADS < 2:
-        pytest.skip("one thread only on this machine")
-    model, u, loads = mid_increment_state(compression(["fem.mesh_size=2e-3"]), 0.02, 0.025)
-    results = []
-    for threads in (1, 2):
-        model.threads = threads
-        R, K, out = model.evaluate(u, loads)
-        results.append((R, K.data, out["tau"], out["eqps"]))
-    assert (results[0][3] > 0).any()
-    for one, two in zip(*results):
-        assert np.array_equal(one, two)
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, NUMBA_NUM_THREADS="2")
+    env.pop("FEM_NUM_THREADS", None)
+    done = subprocess.run([sys.executable, "-c", THREADED_CHECK], cwd=root, env=env,
+                          capture_output=True, text=True)
+    assert done.returncode == 0 and done.stdout.strip() == "equal", done.stderr[-2000:]
 
 
 def test_kernel_status_names_the_first_inadmissible_point_across_chunks():
