@@ -13,22 +13,27 @@ With PARDISO's default settings (weighted matching and scaling on, two refinemen
 disk's tangents came out wrong: the first tangent of the 3 mm disk solved to a residual of
 1.05 |b|, and the 2 mm disk to 50 % took 3644 Newton iterations instead of 754. Matching
 and scaling are off here; pivots below 1e-13 |A| are perturbed, and up to REFINEMENT_STEPS
-of iterative refinement restore the accuracy (residuals ~1e-13 |b|,
+of iterative refinement (where the residual asks for it) restore the accuracy (residuals ~1e-13 |b|,
 tests/test_fem_linear.py).
 """
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import os
 
 import numpy as np
 
-# Fewer do not pay: the 1 mm disk's tangent at 2 % took 3 steps (6.6 ms of solve phase against
-# 1.7 ms with none, the residual 4e-16 |b| either way, beside a 20 ms factorisation), but with
-# 0 or 1 the re-equilibration after a remesh of test_fem_remesh's small-angle compression
-# failed, with 2 or 4 it converges.
+# Iterative refinement is done here, not by PARDISO, and only where the first solution's
+# relative residual |A x - b| / |b| is above REFINE_ABOVE: PARDISO's own (iparm 8 = 4) took 3
+# or 4 steps on every solve of the 1 mm disk's tangent, 5.5-7.7 ms of solve phase against
+# 0.8-2.1 ms without, where the unrefined residual was already 1.1e-14 - 1.9e-14 (against
+# 1.7e-16). With no refinement at all (or 1 step) the re-equilibration after a remesh of
+# test_fem_remesh's small-angle compression failed. With iparm 8 = 0 PARDISO still refines
+# (2 steps) when it perturbed a pivot.
 REFINEMENT_STEPS = 4
+REFINE_ABOVE = 1e-12
 
 # Largest relative residual |A x - b| / |b| (2-norm) of a PARDISO solution that is used; one
 # above it (a perturbed pivot that refinement did not recover) is solved again by SuperLU
@@ -49,6 +54,12 @@ def pardiso_available() -> bool:
     return True
 
 
+def pypardiso_error(code: int) -> Exception:
+    import pypardiso.pardiso_wrapper as wrapper
+
+    return wrapper.PyPardisoError(code)
+
+
 def resolve(name: str) -> str:
     """The back end a run uses for fem.linear_solver = name ("auto": PARDISO if available)."""
     if name == "auto":
@@ -65,7 +76,7 @@ class PardisoLU:
         solver = pypardiso.PyPardisoSolver(mtype=11)  # real, nonsymmetric
         for iparm, value in ((1, 1),  # the values below, not PARDISO's defaults
                              (2, 2),  # METIS nested dissection
-                             (8, REFINEMENT_STEPS),
+                             (8, 0),  # see REFINEMENT_STEPS
                              (10, 13),  # perturb pivots below 1e-13 |A|
                              (11, 0),  # no scaling
                              (13, 0)):  # no weighted matching (the module docstring says why)
@@ -81,16 +92,40 @@ class PardisoLU:
         self._solver = solver
         self._analysed = False
         self._matrix = None
+        self._index = None  # PARDISO's one-based copies of the pattern, made once
 
     def _call(self, phase: int, A, b):
-        self._solver.set_phase(phase)
-        return self._solver._call_pardiso(A, b)
+        # pypardiso's _call_pardiso makes one-based copies of A's index arrays on every call
+        # (0.4 MB each on the 1 mm disk, twice per Newton iteration); the pattern is fixed
+        s = self._solver
+        ia, ja = self._index
+        x = np.zeros_like(b)
+        error = ctypes.c_int32(0)
+        i32, f64 = ctypes.POINTER(ctypes.c_int32), ctypes.POINTER(ctypes.c_double)
+        s._mkl_pardiso(s.pt.ctypes.data_as(ctypes.POINTER(s._pt_type[0])),
+                       ctypes.byref(ctypes.c_int32(1)), ctypes.byref(ctypes.c_int32(1)),
+                       ctypes.byref(ctypes.c_int32(s.mtype)), ctypes.byref(ctypes.c_int32(phase)),
+                       ctypes.byref(ctypes.c_int32(A.shape[0])), A.data.ctypes.data_as(f64),
+                       ia.ctypes.data_as(i32), ja.ctypes.data_as(i32),
+                       s.perm.ctypes.data_as(i32), ctypes.byref(ctypes.c_int32(b.shape[1])),
+                       s.iparm.ctypes.data_as(i32), ctypes.byref(ctypes.c_int32(s.msglvl)),
+                       b.ctypes.data_as(f64), x.ctypes.data_as(f64), ctypes.byref(error))
+        if error.value != 0:
+            raise pypardiso_error(error.value)
+        return x
 
     def factor(self, A):
-        """Factor A (CSC); the first call also analyses its pattern."""
-        s = self._solver
-        s._check_A(A)  # CSC: solve with A as stored (PARDISO's transposed CSR), sorted
-        empty = np.zeros((A.shape[0], 1))
+        """Factor A (CSC, one pattern for the life of this object); the first call also
+        analyses its pattern."""
+        if self._index is None:
+            self._solver._check_A(A)  # CSC: solve with A as stored (PARDISO's transposed CSR)
+            self._index = (A.indptr.astype(np.int32) + 1, A.indices.astype(np.int32) + 1)
+            self._nnz = A.nnz
+        elif A.nnz != self._nnz:
+            raise ValueError("PardisoLU: the matrix pattern changed; make a new one")
+        if A.dtype != np.float64 or not A.data.flags.c_contiguous:
+            raise TypeError("PardisoLU: A.data must be contiguous float64")
+        empty = np.zeros((A.shape[0], 1), order="F")
         self._call(22 if self._analysed else 12, A, empty)
         self._analysed = True
         self._matrix = A
@@ -108,5 +143,5 @@ class PardisoLU:
 
     def solve(self, b):
         """Solution of A x = b for the last factored A."""
-        x = self._call(33, self._matrix, np.asfortranarray(b, dtype=float))
-        return np.ascontiguousarray(x).ravel()
+        b = np.asfortranarray(np.asarray(b, dtype=float).reshape(len(b), -1))
+        return self._call(33, self._matrix, b).ravel(order="F")

@@ -333,8 +333,9 @@ def _cosh_sinh_ratio(y):
 
 
 @njit(cache=True)
-def _log_sym2_point(a, b, c, dlog):
-    """ln [[a, c], [c, b]] = (lxx, lyy, lxy); dlog[i, j] = d l_i / d (a, b, c)_j on return."""
+def _log_sym2_point(a, b, c, dlog, derivatives):
+    """ln [[a, c], [c, b]] = (lxx, lyy, lxy); dlog[i, j] = d l_i / d (a, b, c)_j on return
+    when `derivatives` (a residual alone does not need them)."""
     m = 0.5 * (a + b)
     d = 0.5 * (a - b)
     det = a * b - c * c
@@ -342,6 +343,8 @@ def _log_sym2_point(a, b, c, dlog):
     g, gy = _atanh_ratio(y)
     alpha = 0.5 * np.log(det) - g
     beta = g / m
+    if not derivatives:
+        return alpha + beta * a, alpha + beta * b, beta * c
     # derivatives of m, d, det along a, b, c
     dm = (0.5, 0.5, 0.0)
     dd = (0.5, -0.5, 0.0)
@@ -398,7 +401,7 @@ def hencky_point(mp, be, eqps_n, tau, be_new, dtau, dlog, tangent):
     tangent : bool
     """
     shear, bulk = mp[0], mp[1]
-    lxx, lyy, lxy = _log_sym2_point(be[0], be[1], be[2], dlog)
+    lxx, lyy, lxy = _log_sym2_point(be[0], be[1], be[2], dlog, tangent)
     exx, eyy, exy = 0.5 * lxx, 0.5 * lyy, 0.5 * lxy
     ezz = 0.5 * np.log(be[3])
     vol = exx + eyy + ezz

@@ -335,6 +335,22 @@ def _gradients(dN, ue, F):
                     F[e, q, i, j] = acc
 
 
+@njit(cache=True)
+def _scatter_add(slots, values, out):
+    """out[slots[i]] += values[i], in the order of i (np.bincount's sum, without its array of
+    the pattern's size per call)."""
+    for i in range(slots.size):
+        out[slots[i]] += values[i]
+
+
+@njit(cache=True)
+def _gather(source, index, constant, out):
+    """out[i] = source[index[i]], or constant[i] where index[i] < 0."""
+    for i in range(index.size):
+        j = index[i]
+        out[i] = source[j] if j >= 0 else constant[i]
+
+
 @njit(cache=True, parallel=True)
 def _element_forces(dN, wP, re):
     """re[e, 2a + k] = sum_q sum_j wP[e, q, k, j] dN[e, q, a, j]: int P : Grad(N_a e_k) dV.
@@ -519,6 +535,7 @@ class Model:
                                         friction, contact_penalty * material["youngs_modulus"]
                                         / h, friction_penalty, h)
         self.gauge = self._gauge_rows() if gauge else None
+        self._gauge_free = None
         self.contact_time = 0.0  # wall time spent in contact evaluation (for the benchmark)
         self._pattern = None  # fixed sparsity of K and of the bordered solve (built on use)
         self.linear_solver = resolve(linear_solver)  # "superlu" | "pardiso"
@@ -587,6 +604,13 @@ class Model:
         C[1, 1::2] = 0.5 * g[:, 0]
         return C
 
+    def gauge_on_free(self):
+        """The gauge rows on the free dofs, C, and (C C^T)^-1 (both fixed for a mesh)."""
+        if self._gauge_free is None:
+            C = np.ascontiguousarray(self.gauge[:, self.free])
+            self._gauge_free = (C, np.linalg.inv(C @ C.T))
+        return self._gauge_free
+
     # -------------------------------------------------------------------------- kinematics
     def deformation_gradient(self, u):
         import numba
@@ -640,7 +664,8 @@ class Model:
                 K = sp.csr_matrix((ke.ravel(), (self._rows, self._cols)),
                                   shape=(self.ndof, self.ndof))
             else:
-                kdata = np.bincount(pattern.element_slots, ke.ravel(), minlength=pattern.nnz)
+                kdata = np.zeros(pattern.nnz)
+                _scatter_add(pattern.element_slots, ke.reshape(-1), kdata)
         if self.pressure_matrix is not None and loads.pressure != 0.0:
             x = self.positions(u).ravel()
             fext -= loads.pressure * (self.pressure_matrix @ x)
@@ -656,8 +681,8 @@ class Model:
             out["contact"] = cinfo
             if blocks:
                 hit, kce = kc
-                kdata += np.bincount(pattern.edge_slots[hit].ravel(), kce.ravel(),
-                                     minlength=pattern.nnz)
+                _scatter_add(pattern.edge_slots[hit].reshape(-1),
+                             np.ascontiguousarray(kce).reshape(-1), kdata)
             elif tangent:
                 K = K + kc
             self.contact_time += time.perf_counter() - t0
@@ -844,11 +869,10 @@ class Sparsity:
         n = nf + self.ngauge
         self.b_indptr = np.concatenate([[0], np.cumsum(np.bincount(cc, minlength=n))]
                                        ).astype(np.int32)
-        src = cs[order]
-        self.b_from_k = np.flatnonzero(src >= 0)
-        self.b_src = src[self.b_from_k]
-        self.b_const = np.where(src >= 0, 0.0, cv[order])
+        self.b_src = cs[order]  # position in K.data of each entry, -1: a gauge entry
+        self.b_const = np.where(self.b_src >= 0, 0.0, cv[order])
         self.b_shape = (n, n)
+        self._bordered = None  # the matrix the direct solver factors, its data refilled
         self._entries = (cr, cc, cv, cs)
         self.order = None  # fill-reducing ordering of the bordered matrix, from its pattern
 
@@ -879,17 +903,27 @@ class Sparsity:
     def solve(self, data, rhs):
         """Free-dof solution of the bordered system with K's data (CSR of this pattern)."""
         if self.backend == "pardiso":
-            from .linear import PARDISO_RESIDUAL, PardisoLU
+            from .linear import PARDISO_RESIDUAL, REFINE_ABOVE, REFINEMENT_STEPS, PardisoLU
 
             if self._pardiso is None:
                 self._pardiso = PardisoLU(self.threads)
-            A, b = self.bordered(data), self.bordered_rhs(rhs)
+            if self._bordered is None:
+                self._bordered = self.bordered(data)
+            else:
+                _gather(data, self.b_src, self.b_const, self._bordered.data)
+            A, b = self._bordered, self.bordered_rhs(rhs)
             self._pardiso.factor(A)
             x = self._pardiso.solve(b)
-            r = A @ x - b
+            r = b - A @ x
+            norm_b = np.sqrt(np.einsum("i,i->", b, b))
+            for _ in range(REFINEMENT_STEPS):
+                norm_r = np.sqrt(np.einsum("i,i->", r, r))
+                if norm_r <= REFINE_ABOVE * norm_b:
+                    break
+                x = x + self._pardiso.solve(r)
+                r = b - A @ x
             # a perturbed pivot that refinement did not recover: SuperLU's pivoting instead
-            if np.sqrt(np.einsum("i,i->", r, r)) <= PARDISO_RESIDUAL * np.sqrt(
-                    np.einsum("i,i->", b, b)):
+            if np.sqrt(np.einsum("i,i->", r, r)) <= PARDISO_RESIDUAL * norm_b:
                 return x[: len(self.free)]
             self.fallbacks += 1
         if self.order is None:
@@ -910,8 +944,8 @@ class Sparsity:
         return K
 
     def bordered(self, data):
-        values = self.b_const.copy()
-        values[self.b_from_k] = data[self.b_src]
+        values = np.empty(len(self.b_src))
+        _gather(data, self.b_src, self.b_const, values)
         return sp.csc_matrix((values, self.b_indices, self.b_indptr), shape=self.b_shape)
 
     def bordered_rhs(self, rhs):

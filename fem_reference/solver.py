@@ -49,9 +49,11 @@ def _free_residual(model: Model, R):
     """Out-of-balance force on the free dofs, less the gauge reactions (least squares)."""
     r = R[model.free]
     if model.gauge is not None:
-        C = model.gauge[:, model.free]
-        lam = np.linalg.lstsq(C.T, r, rcond=None)[0]
-        r = r - C.T @ lam
+        C, inverse_gram = model.gauge_on_free()
+        # the least-squares multipliers of C^T lam = r (C has full row rank)
+        lam = inverse_gram @ np.array([_dot(row, r) for row in C])
+        for k, row in enumerate(C):  # not C.T @ lam: BLAS threads spin (see _dot)
+            r = r - lam[k] * row
     return r
 
 

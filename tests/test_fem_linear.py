@@ -124,3 +124,29 @@ def test_a_pardiso_solution_above_the_residual_bound_is_solved_again_by_superlu(
     assert extras["pardiso"]["linear_solver_fallbacks"] >= solves > 0
     assert extras["superlu"]["linear_solver_fallbacks"] == 0
     assert force_difference(rows) <= 1e-12
+
+
+def test_refinement_is_done_only_where_the_residual_asks_for_it(monkeypatch):
+    """Sparsity.solve refines a PARDISO solution by hand (PARDISO's own refinement is off)
+    while its relative residual is above linear.REFINE_ABOVE. On the 3 mm disk's tangent at
+    5 %: with the default bound the first solution is used as it is (one solve phase; its
+    residual is ~1e-14); with the bound at 0 every one of REFINEMENT_STEPS steps is taken,
+    and the refined free-dof solution equals the unrefined one to 1e-10 (max norm, relative
+    to its largest entry)."""
+    _, problem, model, load_at = loaded("disk_compression", "pardiso", 3e-3)
+    params = forming.settings(problem)
+    solver.advance(model, 0.0, 0.05, load_at, params, solver.Stats())
+    _, K, _ = model.evaluate(model.u, load_at(0.05))
+    rhs = np.random.default_rng(3).standard_normal(model.ndof)
+    pattern = model._pattern
+    pattern.solve(K.data, rhs)  # the PARDISO object now exists
+    calls = []
+    plain_solve = pattern._pardiso.solve
+    monkeypatch.setattr(pattern._pardiso, "solve", lambda b: calls.append(1) or plain_solve(b))
+    x_default = pattern.solve(K.data, rhs)
+    assert len(calls) == 1
+    calls.clear()
+    monkeypatch.setattr(linear, "REFINE_ABOVE", 0.0)
+    x_refined = pattern.solve(K.data, rhs)
+    assert len(calls) == 1 + linear.REFINEMENT_STEPS
+    assert np.abs(x_refined - x_default).max() <= 1e-10 * np.abs(x_default).max()
