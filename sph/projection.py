@@ -319,9 +319,44 @@ def _unknowns(yielded, free):
     return mask, index, nu
 
 
-def _krylov(A, rhs, tol, maxiter):
-    """BiCGSTAB on the Jacobi-scaled system with an incomplete-LU preconditioner; returns
-    (solution, iterations, relative residual of the unscaled system)."""
+# A kept incomplete LU is refactored once a solve with it takes more than this many times the
+# BiCGSTAB iterations of the solve it was made for (plus 2). The factorisation was 24 s of the
+# 54 s that the exact projection's homogeneous compression at 1 mm took to 10 %, made afresh
+# on every one of 4490 steps.
+REFACTOR_RATIO = 2.0
+
+
+class Preconditioner:
+    """The incomplete LU of one body's Jacobi-scaled PPE matrix, kept from step to step while
+    the unknowns are the same particles and it still cuts the iterations: the matrix moves
+    little in one time step, and any preconditioner leaves the solution's tolerance as it is
+    (the residual is checked on the unpreconditioned system)."""
+
+    def __init__(self):
+        self.ilu = None
+        self.mask = None
+        self.fresh_iterations = 0
+        self.factorisations = 0
+
+    def factor(self, As, mask):
+        import scipy.sparse.linalg as spla
+
+        self.mask = mask.copy()
+        self.factorisations += 1
+        try:
+            self.ilu = spla.spilu(As.tocsc(), drop_tol=1e-5, fill_factor=10)
+        except RuntimeError:
+            self.ilu = None
+        self.fresh_iterations = None
+
+    def usable(self, mask) -> bool:
+        return self.mask is not None and np.array_equal(mask, self.mask)
+
+
+def _krylov(A, rhs, tol, maxiter, mask=None, kept: Preconditioner | None = None):
+    """BiCGSTAB on the Jacobi-scaled system with an incomplete-LU preconditioner (`kept` from
+    an earlier step where `mask`, the unknowns, is the same); returns (solution, iterations,
+    relative residual of the unscaled system)."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
@@ -330,22 +365,37 @@ def _krylov(A, rhs, tol, maxiter):
     scale = 1.0 / A.diagonal()
     As = sp.diags(scale) @ A
     bs = scale * rhs
-    try:
-        ilu = spla.spilu(As.tocsc(), drop_tol=1e-5, fill_factor=10)
-        M = spla.LinearOperator((nu, nu), ilu.solve)
-    except RuntimeError:
-        M = None
-    its = [0]
+    if kept is None:
+        kept, mask = Preconditioner(), np.ones(nu, dtype=bool)
+    reused = kept.usable(mask)
+    if not reused:
+        kept.factor(As, mask)
 
-    def count_it(_):
-        its[0] += 1
+    def solve():
+        M = (None if kept.ilu is None
+             else spla.LinearOperator((nu, nu), kept.ilu.solve))
+        its = [0]
 
-    sol, info = spla.bicgstab(As, bs, rtol=tol, atol=0.0, maxiter=maxiter, M=M,
-                              callback=count_it)
-    return sol, its[0], float(np.linalg.norm(A @ sol - rhs) / norm_b)
+        def count_it(_):
+            its[0] += 1
+
+        sol, _ = spla.bicgstab(As, bs, rtol=tol, atol=0.0, maxiter=maxiter, M=M,
+                               callback=count_it)
+        return sol, its[0], float(np.linalg.norm(A @ sol - rhs) / norm_b)
+
+    sol, its, res = solve()
+    fresh = kept.fresh_iterations
+    if reused and (not res <= tol or (fresh is not None and its > REFACTOR_RATIO * fresh + 2)):
+        kept.factor(As, mask)  # for the next step; this one again only where it failed
+        if not res <= tol:
+            sol, its, res = solve()
+            kept.fresh_iterations = its
+    elif fresh is None:
+        kept.fresh_iterations = its
+    return sol, its, res
 
 
-def project_exact(body, kind, yielded, free, dt, tol, maxiter):
+def project_exact(body, kind, yielded, free, dt, tol, maxiter, kept=None):
     """The exact discrete projection: the smallest change of the yielded particles' velocity,
     in the kinetic-energy norm, that makes the solver's own divergence D (that of the
     velocity-gradient pass, mirror images included) zero on every unknown:
@@ -375,13 +425,13 @@ def project_exact(body, kind, yielded, free, dt, tol, maxiter):
     D = sp.csr_matrix((v[moved], (r[moved], c[moved])), shape=(nu, 2 * n))
     inv_mass = sp.diags(np.repeat(1.0 / body.m, 2))
     DM = (D @ inv_mass).tocsr()
-    lam, its, res = _krylov((DM @ D.T).tocsr(), -div, tol, maxiter)
+    lam, its, res = _krylov((DM @ D.T).tocsr(), -div, tol, maxiter, mask, kept)
     body.pressure_correction = np.zeros(n)
     body.pressure_correction[mask] = lam / (dt * (body.m / body.rho)[mask])
     return (DM.T @ lam).reshape(n, 2), its, res, nu
 
 
-def project(body, kind, yielded, free, dt, eta_ratio, tol, maxiter):
+def project(body, kind, yielded, free, dt, eta_ratio, tol, maxiter, kept=None):
     """Project the body's velocity (after the kick) on its yielded interior particles.
 
     Returns (dv (N, 2), iterations, relative residual, number of unknowns)."""
@@ -398,7 +448,7 @@ def project(body, kind, yielded, free, dt, eta_ratio, tol, maxiter):
     if float(np.linalg.norm(rhs)) == 0.0:
         return np.zeros((n, 2)), 0, 0.0, nu
     A = sp.csr_matrix((vals, (rows, cols)), shape=(nu, nu))
-    sol, its, res = _krylov(A, rhs, tol, maxiter)
+    sol, its, res = _krylov(A, rhs, tol, maxiter, mask, kept)
     P = np.zeros(n)
     P[mask] = sol
     dv = correct(body.x, body.v, body.m, body.rho, body.nbr, body.count, h, kind, P, index,

@@ -565,6 +565,7 @@ class VolumeProjectionStep(Step):
         self.iterations_total = 0
         self.residual_max = 0.0
         self.not_converged = 0
+        self.preconditioners = {}  # id(body) -> projection.Preconditioner
 
     def yielded(self, b) -> np.ndarray:
         mt = b.mat
@@ -589,12 +590,13 @@ class VolumeProjectionStep(Step):
                 continue
             divr = projection.free_surface(b.x, b.m, b.rho, b.nbr, b.count, b.h, sim.kernel)
             free = divr < self.min_support
+            kept = self.preconditioners.setdefault(id(b), projection.Preconditioner())
             if self.operator == "exact":
                 dv, its, res, nu = projection.project_exact(b, sim.kernel, yielded, free, dt,
-                                                            self.tol, self.maxiter)
+                                                            self.tol, self.maxiter, kept)
             else:
                 dv, its, res, nu = projection.project(b, sim.kernel, yielded, free, dt,
-                                                      self.eta, self.tol, self.maxiter)
+                                                      self.eta, self.tol, self.maxiter, kept)
             if nu == 0:
                 continue
             ke0 = 0.5 * float(np.sum(b.m * (b.v ** 2).sum(axis=1)))

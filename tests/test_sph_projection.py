@@ -203,20 +203,37 @@ def homogeneous_run(projection_on: bool, extra=()):
     return problem, extras, rows
 
 
-@pytest.fixture(scope="module")
-def homogeneous_off():
-    return homogeneous_run(False)
+HOMOGENEOUS_VARIANTS = {
+    "off": (False, ()),
+    "on": (True, ()),
+    "shao_lo": (True, ("sph.projection_operator=shao_lo", "sph.projection_min_support=1.9")),
+}
 
 
 @pytest.fixture(scope="module")
-def homogeneous_on_off(homogeneous_off):
-    return homogeneous_run(True), homogeneous_off
+def homogeneous_runs():
+    """The three runs of HOMOGENEOUS_VARIANTS side by side, each in a process of its own: each
+    is a single-threaded run (400 particles, under sph.solver.PARALLEL_FROM), and one after
+    the other they took 226 s of `make verify`'s slow tests on the 2-core machine. Spawned, not
+    forked: the parent may hold numba's thread pool."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=len(HOMOGENEOUS_VARIANTS), mp_context=context) as pool:
+        futures = {name: pool.submit(homogeneous_run, *args)
+                   for name, args in HOMOGENEOUS_VARIANTS.items()}
+        return {name: future.result() for name, future in futures.items()}
 
 
 @pytest.fixture(scope="module")
-def homogeneous_shao_lo(homogeneous_off):
-    return homogeneous_run(True, ("sph.projection_operator=shao_lo",
-                                  "sph.projection_min_support=1.9")), homogeneous_off
+def homogeneous_on_off(homogeneous_runs):
+    return homogeneous_runs["on"], homogeneous_runs["off"]
+
+
+@pytest.fixture(scope="module")
+def homogeneous_shao_lo(homogeneous_runs):
+    return homogeneous_runs["shao_lo"], homogeneous_runs["off"]
 
 
 @pytest.mark.slow
@@ -283,3 +300,32 @@ def test_projection_brings_the_area_closer_to_the_exact_path(homogeneous_on_off)
           f"off {off.rho_scatter.max():.3e}")
     assert on.area_err_exact.abs().max() < off.area_err_exact.abs().max()
     assert on.rho_scatter.max() < off.rho_scatter.max()
+
+
+def test_a_kept_preconditioner_is_reused_and_refactored_when_it_stops_paying():
+    """projection._krylov with a kept Preconditioner: a second system of the same unknowns,
+    1 % off the first, is solved with the first one's incomplete LU (one factorisation in
+    all) to the tolerance (relative residual of the unscaled system); a system unlike it
+    (another matrix of the same unknowns) is still solved to the tolerance, and the
+    preconditioner is made afresh, for the next step or for this one."""
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(5)
+    n = 300
+    lap = sp.diags([-np.ones(n - 1), 2.2 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1])
+    coupling = sp.random(n, n, density=0.02, random_state=11)
+    A1 = (lap + 0.05 * (coupling + coupling.T)).tocsr()
+    A2 = (A1 + 0.01 * sp.diags(rng.random(n))).tocsr()
+    A3 = (sp.diags(rng.random(n) * 50 + 1.0) @ lap + 0.3 * (coupling + coupling.T)).tocsr()
+    mask = np.ones(n, dtype=bool)
+    kept = projection.Preconditioner()
+    tol = 1e-10
+    for A in (A1, A2):
+        rhs = rng.standard_normal(n)
+        sol, its, res = projection._krylov(A, rhs, tol, 500, mask, kept)
+        assert res <= tol and np.linalg.norm(A @ sol - rhs) <= tol * np.linalg.norm(rhs)
+    assert kept.factorisations == 1
+    rhs = rng.standard_normal(n)
+    sol, its, res = projection._krylov(A3, rhs, tol, 500, mask, kept)
+    assert res <= tol
+    assert kept.factorisations == 2
