@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from numba import njit
 
 # Largest kink (angle between adjacent segment normals) of a die polyline that the contact
 # normal is blended across: a sampled arc (chord angles of a few degrees) is smoothed, a
@@ -38,6 +39,42 @@ def _segments(surface, side):
     smooth = (kink > 0.0) & (kink < SMOOTH_KINK_DEG)
     blend[1:-1] = np.where(smooth, 0.5 * np.minimum(length[:-1], length[1:]), 0.0)
     return t, length, nrm, vertex_normal, blend
+
+
+@njit(cache=True)
+def _nearest_segments(x, p0, t, length2, segment, along, offset, dist2):
+    """For each point x[i] the nearest segment j of a polyline (segment j: p0[j] + s t[j],
+    0 <= s <= 1): j, s, the offset x - (p0 + s t) and its squared length. The first of equal
+    distances (numpy's argmin: the first NaN, if any); the same operations in the same order
+    as the array expression it replaces, so the same bits. Per point, not a points x segments
+    array: the forging's sampled fillets made that 31 % of its FEM run.
+
+    Parameters
+    ----------
+    x : (n, 2) points; p0, t : (m, 2) segment starts and vectors; length2 : (m,) |t|^2
+    segment : (n,) int output; along, dist2 : (n,) outputs; offset : (n, 2) output
+    """
+    for i in range(x.shape[0]):
+        best = np.inf
+        found = False
+        for j in range(p0.shape[0]):
+            r0 = x[i, 0] - p0[j, 0]
+            r1 = x[i, 1] - p0[j, 1]
+            s = (r0 * t[j, 0] + r1 * t[j, 1]) / length2[j]
+            if s < 0.0:
+                s = 0.0
+            elif s > 1.0:
+                s = 1.0
+            d0 = r0 - s * t[j, 0]
+            d1 = r1 - s * t[j, 1]
+            dist = d0 * d0 + d1 * d1
+            nan = dist != dist
+            if nan or not found or dist < best:
+                best, found = dist, True
+                segment[i], along[i], dist2[i] = j, s, dist
+                offset[i, 0], offset[i, 1] = d0, d1
+                if nan:
+                    break
 
 
 class RigidContact:
@@ -84,14 +121,13 @@ class RigidContact:
             surf = die["surface"] + np.asarray(die_disp.get(die["name"], (0.0, 0.0)))
             p0 = surf[:-1]
             t, length, nrm, vertex_normal, blend = die["segments"]
-            rel = x[:, None, :] - p0[None]
-            s = np.clip((rel * t[None]).sum(-1) / length**2, 0.0, 1.0)
-            d = rel - s[..., None] * t[None]
-            dist = (d * d).sum(-1)
-            j = dist.argmin(1)
-            i = np.arange(n)
+            j = np.empty(n, dtype=np.int64)
+            s, dist = np.empty(n), np.empty(n)
+            d = np.empty((n, 2))
+            _nearest_segments(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(p0),
+                              np.ascontiguousarray(t), length**2, j, s, d, dist)
             # distance along the segment from its start and from its end, over the blend lengths
-            along = s[i, j] * length[j]
+            along = s * length[j]
             b0, b1 = blend[j], blend[j + 1]
             w0 = np.where(b0 > 0.0, np.clip(1.0 - along / np.maximum(b0, 1e-300), 0.0, 1.0), 0.0)
             w1 = np.where(b1 > 0.0, np.clip(1.0 - (length[j] - along) / np.maximum(b1, 1e-300),
@@ -102,9 +138,9 @@ class RigidContact:
             sign = 1.0 if die["side"] != "below" else -1.0
             tj = sign * np.column_stack([-nj[:, 1], nj[:, 0]])
             inside = (x[:, 0] >= surf[0, 0]) & (x[:, 0] <= surf[-1, 0])
-            g = (d[i, j] * nj).sum(1)
-            take = inside & (np.sqrt(dist[i, j]) < best)
-            best = np.where(take, np.sqrt(dist[i, j]), best)
+            g = (d * nj).sum(1)
+            take = inside & (np.sqrt(dist) < best)
+            best = np.where(take, np.sqrt(dist), best)
             gap = np.where(take, g, gap)
             normal[take] = nj[take]
             tangent[take] = tj[take]

@@ -118,3 +118,28 @@ def test_runs_sharing_the_machine_get_their_share_of_fem_threads(tmp_path, monke
     monkeypatch.setenv("FEM_NUM_THREADS", "2")
     runner.execute(spec, str(tmp_path / "b"), 1)
     assert seen == ["1", "2"]
+
+
+def test_the_sweep_starts_with_its_longest_runs(tmp_path):
+    """Longest expected first: in the full sweep of the shipped cases, from an empty run root,
+    the forging's default FEM run (930 s measured; it ended a sweep alone when its guess was
+    the disk's) comes first and its 1.5x-coarser rung before the disk's default FEM run. A run
+    already timed under the root (any code version) is expected to take that time."""
+    import json
+
+    from verification.studies import specs_for
+    from verification.verify import shipped_cases
+
+    specs = [s for name in shipped_cases() for s in specs_for(name, quick=False)]
+    ranked = sorted(specs, key=lambda s: -runner.expected_cost(s, tmp_path))
+    assert (ranked[0].case, ranked[0].solver, ranked[0].label) == ("die_forging", "fem",
+                                                                   "default")
+    position = {(s.case, s.solver, s.label): i for i, s in enumerate(ranked)}
+    assert position[("die_forging", "fem", "ladder1.5")] < position[
+        ("disk_compression", "fem", "default")]
+    disk = next(s for s in specs if (s.case, s.solver, s.label)
+                == ("disk_compression", "fem", "default"))
+    timed = tmp_path / "disk_compression" / "fem" / "default-0123456789ab"
+    timed.mkdir(parents=True)
+    (timed / "summary.json").write_text(json.dumps(dict(status="completed", wall_time_s=5000.0)))
+    assert runner.expected_cost(disk, tmp_path) == 5000.0

@@ -133,6 +133,7 @@ def run_all(specs: list[RunSpec], root: Path, scheduler: str | None = None,
 
 
 def run_pending(todo, results, scheduler, workers, progress) -> None:
+    """Run `todo` ((spec, directory) pairs), longest expected first, into `results`."""
     from dask.distributed import Client, LocalCluster, as_completed
     from tqdm import tqdm
 
@@ -151,10 +152,11 @@ def run_pending(todo, results, scheduler, workers, progress) -> None:
     try:
         futures = {}
         # Longest first, so the last worker does not start the biggest job at the end.
-        todo.sort(key=lambda item: -expected_cost(item[0]))
-        for spec, directory in todo:
+        todo.sort(key=lambda item: -expected_cost(item[0], item[1].parent.parent.parent))
+        for rank, (spec, directory) in enumerate(todo):
             future = client.submit(execute, spec, str(directory), fem_threads,
-                                   key=f"run-{directory.name}", pure=False)
+                                   key=f"run-{directory.name}", pure=False,
+                                   priority=len(todo) - rank)
             futures[future] = spec
         started = time.time()
         bar = tqdm(total=len(futures), desc="runs", unit="run", file=sys.stderr,
@@ -178,7 +180,30 @@ def run_pending(todo, results, scheduler, workers, progress) -> None:
             cluster.close()
 
 
-def expected_cost(spec: RunSpec) -> float:
-    """Relative cost guess for scheduling: finer resolution and deeper reduction cost more."""
+# Wall time (s) of each shipped case's default run, one thread beside another run on the
+# 2-core machine (make verify from empty caches at 5bfcf27): what orders a sweep before any
+# run of it has been timed here. With the guess by resolution alone the 930 s forging FEM run
+# started 422 s into that sweep and finished alone, 1353 s in; the runs' total was 2527 s.
+DEFAULT_RUN_WALL_S = {
+    ("die_forging", "fem"): 930.0, ("die_forging", "sph"): 173.0,
+    ("disk_compression", "fem"): 100.0, ("disk_compression", "sph"): 61.0,
+    ("homogeneous_compression", "fem"): 2.0, ("homogeneous_compression", "sph"): 16.0,
+}
+UNKNOWN_CASE_WALL_S = 100.0
+
+
+def expected_cost(spec: RunSpec, root: Path | None = None) -> float:
+    """Expected wall time (s) of a run, for scheduling only: the longest a finished run of the
+    same case, solver and label took under `root` (any code version), else the case's default
+    run time (DEFAULT_RUN_WALL_S) scaled by resolution: a spacing or mesh size `scale` times
+    the default's costs scale^-3 (SPH: particles x steps) or scale^-2.5 (FEM, measured on the
+    ladders)."""
+    if root is not None:
+        timed = [s.get("wall_time_s") or 0.0
+                 for s in map(read_summary, Path(root, spec.case, spec.solver).glob(
+                     f"{spec.label}-*")) if s]
+        if any(timed):
+            return float(max(timed))
     scale = dict(spec.meta).get("scale", 1.0)
-    return (1.0 / scale) ** 3 if spec.solver == "sph" else (1.0 / scale) ** 2.5
+    base = DEFAULT_RUN_WALL_S.get((spec.case, spec.solver), UNKNOWN_CASE_WALL_S)
+    return base * (1.0 / scale) ** (3 if spec.solver == "sph" else 2.5)
