@@ -53,3 +53,33 @@ def test_straight_die_and_sharp_corner_keep_their_segment_normals():
     near = np.array([[-1e-3, 1e-6], [-1e-6, -1e-3]])
     _, normal, _, _ = corner.gaps(near, {})
     np.testing.assert_allclose(normal, [[0.0, -1.0], [-1.0, 0.0]], atol=1e-12)
+
+
+def test_nearest_segment_kernel_is_the_array_expression_to_the_bit():
+    """contact._nearest_segments against the points x segments array expression it replaced
+    (clip of the projection, offset, argmin of the squared distance), on a sampled fillet of
+    the forging's kind and on points on, inside and far off it: segment, parameter, offset and
+    squared distance equal to the last bit."""
+    from fem_reference.contact import _nearest_segments
+
+    angle = np.linspace(0.0, 0.5 * np.pi, 46)
+    arc = np.column_stack([2e-3 * np.sin(angle), 2e-3 * (1.0 - np.cos(angle))])
+    surface = np.vstack([[[-0.02, 0.0]], arc, [[0.02, arc[-1, 1]]]])
+    p0, t = surface[:-1], surface[1:] - surface[:-1]
+    length = np.hypot(*t.T)
+    rng = np.random.default_rng(2)
+    x = np.vstack([surface, 0.5 * (surface[1:] + surface[:-1]),
+                   rng.uniform([-0.025, -0.005], [0.025, 0.01], size=(500, 2))])
+    rel = x[:, None, :] - p0[None]
+    s = np.clip((rel * t[None]).sum(-1) / length**2, 0.0, 1.0)
+    d = rel - s[..., None] * t[None]
+    dist = (d * d).sum(-1)
+    j = dist.argmin(1)
+    i = np.arange(len(x))
+    segment, along, dist2 = np.empty(len(x), np.int64), np.empty(len(x)), np.empty(len(x))
+    offset = np.empty((len(x), 2))
+    _nearest_segments(x, p0, t, length**2, segment, along, offset, dist2)
+    assert np.array_equal(segment, j)
+    assert np.array_equal(along, s[i, j])
+    assert np.array_equal(offset, d[i, j])
+    assert np.array_equal(dist2, dist[i, j])
