@@ -181,13 +181,14 @@ def run_pending(todo, results, scheduler, workers, progress) -> None:
 
 
 # Wall time (s) of each shipped case's default run, one thread beside another run on the
-# 2-core machine (make verify from empty caches at 5bfcf27): what orders a sweep before any
-# run of it has been timed here. With the guess by resolution alone the 930 s forging FEM run
-# started 422 s into that sweep and finished alone, 1353 s in; the runs' total was 2527 s.
+# 2-core machine (make verify from empty caches at da220ce): what orders a sweep before any
+# run of it has been timed here. With the guess by resolution alone (at 5bfcf27) the forging's
+# 930 s FEM run started 422 s into the sweep and finished alone, 1353 s in, where the runs'
+# total was 2527 s; at da220ce, ordered by this table, the sweep took 938 s for 1834 s of runs.
 DEFAULT_RUN_WALL_S = {
-    ("die_forging", "fem"): 930.0, ("die_forging", "sph"): 173.0,
-    ("disk_compression", "fem"): 100.0, ("disk_compression", "sph"): 61.0,
-    ("homogeneous_compression", "fem"): 2.0, ("homogeneous_compression", "sph"): 16.0,
+    ("die_forging", "fem"): 614.0, ("die_forging", "sph"): 163.0,
+    ("disk_compression", "fem"): 103.0, ("disk_compression", "sph"): 85.0,
+    ("homogeneous_compression", "fem"): 1.3, ("homogeneous_compression", "sph"): 12.9,
 }
 UNKNOWN_CASE_WALL_S = 100.0
 
