@@ -135,3 +135,16 @@ def test_linear_sampling_on_overlapping_triangles():
     np.testing.assert_allclose(linear_on_triangles(points, valid, value, where),
                                np.ma.filled(mpl, np.nan), atol=1e-12)
     assert np.isnan(linear_on_triangles(points, valid, value, np.array([[1.5, 0.5]]))).all()
+
+
+def test_distance_to_polygon_is_the_distance_to_the_nearest_edge():
+    """verification.eqps_band.distance_to_polygon on the unit square: points inside, on an
+    edge and outside a corner, against the exact distances (to 1e-15)."""
+    import numpy as np
+
+    from verification.eqps_band import distance_to_polygon
+
+    square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    points = np.array([[0.5, 0.5], [0.2, 0.7], [1.0, 0.3], [1.3, 1.4], [-0.5, 0.5]])
+    exact = np.array([0.5, 0.2, 0.0, 0.5, 0.5])
+    assert np.abs(distance_to_polygon(points, square) - exact).max() <= 1e-15

@@ -1,0 +1,77 @@
+"""Where the SPH - FEM eqps difference lies: near the outline or inside.
+
+For each snapshot of a case's default runs (from the verify run cache), the relative L2
+difference of the report (`report.snapshot_difference`: both fields on one grid over the
+region inside both outlines), the same restricted to the grid points more than k SPH spacings
+inside the FEM outline (k = 1, 2, 3), and the share of the squared difference within 2
+spacings of the outline.
+
+Run: python -m verification.eqps_band CASE [--root runs/verify]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from . import report
+from .metrics import Run
+
+
+def distance_to_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Distance of each point to the closed polygon's edges."""
+    start, vector = polygon, np.roll(polygon, -1, axis=0) - polygon
+    out = np.empty(len(points))
+    for i in range(0, len(points), 512):  # chunks: points x edges arrays stay small
+        rel = points[i:i + 512, None, :] - start[None]
+        s = np.clip((rel * vector[None]).sum(-1) / (vector * vector).sum(-1), 0.0, 1.0)
+        offset = rel - s[..., None] * vector[None]
+        out[i:i + 512] = np.sqrt((offset * offset).sum(-1)).min(1)
+    return out
+
+
+def band_table(sph: Run, fem: Run, reductions) -> list[dict]:
+    rows = []
+    for reduction in reductions:
+        diff, outlines = report.snapshot_difference(sph, fem, reduction)
+        gx, gy = np.meshgrid(diff["grid_x"], diff["grid_y"])
+        where = np.column_stack([gx.ravel(), gy.ravel()])
+        a, b = diff["test"].ravel(), diff["ref"].ravel()
+        ok = np.isfinite(a) & np.isfinite(b)
+        depth = np.full(len(where), np.nan)
+        depth[ok] = distance_to_polygon(where[ok], outlines["fem"])
+        squared = (a - b) ** 2
+        row = dict(reduction=reduction, rel_l2=diff["rel_l2"], points=int(ok.sum()))
+        for k in (1, 2, 3):
+            inner = ok & (depth > k * sph.spacing)
+            row[f"rel_l2_beyond_{k}_spacings"] = float(
+                np.sqrt(squared[inner].sum() / (b[inner] ** 2).sum()))
+        row["share_within_2_spacings"] = float(
+            squared[ok & (depth <= 2 * sph.spacing)].sum() / squared[ok].sum())
+        rows.append(row)
+    return rows
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("case")
+    parser.add_argument("--root", type=Path, default=Path("runs") / "verify")
+    args = parser.parse_args(argv)
+    runs = {}
+    for solver in ("sph", "fem"):
+        found = sorted((args.root / args.case / solver).glob("default-*"))
+        if len(found) != 1:
+            parser.error(f"{args.root / args.case / solver}: expected one default run, found "
+                         f"{len(found)} (run `python -m verification verify {args.case}`)")
+        runs[solver] = Run(found[0])
+    snapshots = runs["sph"].case["loading"]["snapshots"]
+    for row in band_table(runs["sph"], runs["fem"], snapshots):
+        print("  ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                        for k, v in row.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
