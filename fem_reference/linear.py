@@ -54,12 +54,6 @@ def pardiso_available() -> bool:
     return True
 
 
-def pypardiso_error(code: int) -> Exception:
-    import pypardiso.pardiso_wrapper as wrapper
-
-    return wrapper.PyPardisoError(code)
-
-
 def resolve(name: str) -> str:
     """The back end a run uses for fem.linear_solver = name ("auto": PARDISO if available)."""
     if name == "auto":
@@ -93,6 +87,8 @@ class PardisoLU:
         self._analysed = False
         self._matrix = None
         self._index = None  # PARDISO's one-based copies of the pattern, made once
+        self._nnz = None
+        self._no_rhs = None  # the factorisation phases' (unused) right-hand side
 
     def _call(self, phase: int, A, b):
         # pypardiso's _call_pardiso makes one-based copies of A's index arrays on every call
@@ -111,7 +107,9 @@ class PardisoLU:
                        s.iparm.ctypes.data_as(i32), ctypes.byref(ctypes.c_int32(s.msglvl)),
                        b.ctypes.data_as(f64), x.ctypes.data_as(f64), ctypes.byref(error))
         if error.value != 0:
-            raise pypardiso_error(error.value)
+            from pypardiso.pardiso_wrapper import PyPardisoError
+
+            raise PyPardisoError(error.value)
         return x
 
     def factor(self, A):
@@ -121,12 +119,12 @@ class PardisoLU:
             self._solver._check_A(A)  # CSC: solve with A as stored (PARDISO's transposed CSR)
             self._index = (A.indptr.astype(np.int32) + 1, A.indices.astype(np.int32) + 1)
             self._nnz = A.nnz
+            self._no_rhs = np.zeros((A.shape[0], 1), order="F")
         elif A.nnz != self._nnz:
             raise ValueError("PardisoLU: the matrix pattern changed; make a new one")
         if A.dtype != np.float64 or not A.data.flags.c_contiguous:
             raise TypeError("PardisoLU: A.data must be contiguous float64")
-        empty = np.zeros((A.shape[0], 1), order="F")
-        self._call(22 if self._analysed else 12, A, empty)
+        self._call(22 if self._analysed else 12, A, self._no_rhs)
         self._analysed = True
         self._matrix = A
 

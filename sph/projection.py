@@ -334,8 +334,8 @@ class Preconditioner:
 
     def __init__(self):
         self.ilu = None
-        self.mask = None
-        self.fresh_iterations = 0
+        self.mask = None  # the unknowns it was made for
+        self.fresh_iterations = None  # of the first solve with it
         self.factorisations = 0
 
     def factor(self, As, mask):

@@ -9,6 +9,7 @@ import pytest
 import sph
 from sph import kernels, passes, projection
 from tests.exact import homogeneous_compression
+from tests.side_by_side import side_by_side
 
 DX = 1e-3
 H = 1.5 * DX
@@ -212,18 +213,11 @@ HOMOGENEOUS_VARIANTS = {
 
 @pytest.fixture(scope="module")
 def homogeneous_runs():
-    """The three runs of HOMOGENEOUS_VARIANTS side by side, each in a process of its own: each
-    is a single-threaded run (400 particles, under sph.solver.PARALLEL_FROM), and one after
-    the other they took 226 s of `make verify`'s slow tests on the 2-core machine. Spawned, not
-    forked: the parent may hold numba's thread pool."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=len(HOMOGENEOUS_VARIANTS), mp_context=context) as pool:
-        futures = {name: pool.submit(homogeneous_run, *args)
-                   for name, args in HOMOGENEOUS_VARIANTS.items()}
-        return {name: future.result() for name, future in futures.items()}
+    """The three runs of HOMOGENEOUS_VARIANTS side by side (tests/side_by_side.py): each is a
+    single-threaded run (400 particles, under sph.solver.PARALLEL_FROM), and one after the
+    other they took 226 s of `make verify`'s slow tests on the 2-core machine."""
+    return side_by_side({name: (homogeneous_run, args)
+                         for name, args in HOMOGENEOUS_VARIANTS.items()})
 
 
 @pytest.fixture(scope="module")

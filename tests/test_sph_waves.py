@@ -135,14 +135,10 @@ def test_oscillating_plate_without_hourglass_control_converges():
     collocation admits zero-energy modes that soften bending). Asserted: the error shrinks
     with resolution, and the first-order Richardson extrapolation of the period is within
     6 % of thin-plate theory."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
+    from tests.side_by_side import side_by_side
 
-    # the two single-threaded runs side by side (spawned: the parent holds numba's threads)
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=2, mp_context=context) as pool:
-        coarse, fine = pool.submit(plate_period, 8), pool.submit(plate_period, 12)
-        (t8, theory), (t12, _) = coarse.result(), fine.result()
+    periods = side_by_side({8: (plate_period, (8,)), 12: (plate_period, (12,))})
+    (t8, theory), (t12, _) = periods[8], periods[12]
     extrapolated = t12 + (t12 - t8) * (1 / 12) / (1 / 8 - 1 / 12)
     print(f"plate period: 8 across {t8:.4f} s, 12 across {t12:.4f} s, extrapolated "
           f"{extrapolated:.4f} s, theory {theory:.4f} s")

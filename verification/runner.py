@@ -126,6 +126,8 @@ def run_all(specs: list[RunSpec], root: Path, scheduler: str | None = None,
     if progress:
         print(f"verify: {len(results)} runs cached, {len(todo)} to run", file=sys.stderr)
     if todo:
+        # longest first, so the last worker does not start the biggest job at the end
+        todo.sort(key=lambda item: -expected_cost(item[0], root))
         run_pending(todo, results, scheduler, workers, progress)
     for spec, first in shared.items():
         results[spec] = dict(results[first], directory=str(directories[spec]))
@@ -133,7 +135,7 @@ def run_all(specs: list[RunSpec], root: Path, scheduler: str | None = None,
 
 
 def run_pending(todo, results, scheduler, workers, progress) -> None:
-    """Run `todo` ((spec, directory) pairs), longest expected first, into `results`."""
+    """Run `todo` ((spec, directory) pairs) in the order given, into `results`."""
     from dask.distributed import Client, LocalCluster, as_completed
     from tqdm import tqdm
 
@@ -151,8 +153,7 @@ def run_pending(todo, results, scheduler, workers, progress) -> None:
         client = Client(cluster)
     try:
         futures = {}
-        # Longest first, so the last worker does not start the biggest job at the end.
-        todo.sort(key=lambda item: -expected_cost(item[0], item[1].parent.parent.parent))
+        # dask's priorities keep the given order (highest first)
         for rank, (spec, directory) in enumerate(todo):
             future = client.submit(execute, spec, str(directory), fem_threads,
                                    key=f"run-{directory.name}", pure=False,
