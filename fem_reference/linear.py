@@ -62,7 +62,8 @@ def resolve(name: str) -> str:
 
 
 class PardisoLU:
-    """Numeric LU of matrices of one fixed pattern (CSC, sorted indices) by MKL PARDISO."""
+    """Numeric LU of matrices of one fixed pattern (CSR or CSC, sorted indices) by MKL
+    PARDISO."""
 
     def __init__(self, threads: int = 1):
         import pypardiso
@@ -80,7 +81,12 @@ class PardisoLU:
             # solver processes on the 2 cores: MKL's idle threads spin, and the 2 mm disk to
             # 50 % beside another run took 32.3 s of CPU with 2 threads, 17.5 s with one).
             # The factors' round-off depends on it (1.5e-13 of a 1 mm disk solution between
-            # 1 and 2 threads): FEM_NUM_THREADS=1 for runs equal to the last bit
+            # 1 and 2 threads), and on two threads it is not even repeatable: two
+            # factorisations of one 12 100-unknown matrix differed in the last bits. One
+            # thread repeats them exactly: FEM_NUM_THREADS=1 for runs equal to the last bit.
+            # (PARDISO's two-level factorisation, iparm 24 = 10, repeated them on two threads
+            # too and was ~5 % faster, but its solve phase crashed once numba's OpenMP
+            # (libgomp) pool had started.)
             solver.libmkl.MKL_Set_Num_Threads(int(threads))
         self.threads = int(threads)
         self._solver = solver
@@ -113,10 +119,10 @@ class PardisoLU:
         return x
 
     def factor(self, A):
-        """Factor A (CSC, one pattern for the life of this object); the first call also
-        analyses its pattern."""
+        """Factor A (CSR or CSC, one pattern and format for the life of this object); the first
+        call also analyses its pattern."""
         if self._index is None:
-            self._solver._check_A(A)  # CSC: solve with A as stored (PARDISO's transposed CSR)
+            self._solver._check_A(A)  # CSC: PARDISO reads it as A^T's CSR and solves transposed
             self._index = (A.indptr.astype(np.int32) + 1, A.indices.astype(np.int32) + 1)
             self._nnz = A.nnz
             self._no_rhs = np.zeros((A.shape[0], 1), order="F")

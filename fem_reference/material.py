@@ -14,6 +14,8 @@ law, without hand-coding the spectral derivatives of log and exp.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -299,19 +301,30 @@ def _yield_point(mp, e):
     if law == 1.0:
         return mp[4] + mp[5] * e, mp[5]
     base = mp[8] + e
-    sy = mp[6] * base ** mp[7]  # one power: the slope is n sigma_y / base
+    # one power (the slope is n sigma_y / base), as exp(n log base): libm's pow took ~25 ns a
+    # call, 3-4 calls per plastic point, the same to ~1e-15
+    sy = mp[6] * np.exp(mp[7] * np.log(base))
     return sy, mp[7] * sy / base
+
+
+# Series coefficients of the compiled scalar functions, y^k terms for k = 0..10: atanh(sqrt y) /
+# sqrt y = sum y^k / (2k + 1), cosh(sqrt y) = sum y^k / (2k)!, sinh(sqrt y) / sqrt y = sum
+# y^k / (2k + 1)!. Horner on constants: the divisions in the recursion (20 per point for
+# cosh / sinh, one chain) took ~40 ns of the ~290 ns per point of the Hencky update.
+_ATANH_SERIES = np.array([1.0 / (2 * k + 1) for k in range(11)])
+_COSH_SERIES = np.array([1.0 / math.factorial(2 * k) for k in range(11)])
+_SINH_SERIES = np.array([1.0 / math.factorial(2 * k + 1) for k in range(11)])
 
 
 @njit(cache=True)
 def _atanh_ratio(y):
     """g(y) = atanh(sqrt y) / sqrt y and dg/dy (series below 1e-2, as _atanh_sqrt_over_sqrt)."""
     if y < 1e-2:
-        g = 1.0 / 21.0
+        g = _ATANH_SERIES[10]
         dg = 0.0
         for k in range(9, -1, -1):
             dg = g + y * dg  # derivative of the Horner recursion
-            g = 1.0 / (2 * k + 1) + y * g
+            g = _ATANH_SERIES[k] + y * g
         return g, dg
     r = np.sqrt(y)
     g = np.arctanh(r) / r
@@ -322,11 +335,11 @@ def _atanh_ratio(y):
 def _cosh_sinh_ratio(y):
     """cosh(sqrt y) and sinh(sqrt y) / sqrt y (series below 1e-2, as the vectorised ones)."""
     if y < 1e-2:
-        ch = 1.0
-        sh = 1.0
-        for k in range(10, 0, -1):
-            ch = 1.0 + y * ch / ((2 * k) * (2 * k - 1))
-            sh = 1.0 + y * sh / ((2 * k + 1) * (2 * k))
+        ch = _COSH_SERIES[10]
+        sh = _SINH_SERIES[10]
+        for k in range(9, -1, -1):
+            ch = _COSH_SERIES[k] + y * ch
+            sh = _SINH_SERIES[k] + y * sh
         return ch, sh
     r = np.sqrt(y)
     return np.cosh(r), np.sinh(r) / r
@@ -364,31 +377,34 @@ def _log_sym2_point(a, b, c, dlog, derivatives):
 @njit(cache=True)
 def _return_point(mp, q, eqps_n):
     """Plastic multiplier of the radial return at one point (safeguarded Newton, the same
-    iteration as return_map); (dgamma, plastic, converged)."""
+    iteration as return_map); (dgamma, plastic, converged, d sigma_y / d eqps at eqps_n +
+    dgamma)."""
     shear = mp[0]
-    sy0, _ = _yield_point(mp, eqps_n)
-    if not q > sy0:
-        return 0.0, False, True
+    sy, slope = _yield_point(mp, eqps_n)
+    if not q > sy:
+        return 0.0, False, True, slope
     lo, hi, x = 0.0, q / (3.0 * shear), 0.0
-    for _ in range(LOCAL_MAX_ITER):
-        sy, slope = _yield_point(mp, eqps_n + x)
+    for it in range(LOCAL_MAX_ITER):
+        if it > 0:  # at x = 0 the yield check's sigma_y is the one
+            sy, slope = _yield_point(mp, eqps_n + x)
         f = q - 3.0 * shear * x - sy
         if abs(f) <= LOCAL_TOL * q:
-            return x, True, True
+            return x, True, True, slope
         if f > 0:
             lo = x
         if f < 0:
             hi = x
         step = x + f / (3.0 * shear + slope)
         x = 0.5 * (lo + hi) if (step <= lo or step >= hi) else step
-    sy, _ = _yield_point(mp, eqps_n + x)
-    return x, True, abs(q - 3.0 * shear * x - sy) <= 1e-9 * q
+    sy, slope = _yield_point(mp, eqps_n + x)
+    return x, True, abs(q - 3.0 * shear * x - sy) <= 1e-9 * q, slope
 
 
 @njit(cache=True)
-def hencky_point(mp, be, eqps_n, tau, be_new, dtau, dlog, tangent):
+def hencky_point(mp, be, eqps_n, tau, be_new, dtau, dlog, tangent, updated=True):
     """Hencky J2 at one point: tau (4) and be_new (4) written, dtau (4, 3) = d tau / d (be_xx,
-    be_yy, be_xy) when tangent; returns (eqps, dgamma, plastic, converged).
+    be_yy, be_xy) when tangent; returns (eqps, dgamma, plastic, converged). Without `updated`
+    be_new is left untouched (a residual alone, e.g. a line-search trial, needs tau only).
 
     Parameters
     ----------
@@ -398,7 +414,7 @@ def hencky_point(mp, be, eqps_n, tau, be_new, dtau, dlog, tangent):
     tau, be_new : (4,) outputs
     dtau : (4, 3) output (left untouched unless tangent)
     dlog : (3, 3) scratch (the caller's: no allocation per point)
-    tangent : bool
+    tangent, updated : bool
     """
     shear, bulk = mp[0], mp[1]
     lxx, lyy, lxy = _log_sym2_point(be[0], be[1], be[2], dlog, tangent)
@@ -408,9 +424,10 @@ def hencky_point(mp, be, eqps_n, tau, be_new, dtau, dlog, tangent):
     dxx, dyy, dzz = exx - vol / 3.0, eyy - vol / 3.0, ezz - vol / 3.0
     dg, plastic, ok = 0.0, False, True
     q = 0.0
+    slope = 0.0
     if mp[2] > 0.0:
         q = np.sqrt(6.0 * shear * shear * (dxx * dxx + dyy * dyy + dzz * dzz + 2.0 * exy * exy))
-        dg, plastic, ok = _return_point(mp, q, eqps_n)
+        dg, plastic, ok, slope = _return_point(mp, q, eqps_n)
     scale = 1.0 - 3.0 * shear * dg / q if dg > 0.0 else 1.0
     sxx, syy, szz, sxy = dxx * scale, dyy * scale, dzz * scale, exy * scale
     p = bulk * vol
@@ -418,22 +435,20 @@ def hencky_point(mp, be, eqps_n, tau, be_new, dtau, dlog, tangent):
     tau[1] = p + 2.0 * shear * syy
     tau[2] = 2.0 * shear * sxy
     tau[3] = p + 2.0 * shear * szz
-    v3 = vol / 3.0
-    bxx_m = 2.0 * (sxx + v3)
-    byy_m = 2.0 * (syy + v3)
-    bxy_m = 2.0 * sxy
-    m = 0.5 * (bxx_m + byy_m)
-    d = 0.5 * (bxx_m - byy_m)
-    ch, sh = _cosh_sinh_ratio(d * d + bxy_m * bxy_m)
-    em = np.exp(m)
-    be_new[0] = em * (ch + sh * d)
-    be_new[1] = em * (ch - sh * d)
-    be_new[2] = em * sh * bxy_m
-    be_new[3] = np.exp(2.0 * (szz + v3))
+    if updated:
+        v3 = vol / 3.0
+        bxx_m = 2.0 * (sxx + v3)
+        byy_m = 2.0 * (syy + v3)
+        bxy_m = 2.0 * sxy
+        m = 0.5 * (bxx_m + byy_m)
+        d = 0.5 * (bxx_m - byy_m)
+        ch, sh = _cosh_sinh_ratio(d * d + bxy_m * bxy_m)
+        em = np.exp(m)
+        be_new[0] = em * (ch + sh * d)
+        be_new[1] = em * (ch - sh * d)
+        be_new[2] = em * sh * bxy_m
+        be_new[3] = np.exp(2.0 * (szz + v3))
     if tangent:
-        slope = 0.0
-        if dg > 0.0:
-            _, slope = _yield_point(mp, eqps_n + dg)
         for j in range(3):
             dexx, deyy, dexy = 0.5 * dlog[0, j], 0.5 * dlog[1, j], 0.5 * dlog[2, j]
             dvol = dexx + deyy

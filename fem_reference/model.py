@@ -152,8 +152,8 @@ CHUNK = 256
 
 
 @njit(cache=True, parallel=True)
-def _piola_kernel(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L, Nj, tau, be,
-                  eqps, dgamma, plastic, Fb):
+def _piola_kernel(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, trial_state, P, L, Nj,
+                  tau, be, eqps, dgamma, plastic, Fb):
     """first_piola / first_piola_tangent at every point, compiled and threaded over chunks of
     points (each point's result is independent of the thread count).
 
@@ -162,10 +162,10 @@ def _piola_kernel(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L, Nj, 
     mp : (9,) material.kernel_parameters
     F : (n, 2, 2) deformation gradients; jbar : (n,) J of the stress (element mean)
     be_n, eqps_n, fbar_inv : committed state, (n, 4), (n,), (n, 2, 2)
-    fbar, tangent : bool
+    fbar, tangent, trial_state : bool
     P, L, Nj, tau, be, eqps, dgamma, plastic, Fb : outputs, (n, 2, 2), (n, 2, 2, 2, 2),
         (n, 2, 2), (n, 4), (n, 4), (n,), (n,), (n,) bool, (n, 2, 2); L and Nj only when
-        tangent.
+        tangent, tau to Fb only when trial_state (a residual alone needs P only).
 
     Returns -2 - i for the first point i whose trial state is inadmissible (a singular trial
     be), else the last point whose return map did not converge, else -1.
@@ -174,9 +174,9 @@ def _piola_kernel(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L, Nj, 
     chunks = (n + CHUNK - 1) // CHUNK
     status = np.full(chunks, -1, dtype=np.int64)
     for c in prange(chunks):
-        status[c] = _piola_points(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L,
-                                  Nj, tau, be, eqps, dgamma, plastic, Fb, c * CHUNK,
-                                  min(n, (c + 1) * CHUNK))
+        status[c] = _piola_points(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent,
+                                  trial_state, P, L, Nj, tau, be, eqps, dgamma, plastic, Fb,
+                                  c * CHUNK, min(n, (c + 1) * CHUNK))
     for c in range(chunks):
         if status[c] <= -2:
             return status[c]
@@ -187,8 +187,8 @@ def _piola_kernel(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L, Nj, 
 
 
 @njit(cache=True)
-def _piola_points(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L, Nj, tau, be,
-                  eqps, dgamma, plastic, Fb, start, stop):
+def _piola_points(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, trial_state, P, L, Nj,
+                  tau, be, eqps, dgamma, plastic, Fb, start, stop):
     """_piola_kernel on the points start..stop-1 (one pass per point); returns that range's
     status as _piola_kernel defines it."""
     bad = -1
@@ -227,7 +227,7 @@ def _piola_points(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L, Nj, 
             # moved onto a new mesh) gets here: treated as an inverted element
             return -2 - i
         e, dg, pl, ok = mat.hencky_point(mp, trial, eqps_n[i], tp, bp, dtau, dlog,
-                                            tangent)
+                                            tangent, trial_state)
         if not ok:
             bad = i
         c = J / jb
@@ -238,11 +238,12 @@ def _piola_points(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, P, L, Nj, 
         q10 = t01 * it00 + t11 * it10
         q11 = t01 * it01 + t11 * it11
         P[i, 0, 0], P[i, 0, 1], P[i, 1, 0], P[i, 1, 1] = c * q00, c * q01, c * q10, c * q11
-        for k in range(4):
-            tau[i, k] = tp[k]
-            be[i, k] = bp[k]
-        eqps[i], dgamma[i], plastic[i] = e, dg, pl
-        Fb[i, 0, 0], Fb[i, 0, 1], Fb[i, 1, 0], Fb[i, 1, 1] = g00, g01, g10, g11
+        if trial_state:
+            for k in range(4):
+                tau[i, k] = tp[k]
+                be[i, k] = bp[k]
+            eqps[i], dgamma[i], plastic[i] = e, dg, pl
+            Fb[i, 0, 0], Fb[i, 0, 1], Fb[i, 1, 0], Fb[i, 1, 1] = g00, g01, g10, g11
         if not tangent:
             continue
         itv = (it00, it01, it10, it11)
@@ -423,25 +424,29 @@ def _element_stiffness(dN, w, L, Nj, F, volume, fbar, ke):
                     ke[e, r, c] += g[r] * h[c]
 
 
-def piola_compiled(material: dict, F, jbar, state: State, fbar: bool, tangent: bool):
+def piola_compiled(material: dict, F, jbar, state: State, fbar: bool, tangent: bool,
+                   trial_state: bool = True):
     """P (and dP/dF, dP/dJ_bar when tangent) and the trial state by the compiled kernel: the
-    same values as first_piola / first_piola_tangent (tests hold them to 1e-10)."""
+    same values as first_piola / first_piola_tangent (tests hold them to 1e-10). Without
+    trial_state `out` holds J and jbar only (a residual alone: the exponential map back to
+    be is skipped)."""
     shape = F.shape[:-2]
     n = int(np.prod(shape))
     mp = mat.kernel_parameters(material)
     P = np.empty((n, 2, 2))
     L = np.empty((n, 2, 2, 2, 2)) if tangent else np.empty((1, 2, 2, 2, 2))
     Nj = np.empty((n, 2, 2)) if tangent else np.empty((1, 2, 2))
-    tau, be = np.empty((n, 4)), np.empty((n, 4))
-    eqps, dg = np.empty(n), np.empty(n)
-    plastic = np.empty(n, dtype=np.bool_)
-    Fb = np.empty((n, 2, 2))
+    m = n if trial_state else 1
+    tau, be = np.empty((m, 4)), np.empty((m, 4))
+    eqps, dg = np.empty(m), np.empty(m)
+    plastic = np.empty(m, dtype=np.bool_)
+    Fb = np.empty((m, 2, 2))
     Fr = np.ascontiguousarray(F, dtype=float).reshape(n, 2, 2)
     jr = np.ascontiguousarray(np.broadcast_to(jbar, shape), dtype=float).reshape(n)
     bad = _piola_kernel(mp, Fr, jr, np.ascontiguousarray(state.be).reshape(n, 4),
                         np.ascontiguousarray(np.broadcast_to(state.eqps, shape)).reshape(n),
                         np.ascontiguousarray(state.fbar_inv).reshape(n, 2, 2), fbar, tangent,
-                        P, L, Nj, tau, be, eqps, dg, plastic, Fb)
+                        trial_state, P, L, Nj, tau, be, eqps, dg, plastic, Fb)
     if bad <= -2:
         point = -2 - bad
         element = int(np.unravel_index(point, shape)[0]) if len(shape) > 1 else point
@@ -449,10 +454,11 @@ def piola_compiled(material: dict, F, jbar, state: State, fbar: bool, tangent: b
     if bad >= 0:
         raise FloatingPointError("local return-map Newton did not converge")
     J = Fr[:, 0, 0] * Fr[:, 1, 1] - Fr[:, 0, 1] * Fr[:, 1, 0]
-    out = dict(tau=tau.reshape(shape + (4,)), be=be.reshape(shape + (4,)),
-               eqps=eqps.reshape(shape), dgamma=dg.reshape(shape), J=J.reshape(shape),
-               jbar=(jr if fbar else J).reshape(shape).copy(), Fb=Fb.reshape(shape + (2, 2)),
-               yielding=plastic.reshape(shape))
+    out = dict(J=J.reshape(shape), jbar=(jr if fbar else J).reshape(shape).copy())
+    if trial_state:
+        out.update(tau=tau.reshape(shape + (4,)), be=be.reshape(shape + (4,)),
+                   eqps=eqps.reshape(shape), dgamma=dg.reshape(shape),
+                   Fb=Fb.reshape(shape + (2, 2)), yielding=plastic.reshape(shape))
     if not tangent:
         return P.reshape(shape + (2, 2)), out
     return (P.reshape(shape + (2, 2)), L.reshape(shape + (2, 2, 2, 2)),
@@ -638,17 +644,21 @@ class Model:
         return self.X + u.reshape(-1, 2)
 
     # ---------------------------------------------------------------------------- assembly
-    def evaluate(self, u, loads: Loads, tangent: bool = True, state: State | None = None):
-        """Residual (and tangent) at displacement u under loads; trial state in `out`."""
+    def evaluate(self, u, loads: Loads, tangent: bool = True, state: State | None = None,
+                 trial_state: bool = True):
+        """Residual (and tangent) at displacement u under loads; trial state in `out` (unless
+        not trial_state: a line-search trial needs the residual alone)."""
         state = self.state if state is None else state
         F, J = self.deformation_gradient_checked(u)
         jbar_e = self.element_mean_j(J)
         jbar = np.broadcast_to(jbar_e[:, None], J.shape)
         if tangent:
-            P, L, Nj, out = piola_compiled(self.material, F, jbar, state, self.fbar, True)
+            P, L, Nj, out = piola_compiled(self.material, F, jbar, state, self.fbar, True,
+                                           trial_state)
         else:
-            P, out = piola_compiled(self.material, F, jbar, state, self.fbar, False)
-        out.pop("yielding")
+            P, out = piola_compiled(self.material, F, jbar, state, self.fbar, False,
+                                    trial_state)
+        out.pop("yielding", None)
         out["F"] = F
         re = np.empty((self.ne, 12))
         _element_forces(self.dN, self.w[..., None, None] * P, re)
@@ -872,7 +882,16 @@ class Sparsity:
         self.b_src = cs[order]  # position in K.data of each entry, -1: a gauge entry
         self.b_const = np.where(self.b_src >= 0, 0.0, cv[order])
         self.b_shape = (n, n)
-        self._bordered = None  # the matrix the direct solver factors, its data refilled
+        # the same matrix row by row (CSR), which PARDISO factors: its gather from K's CSR data
+        # reads K in storage order (0.2 ms on the 1 mm disk, against 1.0 ms for the CSC
+        # gather's transposed, scattered reads)
+        rows_first = np.lexsort((cc, cr))
+        self.r_indices = cc[rows_first].astype(np.int32)
+        self.r_indptr = np.concatenate([[0], np.cumsum(np.bincount(cr, minlength=n))]
+                                       ).astype(np.int32)
+        self.r_src = cs[rows_first]
+        self.r_const = np.where(self.r_src >= 0, 0.0, cv[rows_first])
+        self._bordered = None  # the CSR matrix PARDISO factors, its data refilled
         self._entries = (cr, cc, cv, cs)
         self.order = None  # fill-reducing ordering of the bordered matrix, from its pattern
 
@@ -908,9 +927,10 @@ class Sparsity:
             if self._pardiso is None:
                 self._pardiso = PardisoLU(self.threads)
             if self._bordered is None:
-                self._bordered = self.bordered(data)
-            else:
-                _gather(data, self.b_src, self.b_const, self._bordered.data)
+                self._bordered = sp.csr_matrix(
+                    (np.empty(len(self.r_src)), self.r_indices, self.r_indptr),
+                    shape=self.b_shape)
+            _gather(data, self.r_src, self.r_const, self._bordered.data)
             A, b = self._bordered, self.bordered_rhs(rhs)
             self._pardiso.factor(A)
             x = self._pardiso.solve(b)

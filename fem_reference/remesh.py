@@ -746,8 +746,9 @@ def relaxed_equilibrium(model, loads, params, stats, stages: int, on_commit=None
         for k in range(1, stages + 1):
             rest = 1.0 - k / stages
 
-            def shifted(u, loads, tangent=True, state=None, rest=rest):
-                R, K, out = evaluate(u, loads, tangent=tangent, state=state)
+            def shifted(u, loads, tangent=True, state=None, trial_state=True, rest=rest):
+                R, K, out = evaluate(u, loads, tangent=tangent, state=state,
+                                     trial_state=trial_state)
                 return R - rest * R0, K, out
 
             model.evaluate = shifted

@@ -110,7 +110,7 @@ def _line_search(model: Model, loads: Loads, u, du, R0, tries: int = LINE_SEARCH
     evaluations = halvings = 0
     while evaluations < tries:
         try:
-            Rt, _, _ = model.evaluate(u + alpha * du, loads, tangent=False)
+            Rt, _, _ = model.evaluate(u + alpha * du, loads, tangent=False, trial_state=False)
         except Inverted:
             halvings += 1
             if halvings > INVERSION_HALVINGS:

@@ -169,6 +169,19 @@ def test_singular_trial_state_is_an_inverted_element_not_a_crash(tangent):
     fm.piola_compiled(material, F, F[..., 0, 0] * F[..., 1, 1], state, False, tangent)
 
 
+def test_residual_without_trial_state_is_the_same_residual():
+    """A line-search trial asks for the residual alone (trial_state=False: no exponential map
+    back to be, no state arrays): at a plastic, contacting state it is bitwise the residual
+    of the full evaluation (max-norm difference 0), and its `out` carries no trial state
+    that a commit could take for the real one."""
+    model, u, loads = mid_increment_state(compression(), 0.02, 0.025)
+    R, _, out = model.evaluate(u, loads, tangent=False)
+    assert (out["dgamma"] > 0).any() and out["contact"]["active"].any()
+    R_alone, _, out_alone = model.evaluate(u, loads, tangent=False, trial_state=False)
+    assert np.array_equal(R, R_alone)
+    assert not {"be", "eqps", "tau", "Fb", "dgamma"} & set(out_alone)
+
+
 THREADED_CHECK = """
 import numpy as np
 from tests.test_fem_assembly import compression, mid_increment_state
