@@ -77,6 +77,54 @@ def _nearest_segments(x, p0, t, length2, segment, along, offset, dist2):
                     break
 
 
+@njit(cache=True)
+def _die_gaps(x, surface, t, length, nrm, vertex_normal, blend, sign, k, best, gap, normal,
+              tangent, which):
+    """RigidContact.gaps for die k (its surface polyline translated to `surface`): the points x
+    whose nearest die so far is k take its gap, blended normal and tangent. The same
+    operations in the same order as the array expressions this replaced (2 dies x ~25 small
+    numpy operations per call: 0.41 ms of a 1 mm disk evaluation's contact, which took 0.7 ms).
+
+    Parameters
+    ----------
+    x : (n, 2) points; surface : (m + 1, 2) die vertices; t, nrm : (m, 2) segment vectors and
+    normals; length : (m,); vertex_normal : (m + 1, 2); blend : (m + 1,) blend lengths
+    sign : +1 (die above) or -1 (below); k : the die's index
+    best, gap : (n,) nearest distance and gap so far; normal, tangent : (n, 2); which : (n,)
+    int; updated where die k is nearer
+    """
+    n = x.shape[0]
+    m = t.shape[0]
+    segment = np.empty(n, dtype=np.int64)
+    along_s, dist2 = np.empty(n), np.empty(n)
+    offset = np.empty((n, 2))
+    _nearest_segments(x, surface[:m], t, length**2, segment, along_s, offset, dist2)
+    first, last = surface[0, 0], surface[m, 0]
+    for i in range(n):
+        j = segment[i]
+        along = along_s[i] * length[j]
+        b0, b1 = blend[j], blend[j + 1]
+        w0 = 0.0
+        if b0 > 0.0:
+            w0 = min(max(1.0 - along / max(b0, 1e-300), 0.0), 1.0)
+        w1 = 0.0
+        if b1 > 0.0:
+            w1 = min(max(1.0 - (length[j] - along) / max(b1, 1e-300), 0.0), 1.0)
+        n0 = (nrm[j, 0] + w0 * (vertex_normal[j, 0] - nrm[j, 0])
+              + w1 * (vertex_normal[j + 1, 0] - nrm[j, 0]))
+        n1 = (nrm[j, 1] + w0 * (vertex_normal[j, 1] - nrm[j, 1])
+              + w1 * (vertex_normal[j + 1, 1] - nrm[j, 1]))
+        size = np.hypot(n0, n1)
+        n0, n1 = n0 / size, n1 / size
+        distance = np.sqrt(dist2[i])
+        if x[i, 0] >= first and x[i, 0] <= last and distance < best[i]:
+            best[i] = distance
+            gap[i] = offset[i, 0] * n0 + offset[i, 1] * n1
+            normal[i, 0], normal[i, 1] = n0, n1
+            tangent[i, 0], tangent[i, 1] = sign * -n1, sign * n0
+            which[i] = k
+
+
 class RigidContact:
     def __init__(self, edges, X, dies, friction, k_normal, friction_ratio, size):
         from .model import _edge_shape, _gauss3
@@ -117,34 +165,12 @@ class RigidContact:
         normal = np.zeros((n, 2))
         tangent = np.zeros((n, 2))
         which = np.full(n, -1)
+        x = np.ascontiguousarray(x, dtype=float)
         for k, die in enumerate(self.dies):
-            surf = die["surface"] + np.asarray(die_disp.get(die["name"], (0.0, 0.0)))
-            p0 = surf[:-1]
-            t, length, nrm, vertex_normal, blend = die["segments"]
-            j = np.empty(n, dtype=np.int64)
-            s, dist = np.empty(n), np.empty(n)
-            d = np.empty((n, 2))
-            _nearest_segments(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(p0),
-                              np.ascontiguousarray(t), length**2, j, s, d, dist)
-            # distance along the segment from its start and from its end, over the blend lengths
-            along = s * length[j]
-            b0, b1 = blend[j], blend[j + 1]
-            w0 = np.where(b0 > 0.0, np.clip(1.0 - along / np.maximum(b0, 1e-300), 0.0, 1.0), 0.0)
-            w1 = np.where(b1 > 0.0, np.clip(1.0 - (length[j] - along) / np.maximum(b1, 1e-300),
-                                            0.0, 1.0), 0.0)
-            nj = (nrm[j] + w0[:, None] * (vertex_normal[j] - nrm[j])
-                  + w1[:, None] * (vertex_normal[j + 1] - nrm[j]))
-            nj /= np.hypot(*nj.T)[:, None]
-            sign = 1.0 if die["side"] != "below" else -1.0
-            tj = sign * np.column_stack([-nj[:, 1], nj[:, 0]])
-            inside = (x[:, 0] >= surf[0, 0]) & (x[:, 0] <= surf[-1, 0])
-            g = (d * nj).sum(1)
-            take = inside & (np.sqrt(dist) < best)
-            best = np.where(take, np.sqrt(dist), best)
-            gap = np.where(take, g, gap)
-            normal[take] = nj[take]
-            tangent[take] = tj[take]
-            which[take] = k
+            surface = die["surface"] + np.asarray(die_disp.get(die["name"], (0.0, 0.0)))
+            # the blend weights fall off over the blend lengths from each smoothed vertex
+            _die_gaps(x, surface, *die["segments"], 1.0 if die["side"] != "below" else -1.0,
+                      k, best, gap, normal, tangent, which)
         return gap, normal, tangent, which
 
     def evaluate(self, x_nodes, x_committed, die_disp, tangent=True, as_blocks=False):
@@ -154,25 +180,29 @@ class RigidContact:
         of a sparse matrix (the model adds them into its fixed sparsity pattern)."""
         ndof = 2 * len(x_nodes)
         x = self.points(x_nodes)
-        x_committed = self.points(x_committed)
         gap, nrm, tan, which = self.gaps(x, die_disp)
         active = gap < 0.0
         w = self.weights
         fn = np.where(active, -self.kn * w * np.where(active, gap, 0.0), 0.0)
         force = fn[:, None] * nrm
-        blocks = np.zeros((len(x), 2, 2))
-        blocks[active] += self.kn * w[active, None, None] * np.einsum("ni,nj->nij",
-                                                                      nrm[active], nrm[active])
+        blocks = np.zeros((len(x), 2, 2)) if tangent else None
+        if tangent:
+            blocks[active] += self.kn * w[active, None, None] * np.einsum(
+                "ni,nj->nij", nrm[active], nrm[active])
         ft = np.zeros(len(x))
         slip_work = 0.0
         stick = np.zeros(len(x), bool)
         slip_sign = np.zeros(len(x))
         if self.mu > 0.0:
             prev = np.where(which == self.die_of, self.ft, 0.0)
-            ddie = np.array([np.asarray(die_disp.get(self.dies[k]["name"], (0, 0)))
-                             - self.die_disp[self.dies[k]["name"]] if k >= 0 else (0.0, 0.0)
-                             for k in which])
-            slip = ((x - x_committed - ddie) * tan).sum(1)
+            # each die's move since the last converged increment; the last row (which = -1,
+            # no die) is zero
+            moves = np.zeros((len(self.dies) + 1, 2))
+            for k, die in enumerate(self.dies):
+                moves[k] = (np.asarray(die_disp.get(die["name"], (0, 0)))
+                            - self.die_disp[die["name"]])
+            ddie = moves[which]
+            slip = ((x - self.points(x_committed) - ddie) * tan).sum(1)
             trial = prev - self.kt * w * slip
             limit = self.mu * fn
             stick = active & (np.abs(trial) <= limit)
@@ -181,10 +211,11 @@ class RigidContact:
             ft = np.where(stick, trial, np.where(slide, slip_sign * limit, 0.0))
             force += ft[:, None] * tan
             slip_work = float(-(ft * slip).sum())  # friction work of this increment (>= 0)
-            blocks[stick] += self.kt * w[stick, None, None] * np.einsum("ni,nj->nij",
-                                                                        tan[stick], tan[stick])
-            blocks[slide] += (self.mu * self.kn * w[slide] * slip_sign[slide])[:, None, None] \
-                * np.einsum("ni,nj->nij", tan[slide], nrm[slide])
+            if tangent:
+                blocks[stick] += self.kt * w[stick, None, None] * np.einsum(
+                    "ni,nj->nij", tan[stick], tan[stick])
+                blocks[slide] += (self.mu * self.kn * w[slide] * slip_sign[slide])[:, None, None] \
+                    * np.einsum("ni,nj->nij", tan[slide], nrm[slide])
         nb = len(self.edges)
         edofs = np.stack([2 * self.edges, 2 * self.edges + 1], axis=-1).reshape(nb, 6)
         fe = np.einsum("qa,bqk->bak", self.N, force.reshape(nb, 3, 2)).reshape(nb, 6)

@@ -318,13 +318,14 @@ def _piola_points(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, trial_stat
 
 
 @njit(cache=True, parallel=True)
-def _gradients(dN, ue, F):
-    """F[e, q] = I + sum_a ue[e, a] (x) dN[e, q, a]: the deformation gradient at every point.
+def _gradients(dN, u, enodes, F, J):
+    """F[e, q] = I + sum_a u[enodes[e, a]] (x) dN[e, q, a] and J = det F at every point.
 
     Parameters
     ----------
-    dN : (E, Q, 6, 2) reference shape-function gradients; ue : (E, 6, 2) element displacements
-    F : (E, Q, 2, 2) output
+    dN : (E, Q, 6, 2) reference shape-function gradients; u : (N, 2) nodal displacements;
+    enodes : (E, 6) element nodes
+    F : (E, Q, 2, 2) and J : (E, Q) outputs
     """
     for e in prange(dN.shape[0]):
         for q in range(dN.shape[1]):
@@ -332,8 +333,9 @@ def _gradients(dN, ue, F):
                 for j in range(2):
                     acc = 1.0 if i == j else 0.0
                     for a in range(6):
-                        acc += ue[e, a, i] * dN[e, q, a, j]
+                        acc += u[enodes[e, a], i] * dN[e, q, a, j]
                     F[e, q, i, j] = acc
+            J[e, q] = F[e, q, 0, 0] * F[e, q, 1, 1] - F[e, q, 0, 1] * F[e, q, 1, 0]
 
 
 @njit(cache=True)
@@ -344,21 +346,44 @@ def _scatter_add(slots, values, out):
         out[slots[i]] += values[i]
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def _gather(source, index, constant, out):
     """out[i] = source[index[i]], or constant[i] where index[i] < 0."""
-    for i in range(index.size):
+    for i in prange(index.size):
         j = index[i]
         out[i] = source[j] if j >= 0 else constant[i]
 
 
 @njit(cache=True, parallel=True)
-def _element_forces(dN, wP, re):
-    """re[e, 2a + k] = sum_q sum_j wP[e, q, k, j] dN[e, q, a, j]: int P : Grad(N_a e_k) dV.
+def _sum_by_slot(values, order, starts, out):
+    """out[s] = sum of values[order[starts[s]:starts[s + 1]]], in that order: _scatter_add of
+    values into zeros by their slots (order: a stable sort of the slots), summed in the same
+    order, so the same bits, but threaded over the slots (each written once, in sequence)."""
+    for s in prange(out.size):
+        acc = 0.0
+        for i in range(starts[s], starts[s + 1]):
+            acc += values[order[i]]
+        out[s] = acc
+
+
+@njit(cache=True, parallel=True)
+def _csr_residual(indptr, indices, data, x, b, r):
+    """r = b - A x for A in CSR, each row summed in storage order (scipy's csr_matvec order)."""
+    for i in prange(indptr.size - 1):
+        acc = 0.0
+        for k in range(indptr[i], indptr[i + 1]):
+            acc += data[k] * x[indices[k]]
+        r[i] = b[i] - acc
+
+
+@njit(cache=True, parallel=True)
+def _element_forces(dN, w, P, re):
+    """re[e, 2a + k] = sum_q sum_j w[e, q] P[e, q, k, j] dN[e, q, a, j]: int P : Grad(N_a e_k)
+    dV.
 
     Parameters
     ----------
-    dN : (E, Q, 6, 2); wP : (E, Q, 2, 2) first Piola stress times the quadrature weight
+    dN : (E, Q, 6, 2); w : (E, Q) quadrature weights; P : (E, Q, 2, 2) first Piola stress
     re : (E, 12) output
     """
     for e in prange(dN.shape[0]):
@@ -366,7 +391,9 @@ def _element_forces(dN, wP, re):
             for k in range(2):
                 acc = 0.0
                 for q in range(dN.shape[1]):
-                    acc += wP[e, q, k, 0] * dN[e, q, a, 0] + wP[e, q, k, 1] * dN[e, q, a, 1]
+                    wq = w[e, q]
+                    acc += ((wq * P[e, q, k, 0]) * dN[e, q, a, 0]
+                            + (wq * P[e, q, k, 1]) * dN[e, q, a, 1])
                 re[e, 2 * a + k] = acc
 
 
@@ -524,6 +551,7 @@ class Model:
         self.volume = self.w.sum(1)  # (E,)
         edofs = np.stack([2 * self.enodes, 2 * self.enodes + 1], axis=-1).reshape(self.ne, 12)
         self.edofs = edofs
+        self._edofs_flat = np.ascontiguousarray(edofs.reshape(-1))
         self._rows = np.repeat(edofs, 12, axis=1).ravel()
         self._cols = np.tile(edofs, (1, 12)).ravel()
         self.state = State.initial(self.ne, self.nq)
@@ -618,19 +646,20 @@ class Model:
         return self._gauge_free
 
     # -------------------------------------------------------------------------- kinematics
-    def deformation_gradient(self, u):
+    def deformation_gradient(self, u, with_jacobian=False):
         import numba
 
         numba.set_num_threads(self.threads)  # per calling thread: another model may differ
         F = np.empty((self.ne, self.nq, 2, 2))
-        _gradients(self.dN, np.ascontiguousarray(u.reshape(-1, 2)[self.enodes]), F)
-        return F
+        J = np.empty((self.ne, self.nq))
+        _gradients(self.dN, np.ascontiguousarray(u, dtype=float).reshape(-1, 2), self.enodes,
+                   F, J)
+        return (F, J) if with_jacobian else F
 
     def deformation_gradient_checked(self, u):
         """F and J = det F at every point; raises Inverted where J <= 0 (or not finite)."""
-        F = self.deformation_gradient(u)
-        J = F[..., 0, 0] * F[..., 1, 1] - F[..., 0, 1] * F[..., 1, 0]
-        if not np.all(J > 0) or not np.all(np.isfinite(J)):
+        F, J = self.deformation_gradient(u, with_jacobian=True)
+        if not (J.min() > 0 and J.max() < np.inf):
             bad = np.where(np.isfinite(J), J, -np.inf)
             e = int(np.unravel_index(np.argmin(bad), J.shape)[0])
             raise Inverted(e, float(J.min()))
@@ -661,8 +690,9 @@ class Model:
         out.pop("yielding", None)
         out["F"] = F
         re = np.empty((self.ne, 12))
-        _element_forces(self.dN, self.w[..., None, None] * P, re)
-        fint = np.bincount(self.edofs.ravel(), re.ravel(), minlength=self.ndof)
+        _element_forces(self.dN, self.w, P, re)
+        fint = np.zeros(self.ndof)
+        _scatter_add(self._edofs_flat, re.reshape(-1), fint)  # np.bincount's order and sum
         fext = np.zeros(self.ndof)
         K = None
         if tangent:
@@ -674,8 +704,9 @@ class Model:
                 K = sp.csr_matrix((ke.ravel(), (self._rows, self._cols)),
                                   shape=(self.ndof, self.ndof))
             else:
-                kdata = np.zeros(pattern.nnz)
-                _scatter_add(pattern.element_slots, ke.reshape(-1), kdata)
+                kdata = np.empty(pattern.nnz)
+                _sum_by_slot(ke.reshape(-1), pattern.element_order, pattern.element_starts,
+                             kdata)
         if self.pressure_matrix is not None and loads.pressure != 0.0:
             x = self.positions(u).ravel()
             fext -= loads.pressure * (self.pressure_matrix @ x)
@@ -845,6 +876,10 @@ class Sparsity:
         unique, slot = np.unique(key, return_inverse=True)
         self.nnz = len(unique)
         self.element_slots = slot[:n_elem]
+        # the element entries grouped by slot, each group in entry order (_sum_by_slot)
+        self.element_order = np.argsort(self.element_slots, kind="stable")
+        self.element_starts = np.concatenate(
+            [[0], np.cumsum(np.bincount(self.element_slots, minlength=self.nnz))])
         self.edge_slots = (slot[n_elem:].reshape(-1, 36) if edge_blocks is not None
                            else np.zeros((0, 36), int))
         prow, pcol = unique // ndof, unique % ndof
@@ -934,14 +969,15 @@ class Sparsity:
             A, b = self._bordered, self.bordered_rhs(rhs)
             self._pardiso.factor(A)
             x = self._pardiso.solve(b)
-            r = b - A @ x
+            r = np.empty_like(b)
+            _csr_residual(A.indptr, A.indices, A.data, x, b, r)
             norm_b = np.sqrt(np.einsum("i,i->", b, b))
             for _ in range(REFINEMENT_STEPS):
                 norm_r = np.sqrt(np.einsum("i,i->", r, r))
                 if norm_r <= REFINE_ABOVE * norm_b:
                     break
                 x = x + self._pardiso.solve(r)
-                r = b - A @ x
+                _csr_residual(A.indptr, A.indices, A.data, x, b, r)
             # a perturbed pivot that refinement did not recover: SuperLU's pivoting instead
             if np.sqrt(np.einsum("i,i->", r, r)) <= PARDISO_RESIDUAL * norm_b:
                 return x[: len(self.free)]

@@ -83,3 +83,58 @@ def test_nearest_segment_kernel_is_the_array_expression_to_the_bit():
     assert np.array_equal(along, s[i, j])
     assert np.array_equal(offset, d[i, j])
     assert np.array_equal(dist2, dist[i, j])
+
+
+def _gaps_as_arrays(contact, x, die_disp):
+    """RigidContact.gaps as the array expressions that the compiled _die_gaps replaced."""
+    from fem_reference.contact import _nearest_segments
+
+    n = len(x)
+    best, gap = np.full(n, np.inf), np.full(n, np.inf)
+    normal, tangent, which = np.zeros((n, 2)), np.zeros((n, 2)), np.full(n, -1)
+    for k, die in enumerate(contact.dies):
+        surf = die["surface"] + np.asarray(die_disp.get(die["name"], (0.0, 0.0)))
+        t, length, nrm, vertex_normal, blend = die["segments"]
+        j, s, dist, d = np.empty(n, np.int64), np.empty(n), np.empty(n), np.empty((n, 2))
+        _nearest_segments(x, np.ascontiguousarray(surf[:-1]), t, length**2, j, s, d, dist)
+        along = s * length[j]
+        b0, b1 = blend[j], blend[j + 1]
+        w0 = np.where(b0 > 0.0, np.clip(1.0 - along / np.maximum(b0, 1e-300), 0.0, 1.0), 0.0)
+        w1 = np.where(b1 > 0.0, np.clip(1.0 - (length[j] - along) / np.maximum(b1, 1e-300),
+                                        0.0, 1.0), 0.0)
+        nj = (nrm[j] + w0[:, None] * (vertex_normal[j] - nrm[j])
+              + w1[:, None] * (vertex_normal[j + 1] - nrm[j]))
+        nj /= np.hypot(*nj.T)[:, None]
+        sign = 1.0 if die["side"] != "below" else -1.0
+        tj = sign * np.column_stack([-nj[:, 1], nj[:, 0]])
+        inside = (x[:, 0] >= surf[0, 0]) & (x[:, 0] <= surf[-1, 0])
+        take = inside & (np.sqrt(dist) < best)
+        best = np.where(take, np.sqrt(dist), best)
+        gap = np.where(take, (d * nj).sum(1), gap)
+        normal[take], tangent[take], which[take] = nj[take], tj[take], k
+    return gap, normal, tangent, which
+
+
+def test_compiled_gaps_are_the_array_expressions_to_the_bit():
+    """RigidContact.gaps (compiled per die) against the array expressions it replaced, for two
+    dies with sampled fillets (blended normals) and a sharp corner, displaced, on points on,
+    between, inside and far off them, and beyond a die's ends: gap, normal, tangent and die
+    index equal to the last bit."""
+    angle = np.linspace(0.0, 0.5 * np.pi, 46)
+    arc = np.column_stack([2e-3 * np.sin(angle), 2e-3 * (1.0 - np.cos(angle))])
+    upper = np.vstack([[[-0.02, 0.0]], arc, [[0.01, arc[-1, 1]], [0.01, 0.01], [0.02, 0.01]]])
+    lower = np.column_stack([upper[:, 0], -upper[:, 1]])[::-1]
+    lower[:, 0] = -lower[:, 0]
+    X = np.array([[0.0, 0.0], [0.5, 0.0], [1.0, 0.0]])
+    dies = [dict(name="upper", side="above", surface=upper + [0.0, 0.004]),
+            dict(name="lower", side="below", surface=lower - [0.0, 0.004])]
+    contact = RigidContact(np.array([[0, 1, 2]]), X, dies, 0.0, 1.0, 1.0, 1.0)
+    rng = np.random.default_rng(3)
+    x = np.vstack([upper + [0.0, 0.004], 0.5 * (upper[1:] + upper[:-1]) + [0.0, 0.004],
+                   rng.uniform([-0.03, -0.01], [0.03, 0.015], size=(2000, 2))])
+    disp = {"upper": np.array([1e-4, -2e-3]), "lower": np.array([0.0, 1.5e-3])}
+    got = contact.gaps(x, disp)
+    want = _gaps_as_arrays(contact, x, disp)
+    assert (got[3] == 0).any() and (got[3] == 1).any() and (got[3] == -1).any()
+    for a, b in zip(got, want):
+        assert np.array_equal(a, b)
