@@ -355,28 +355,6 @@ def _gather(source, index, constant, out):
 
 
 @njit(cache=True, parallel=True)
-def _sum_by_slot(values, order, starts, out):
-    """out[s] = sum of values[order[starts[s]:starts[s + 1]]], in that order: _scatter_add of
-    values into zeros by their slots (order: a stable sort of the slots), summed in the same
-    order, so the same bits, but threaded over the slots (each written once, in sequence)."""
-    for s in prange(out.size):
-        acc = 0.0
-        for i in range(starts[s], starts[s + 1]):
-            acc += values[order[i]]
-        out[s] = acc
-
-
-@njit(cache=True, parallel=True)
-def _csr_residual(indptr, indices, data, x, b, r):
-    """r = b - A x for A in CSR, each row summed in storage order (scipy's csr_matvec order)."""
-    for i in prange(indptr.size - 1):
-        acc = 0.0
-        for k in range(indptr[i], indptr[i + 1]):
-            acc += data[k] * x[indices[k]]
-        r[i] = b[i] - acc
-
-
-@njit(cache=True, parallel=True)
 def _element_forces(dN, w, P, re):
     """re[e, 2a + k] = sum_q sum_j w[e, q] P[e, q, k, j] dN[e, q, a, j]: int P : Grad(N_a e_k)
     dV.
@@ -704,9 +682,8 @@ class Model:
                 K = sp.csr_matrix((ke.ravel(), (self._rows, self._cols)),
                                   shape=(self.ndof, self.ndof))
             else:
-                kdata = np.empty(pattern.nnz)
-                _sum_by_slot(ke.reshape(-1), pattern.element_order, pattern.element_starts,
-                             kdata)
+                kdata = np.zeros(pattern.nnz)
+                _scatter_add(pattern.element_slots, ke.reshape(-1), kdata)
         if self.pressure_matrix is not None and loads.pressure != 0.0:
             x = self.positions(u).ravel()
             fext -= loads.pressure * (self.pressure_matrix @ x)
@@ -876,10 +853,6 @@ class Sparsity:
         unique, slot = np.unique(key, return_inverse=True)
         self.nnz = len(unique)
         self.element_slots = slot[:n_elem]
-        # the element entries grouped by slot, each group in entry order (_sum_by_slot)
-        self.element_order = np.argsort(self.element_slots, kind="stable")
-        self.element_starts = np.concatenate(
-            [[0], np.cumsum(np.bincount(self.element_slots, minlength=self.nnz))])
         self.edge_slots = (slot[n_elem:].reshape(-1, 36) if edge_blocks is not None
                            else np.zeros((0, 36), int))
         prow, pcol = unique // ndof, unique % ndof
@@ -969,15 +942,14 @@ class Sparsity:
             A, b = self._bordered, self.bordered_rhs(rhs)
             self._pardiso.factor(A)
             x = self._pardiso.solve(b)
-            r = np.empty_like(b)
-            _csr_residual(A.indptr, A.indices, A.data, x, b, r)
+            r = b - A @ x
             norm_b = np.sqrt(np.einsum("i,i->", b, b))
             for _ in range(REFINEMENT_STEPS):
                 norm_r = np.sqrt(np.einsum("i,i->", r, r))
                 if norm_r <= REFINE_ABOVE * norm_b:
                     break
                 x = x + self._pardiso.solve(r)
-                _csr_residual(A.indptr, A.indices, A.data, x, b, r)
+                r = b - A @ x
             # a perturbed pivot that refinement did not recover: SuperLU's pivoting instead
             if np.sqrt(np.einsum("i,i->", r, r)) <= PARDISO_RESIDUAL * norm_b:
                 return x[: len(self.free)]
