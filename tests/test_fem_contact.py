@@ -136,5 +136,5 @@ def test_compiled_gaps_are_the_array_expressions_to_the_bit():
     got = contact.gaps(x, disp)
     want = _gaps_as_arrays(contact, x, disp)
     assert (got[3] == 0).any() and (got[3] == 1).any() and (got[3] == -1).any()
-    for a, b in zip(got, want):
+    for a, b in zip(got, want, strict=True):
         assert np.array_equal(a, b)
