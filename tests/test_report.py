@@ -97,3 +97,34 @@ def test_stale_runs_are_refused(tmp_path):
     with pytest.raises(report.StaleRunError, match="another code version"):
         report.build(root, tmp_path / "reports")
     report.build(root, tmp_path / "reports", allow_stale=True)
+
+
+def test_a_ladder_rung_that_did_not_complete_is_named_with_its_reason(tmp_path):
+    """A failed FEM rung is left out of the ladder table and its fit, and the case page says
+    which rung, its status and its reason (it was dropped without a word before)."""
+    root = tmp_path / "runs"
+    entries = []
+    rungs = (("sph", "default", "default", "sph.spacing=0.001"),
+             ("sph", "ladder2", "ladder", "sph.spacing=0.002"),
+             ("fem", "default", "default", "fem.mesh_size=0.001"),
+             ("fem", "ladder2", "ladder", "fem.mesh_size=0.002"))
+    for solver, label, study, setting in rungs:
+        case = load_case("homogeneous_compression", [setting])
+        directory = root / "homogeneous_compression" / solver / f"{label}-x"
+        if (solver, label) == ("fem", "ladder2"):
+            writer = RunWriter(directory, solver, case.resolved_toml(), quiet=True)
+            writer.finish("failed", "fem: remesh 3 at reduction 0.41: no mesh could go on",
+                          dict(code_version=code_version(solver), wall_time_s=1.0))
+        else:
+            synthetic_run(directory, solver, case, 1.0, 1e-3)
+        entries.append(dict(case="homogeneous_compression", solver=solver, label=label,
+                            study=study, sets=[setting], meta=[], directory=str(directory),
+                            status="completed"))
+    report.write_index(root, entries)
+    report.build(root, tmp_path / "reports")
+    page = (tmp_path / "reports" / "homogeneous_compression" / "index.html").read_text()
+    assert "Rungs left out" in page
+    assert "FEM ladder2 (0.002 m): failed: fem: remesh 3 at reduction 0.41" in page
+    ladder = pd.read_csv(tmp_path / "reports" / "homogeneous_compression" / "ladder.csv")
+    assert len(ladder) == 3 and not ((ladder["solver"] == "fem")
+                                     & (ladder["resolution"] == 0.002)).any()

@@ -420,6 +420,8 @@ def fitted_order(t: pd.DataFrame, column: str) -> float:
 def ladder_section(report: CaseReport, entries, case, out: Path) -> None:
     rungs = [(e, r) for e, r in runs_of(entries, case)
              if e["study"] in ("ladder", "default")]
+    # a rung that did not complete is left out of the fit, and said so beside the table
+    left_out = [(e, r) for e, r in rungs if r.summary.get("status") != "completed"]
     rungs = [(e, r) for e, r in rungs if r.summary.get("status") == "completed"]
     fem = [(e, r) for e, r in rungs if e["solver"] == "fem"]
     if len(rungs) < 3 or not fem:
@@ -455,6 +457,13 @@ def ladder_section(report: CaseReport, entries, case, out: Path) -> None:
     text = (f"<p>Error norm: <code>{column}</code> ({norm}, beyond reduction {start:g}). "
             f"Observed order of convergence: SPH {orders['sph']:.2f}, FEM {orders['fem']:.2f}. "
             f"{verdict}</p>")
+    if left_out:
+        items = "".join(
+            f"<li>{e['solver'].upper()} {e['label']} ({run.spacing:g} m): "
+            f"{html.escape(str(run.summary.get('status')))}: "
+            f"{html.escape(str(run.summary.get('reason', ''))[:400])}</li>"
+            for e, run in left_out)
+        text += f"<p>Rungs left out of the table and the fit (not completed):</p><ul>{items}</ul>"
     report.sections.append(("Error against run time", text + table_html(table)
                             + '<img src="error_time.png" width="100%">'))
 
