@@ -834,7 +834,7 @@ class Sparsity:
 
     K (ndof x ndof) holds every element block and every boundary edge's 6 x 6 contact block;
     the solve's matrix [[K_ff, C^T], [C, 0]] (C: the gauge rows on the free dofs, when on) is
-    a CSC matrix whose data is gathered from K's data and C's nonzeros by one precomputed
+    a CSR matrix whose data is gathered from K's data and C's nonzeros by one precomputed
     index. Same matrices as the general path (up to the summation order of duplicates)."""
 
     def __init__(self, ndof, rows, cols, edge_blocks, free, gauge, backend="superlu",
@@ -859,8 +859,8 @@ class Sparsity:
         self.indices = pcol.astype(np.int32)
         self.indptr = np.concatenate([[0], np.cumsum(np.bincount(prow, minlength=ndof))]
                                      ).astype(np.int32)
-        # bordered matrix over the free dofs, column-major (CSC): column j of K_ff, then
-        # row k of C in column nf + k; row nf + k of every column j holds C[k, j]
+        # bordered matrix over the free dofs: row j of K_ff, then column nf + k holds row k of
+        # C (C^T); row nf + k holds C[k, j] in every column j
         free = np.asarray(free)
         nf = len(free)
         self.free = free
@@ -882,24 +882,16 @@ class Sparsity:
                 cv += [C[k, j], C[k, j]]
                 cs += [np.full(len(j), -1), np.full(len(j), -1)]
         cr, cc, cv, cs = (np.concatenate(a) for a in (cr, cc, cv, cs))
-        order = np.lexsort((cr, cc))  # by column, then row
-        self.b_indices = cr[order].astype(np.int32)
+        # row by row (CSR), so that its gather reads K's CSR data in storage order
+        order = np.lexsort((cc, cr))  # by row, then column
         n = nf + self.ngauge
-        self.b_indptr = np.concatenate([[0], np.cumsum(np.bincount(cc, minlength=n))]
+        self.b_indices = cc[order].astype(np.int32)
+        self.b_indptr = np.concatenate([[0], np.cumsum(np.bincount(cr, minlength=n))]
                                        ).astype(np.int32)
         self.b_src = cs[order]  # position in K.data of each entry, -1: a gauge entry
         self.b_const = np.where(self.b_src >= 0, 0.0, cv[order])
         self.b_shape = (n, n)
-        # the same matrix row by row (CSR), which PARDISO factors: its gather from K's CSR data
-        # reads K in storage order (0.2 ms on the 1 mm disk, against 1.0 ms for the CSC
-        # gather's transposed, scattered reads)
-        rows_first = np.lexsort((cc, cr))
-        self.r_indices = cc[rows_first].astype(np.int32)
-        self.r_indptr = np.concatenate([[0], np.cumsum(np.bincount(cr, minlength=n))]
-                                       ).astype(np.int32)
-        self.r_src = cs[rows_first]
-        self.r_const = np.where(self.r_src >= 0, 0.0, cv[rows_first])
-        self._bordered = None  # the CSR matrix PARDISO factors, its data refilled
+        self._bordered = None  # the matrix PARDISO factors, its data refilled
         self._entries = (cr, cc, cv, cs)
         self.order = None  # fill-reducing ordering of the bordered matrix, from its pattern
 
@@ -911,7 +903,7 @@ class Sparsity:
         the tangent loses diagonal dominance with plastic flow (2 mm disk at 20 %: 552 k
         factor entries against 305 k with the symmetric order, twice the time per solve, the
         same solution to 1e-13)."""
-        lu = spla.splu(self.bordered(data), permc_spec="MMD_AT_PLUS_A")
+        lu = spla.splu(self.bordered(data).tocsc(), permc_spec="MMD_AT_PLUS_A")
         q = np.argsort(lu.perm_c)  # q[k] = original index at position k
         inv = np.empty_like(q)
         inv[q] = np.arange(len(q))
@@ -935,10 +927,9 @@ class Sparsity:
             if self._pardiso is None:
                 self._pardiso = PardisoLU(self.threads)
             if self._bordered is None:
-                self._bordered = sp.csr_matrix(
-                    (np.empty(len(self.r_src)), self.r_indices, self.r_indptr),
-                    shape=self.b_shape)
-            _gather(data, self.r_src, self.r_const, self._bordered.data)
+                self._bordered = self.bordered(data)
+            else:
+                _gather(data, self.b_src, self.b_const, self._bordered.data)
             A, b = self._bordered, self.bordered_rhs(rhs)
             self._pardiso.factor(A)
             x = self._pardiso.solve(b)
@@ -974,7 +965,7 @@ class Sparsity:
     def bordered(self, data):
         values = np.empty(len(self.b_src))
         _gather(data, self.b_src, self.b_const, values)
-        return sp.csc_matrix((values, self.b_indices, self.b_indptr), shape=self.b_shape)
+        return sp.csr_matrix((values, self.b_indices, self.b_indptr), shape=self.b_shape)
 
     def bordered_rhs(self, rhs):
         return np.concatenate([rhs[self.free], np.zeros(self.ngauge)])
