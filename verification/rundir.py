@@ -17,6 +17,7 @@ import math
 import os
 import platform
 import shutil
+import socket
 import subprocess
 import sys
 import time
@@ -32,6 +33,9 @@ HISTORY_COLUMNS = [
 MARKER_COLUMNS = ["time", "reduction", "marker", "x", "y"]
 REQUIRED_POINT_DATA = ["eqps", "stress_xx", "stress_yy", "stress_xy", "stress_zz",
                        "displacement"]
+# A "running" summary whose heartbeat is older than this is taken as interrupted even where
+# its owner's pid cannot be checked (another host).
+HEARTBEAT_STALE_S = 600.0
 PACKAGES = ["numpy", "numba", "scipy", "scikit-fem", "meshio", "gmsh", "pyvista", "pandas",
             "matplotlib"]
 
@@ -63,6 +67,38 @@ def git_commit() -> str:
         return commit + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def owner_alive(summary: dict) -> bool | None:
+    """Whether the process that wrote a running summary still exists: None when that
+    cannot be told from here (another host, or no pid recorded)."""
+    pid, host = summary.get("pid"), summary.get("host")
+    if not pid or host != socket.gethostname():
+        return None
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def run_state(summary: dict | None) -> str | None:
+    """A run's status as its readers should show it: the summary's own status, except that a
+    "running" run whose owner is gone (or whose heartbeat is stale) is "interrupted"."""
+    if summary is None:
+        return None
+    status = summary.get("status")
+    if status != "running":
+        return status
+    alive = owner_alive(summary)
+    if alive is False:
+        return "interrupted"
+    heartbeat = summary.get("heartbeat")
+    if alive is None and heartbeat is not None and time.time() - heartbeat > HEARTBEAT_STALE_S:
+        return "interrupted"
+    return status
 
 
 def package_versions() -> dict:
@@ -111,6 +147,7 @@ class RunWriter:
             else os.environ.get("WORKBENCH_CHECKPOINT_S", 120.0))
         self.last_checkpoint = time.time()
         self._solver_state = None
+        self._versions, self._commit = package_versions(), git_commit()  # once: heartbeats
         if resume:
             self._load_checkpoint(resolved_case)
         else:
@@ -250,6 +287,8 @@ class RunWriter:
         for row in self.rows:
             writer.writerow([repr(row.get(c, float("nan"))) for c in columns])
         atomic_write(self.directory / "history.csv", out.getvalue())
+        if not self.finished:
+            self._summary(dict(status="running", reason=""))  # the heartbeat
         if self.marker_rows:
             out = io.StringIO()
             writer = csv.writer(out, lineterminator="\n")
@@ -279,15 +318,18 @@ class RunWriter:
                 f"  <Collection>\n{entries}\n  </Collection>\n</VTKFile>\n")
         atomic_write(self.directory / "fields" / "fields.pvd", text)
 
-    def _summary(self, fields: dict) -> None:
+    def _summary(self, fields: dict) -> dict:
         summary = dict(
             solver=self.solver,
             wall_time_s=self.elapsed_before + time.time() - self.started,
             snapshots=[dict(reduction=r, file=f"fields/{n}", time=t)
                        for r, n, t in self.snapshots],
-            versions=package_versions(),
-            git_commit=git_commit(),
+            versions=self._versions,
+            git_commit=self._commit,
             threads=int(os.environ.get("NUMBA_NUM_THREADS", os.cpu_count() or 1)),
+            pid=os.getpid(),
+            host=socket.gethostname(),
+            heartbeat=time.time(),
         )
         summary.update(fields)
         atomic_write(self.directory / "summary.json",
