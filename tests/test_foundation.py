@@ -82,10 +82,13 @@ def row(k):
 def test_run_writer_contract(tmp_path):
     case = load_case("homogeneous_compression")
     out = tmp_path / "run"
-    out.mkdir()
-    (out / "stale.csv").write_text("old")
+    (out / "fields").mkdir(parents=True)
+    (out / "fields" / "snapshot_007.vtu").write_text("old")
+    (out / "notes.txt").write_text("the user's")
     writer = RunWriter(out, "sph", case.resolved_toml(), quiet=True)
-    assert not (out / "stale.csv").exists(), "an old run's files must not sit beside new ones"
+    assert not (out / "fields" / "snapshot_007.vtu").exists(), (
+        "an old run's files must not sit beside new ones")
+    assert (out / "notes.txt").read_text() == "the user's", "a run deletes only its own files"
     assert json.loads((out / "summary.json").read_text())["status"] == "running"
     points = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
     data = {k: np.arange(3.0) for k in REQUIRED_POINT_DATA}

@@ -34,6 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.add_argument("--resume", action="store_true",
                      help="continue an interrupted run from its last checkpoint")
+    run.add_argument("--force", action="store_true",
+                     help="write into DIR even where it holds files that are not a run of this "
+                     "case (only a run's own files are replaced; the others are kept)")
 
     verify = sub.add_parser("verify", help="run both solvers and write comparison reports",
                             epilog=EPILOG)
@@ -89,7 +92,7 @@ def dispatch(args) -> int:
 
         case = load_case(args.case, args.sets)
         code, summary = run_case(case, args.solver, args.out, quiet=args.quiet,
-                                 resume=args.resume)
+                                 resume=args.resume, force=args.force)
         out = args.out or Path("runs") / case.name / args.solver
         if code == 0:
             print(f"completed: {out} ({summary['wall_time_s']:.1f} s)")

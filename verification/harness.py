@@ -13,7 +13,7 @@ import traceback
 from pathlib import Path
 
 from .case import Case
-from .rundir import ResumeError, RunWriter
+from .rundir import ResumeError, RunWriter, reuse_refusal
 from .runner import code_version
 from .schema import CaseError
 
@@ -54,10 +54,17 @@ class OutputError(CaseError):
     """The run directory cannot be written: found at start, before any solver work."""
 
 
-def preflight_output(out: Path) -> None:
+def preflight_output(out: Path, resolved_case: str | None = None, force: bool = False) -> None:
     """Fail at start, with one line, when the run directory cannot be written or the disk is
-    (nearly) full, rather than with a traceback halfway through a run."""
+    (nearly) full, rather than with a traceback halfway through a run; and, unless `force`,
+    when it is a folder of someone else's files or of another case's run."""
     out = Path(out)
+    if resolved_case is not None and not force:
+        why = reuse_refusal(out, resolved_case)
+        if why:
+            raise OutputError(str(out), "--out", f"{why}; choose another folder, or pass "
+                              "--force to write the run into it (its other files are kept)",
+                              show_value=False)
     parent = out.parent
     try:
         parent.mkdir(parents=True, exist_ok=True)
@@ -75,15 +82,16 @@ def preflight_output(out: Path) -> None:
 
 
 def run_case(case: Case, solver: str, out: Path | None = None, quiet: bool = False,
-             resume: bool = False) -> tuple[int, dict]:
+             resume: bool = False, force: bool = False) -> tuple[int, dict]:
     """Run `case` with `solver` into `out`; returns (exit code, summary).
 
-    Raises CaseError (exit 2) before any output exists when the input is invalid. With
-    `resume`, continues from the run directory's last checkpoint.
+    Raises CaseError (exit 2) before any output exists when the input is invalid, or when
+    `out` holds files that are not a run of this case (unless `force`). With `resume`,
+    continues from the run directory's last checkpoint.
     """
     module = solver_module(solver)
     out = Path(out) if out is not None else default_run_dir(case, solver)
-    preflight_output(out)
+    preflight_output(out, case.resolved_toml(), force)
     problem = check_problem(case, solver)
     try:
         writer = RunWriter(out, solver, case.resolved_toml(), quiet=quiet, resume=resume)

@@ -16,7 +16,7 @@ import json
 import math
 import os
 import platform
-import shutil
+import re
 import socket
 import subprocess
 import sys
@@ -36,6 +36,12 @@ REQUIRED_POINT_DATA = ["eqps", "stress_xx", "stress_yy", "stress_xy", "stress_zz
 # A "running" summary whose heartbeat is older than this is taken as interrupted even where
 # its owner's pid cannot be checked (another host).
 HEARTBEAT_STALE_S = 600.0
+# What a run writes into its folder (and the temporaries it writes them through): the only
+# files a run ever deletes, so that `--out` into a folder of one's own never loses a file.
+RUN_FILES = ("history.csv", "markers.csv", "summary.json", "resolved_case.toml", "log.txt",
+             "checkpoint.npz")
+RUN_FILE_PATTERNS = tuple(f".{name}.tmp*" for name in RUN_FILES) + (".checkpoint.tmp*.npz",)
+FIELD_FILE_PATTERNS = ("snapshot_*.vtu", "fields.pvd", ".snapshot_*.vtu.tmp", ".fields.pvd.tmp*")
 PACKAGES = ["numpy", "numba", "scipy", "scikit-fem", "meshio", "gmsh", "pyvista", "pandas",
             "matplotlib"]
 
@@ -101,6 +107,99 @@ def run_state(summary: dict | None) -> str | None:
     return status
 
 
+def read_summary(directory: Path) -> dict | None:
+    """A run folder's summary.json, or None where it has none (or half of one)."""
+    try:
+        return json.loads((Path(directory) / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def run_files(directory: Path) -> list[Path]:
+    """The files in `directory` that a run writes (outputs and their temporaries)."""
+    directory = Path(directory)
+    found = [directory / name for name in RUN_FILES if (directory / name).is_file()]
+    found += [p for pattern in RUN_FILE_PATTERNS for p in directory.glob(pattern)]
+    fields = directory / "fields"
+    if fields.is_dir():
+        found += [p for pattern in FIELD_FILE_PATTERNS for p in fields.glob(pattern)]
+    return [p for p in dict.fromkeys(found) if p.is_file()]
+
+
+def foreign_entries(directory: Path) -> list[Path]:
+    """What `directory` holds that no run wrote (a folder `fields` of run files excepted)."""
+    directory = Path(directory)
+    ours = set(run_files(directory))
+    foreign = []
+    for entry in sorted(directory.iterdir()):
+        if entry.name == "fields" and entry.is_dir():
+            foreign += [p for p in sorted(entry.iterdir()) if p not in ours]
+        elif entry not in ours:
+            foreign.append(entry)
+    return foreign
+
+
+def clear_run_files(directory: Path) -> None:
+    """Remove an earlier run's outputs from `directory`, and nothing else."""
+    for path in run_files(directory):
+        path.unlink(missing_ok=True)
+
+
+_RESOLVED_HEADER = re.compile(r"# Resolved case: built-in defaults < (.*) < --set overrides")
+
+
+def case_identity(resolved_text: str) -> tuple[str | None, str | None]:
+    """(case name, stem of the case file) of a resolved case's TOML text: what makes two run
+    folders runs of the same case. The stem is None where the header does not name a file."""
+    import tomllib
+
+    try:
+        name = tomllib.loads(resolved_text).get("case", {}).get("name")
+    except tomllib.TOMLDecodeError:
+        name = None
+    match = _RESOLVED_HEADER.search(resolved_text.split("\n", 1)[0])
+    stem = Path(match.group(1).removesuffix(" (with --set)")).stem if match else None
+    return name, stem
+
+
+def reuse_refusal(directory: Path, resolved_case: str) -> str | None:
+    """Why a run of `resolved_case` must not write into `directory` without --force, or None
+    where it may: the folder is absent or empty, or is a run folder of the same case (one
+    holding a summary.json and resolved_case.toml of that case) not being written right now."""
+    directory = Path(directory)
+    if not directory.exists():
+        return None
+    if not directory.is_dir():
+        return "is a file, not a folder"
+    if not any(directory.iterdir()):
+        return None
+    stored = directory / "resolved_case.toml"
+    summary = read_summary(directory)
+    if stored.is_file() and summary is not None:
+        theirs, ours = case_identity(stored.read_text()), case_identity(resolved_case)
+        same_file = theirs[1] == ours[1] or None in (theirs[1], ours[1])
+        if theirs[0] != ours[0] or not same_file:
+            return (f"holds a run of another case ('{theirs[0]}' from {theirs[1]}.toml, this "
+                    f"is '{ours[0]}' from {ours[1]}.toml)")
+        if writing_now(summary):
+            return (f"a run is writing into it right now (pid {summary.get('pid')} on "
+                    f"{summary.get('host')})")
+        return None
+    foreign = foreign_entries(directory)
+    if not foreign and summary is not None and not stored.exists():
+        return None  # a refused run leaves its summary only
+    shown = foreign or sorted(directory.iterdir())
+    names = ", ".join(p.name for p in shown[:3]) + (", ..." if len(shown) > 3 else "")
+    return f"is not empty and is not a run folder of this case (it holds {names})"
+
+
+def writing_now(summary: dict) -> bool:
+    """A running summary whose owner is alive here and whose heartbeat is fresh."""
+    heartbeat = summary.get("heartbeat") or 0.0
+    return (summary.get("status") == "running" and owner_alive(summary) is True
+            and time.time() - heartbeat < HEARTBEAT_STALE_S)
+
+
 def package_versions() -> dict:
     versions = {"python": platform.python_version()}
     for name in PACKAGES:
@@ -117,8 +216,8 @@ class RunWriter:
     Parameters
     ----------
     directory : Path
-        The run directory itself. An existing one is emptied first, so stale files of an
-        earlier run never sit beside new ones.
+        The run directory itself. An earlier run's files in it are removed first, so they
+        never sit beside new ones; files a run does not write are left alone.
     solver : str
         "sph" or "fem".
     resolved_case : str
@@ -152,8 +251,8 @@ class RunWriter:
             self._load_checkpoint(resolved_case)
         else:
             if self.directory.exists():
-                shutil.rmtree(self.directory)
-            (self.directory / "fields").mkdir(parents=True)
+                clear_run_files(self.directory)
+            (self.directory / "fields").mkdir(parents=True, exist_ok=True)
             atomic_write(self.directory / "resolved_case.toml", resolved_case)
         self._summary(dict(status="running", reason=""))
 

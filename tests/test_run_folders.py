@@ -1,0 +1,84 @@
+"""Run folders: `--out` never loses a file of the user's, a copied case runs beside the shipped
+one, and a killed run reads "interrupted" and resumes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from verification.case import load_case
+from verification.cli import main
+from verification.rundir import RunWriter
+
+ROOT = Path(__file__).resolve().parent.parent
+FAST_FEM = ["--solver", "fem", "--quiet", "--set", "fem.mesh_size=4e-3"]
+
+
+def summary_of(directory: Path) -> dict:
+    return json.loads((directory / "summary.json").read_text())
+
+
+def test_out_refuses_a_folder_of_foreign_files(tmp_path, capsys):
+    out = tmp_path / "results"
+    out.mkdir()
+    (out / "notes.txt").write_text("my notes")
+    code = main(["run", "homogeneous_compression", *FAST_FEM, "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert err.startswith(f"error: {out}: --out: is not empty and is not a run folder")
+    assert "notes.txt" in err and "--force" in err
+    assert (out / "notes.txt").read_text() == "my notes"
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+
+
+def test_force_writes_beside_foreign_files_and_keeps_them(tmp_path, capsys):
+    out = tmp_path / "results"
+    (out / "fields").mkdir(parents=True)
+    (out / "notes.txt").write_text("my notes")
+    (out / "fields" / "drawing.svg").write_text("<svg/>")
+    code = main(["run", "homogeneous_compression", *FAST_FEM, "--out", str(out), "--force"])
+    assert code == 0, capsys.readouterr().err
+    assert summary_of(out)["status"] == "completed"
+    assert (out / "notes.txt").read_text() == "my notes"
+    assert (out / "fields" / "drawing.svg").read_text() == "<svg/>"
+
+
+def test_a_run_folder_of_the_same_case_is_reused(tmp_path, capsys):
+    """A second run into the same folder (what the verify cache does) replaces the first run's
+    files, stale snapshots included, and keeps a file the user put there."""
+    out = tmp_path / "run"
+    assert main(["run", "homogeneous_compression", *FAST_FEM, "--out", str(out)]) == 0
+    stale = out / "fields" / "snapshot_099.vtu"
+    stale.write_text("from an earlier, longer run")
+    (out / "notes.txt").write_text("mine")
+    assert main(["run", "homogeneous_compression", *FAST_FEM, "--out", str(out)]) == 0
+    assert not stale.exists()
+    assert (out / "notes.txt").read_text() == "mine"
+    assert summary_of(out)["status"] == "completed"
+
+
+def test_a_run_folder_of_another_case_is_refused(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", "homogeneous_compression", *FAST_FEM, "--out", str(out)]) == 0
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    capsys.readouterr()
+    code = main(["run", "disk_compression", *FAST_FEM, "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "holds a run of another case ('homogeneous_compression'" in err
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+
+
+def test_run_writer_removes_only_run_files(tmp_path):
+    case = load_case("homogeneous_compression")
+    out = tmp_path / "run"
+    (out / "fields").mkdir(parents=True)
+    ours = ["history.csv", "markers.csv", "log.txt", "checkpoint.npz", ".history.csv.tmp12",
+            "fields/snapshot_004.vtu", "fields/fields.pvd"]
+    theirs = ["notes.txt", "history.csv.bak", "fields/picture.png", "snapshot_000.vtu"]
+    for name in ours + theirs:
+        (out / name).write_text("x")
+    RunWriter(out, "fem", case.resolved_toml(), quiet=True)
+    for name in theirs:
+        assert (out / name).read_text() == "x", name
+    for name in ours:
+        assert not (out / name).exists() or (out / name).read_text() != "x", name
