@@ -4,9 +4,13 @@ one, and a killed run reads "interrupted" and resumes."""
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
-from verification.case import load_case
+from verification.case import CASES_DIR, load_case
 from verification.cli import main
 from verification.rundir import RunWriter
 
@@ -82,3 +86,32 @@ def test_run_writer_removes_only_run_files(tmp_path):
         assert (out / name).read_text() == "x", name
     for name in ours:
         assert not (out / name).exists() or (out / name).read_text() != "x", name
+
+
+def test_a_copied_case_runs_beside_the_shipped_one(tmp_path):
+    """`cp disk_compression.toml my_disk.toml; run my_disk.toml` writes runs/my_disk/<solver>/
+    (the [case] name inside is still the shipped one's) and leaves runs/<shipped>/ alone."""
+    shutil.copy(CASES_DIR / "homogeneous_compression.toml", tmp_path / "my_block.toml")
+    shipped = tmp_path / "runs" / "homogeneous_compression" / "sph"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    fast = ["--solver", "sph", "--quiet", "--set", "sph.spacing=4e-3"]
+
+    def run(case):
+        done = subprocess.run([sys.executable, "-m", "verification", "run", case, *fast],
+                              cwd=tmp_path, env=env, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+        return done
+
+    run("homogeneous_compression")
+    before = {p: p.read_bytes() for p in shipped.rglob("*") if p.is_file()}
+    done = run("my_block.toml")
+    copied = tmp_path / "runs" / "my_block" / "sph"
+    assert f"completed: {Path('runs') / 'my_block' / 'sph'}" in done.stdout
+    assert summary_of(copied)["status"] == "completed"
+    assert {p: p.read_bytes() for p in shipped.rglob("*") if p.is_file()} == before
+    # the shipped case's folder cannot be written by the copy without --force either
+    refused = subprocess.run([sys.executable, "-m", "verification", "run", "my_block.toml",
+                              *fast, "--out", str(shipped)], cwd=tmp_path, env=env,
+                             capture_output=True, text=True)
+    assert refused.returncode == 2 and "another case" in refused.stderr
+    assert {p: p.read_bytes() for p in shipped.rglob("*") if p.is_file()} == before

@@ -111,6 +111,13 @@ class Case:
     outline: geometry.Outline
     profiles: dict  # die name -> geometry.Profile
     h0: float
+    file_stem: str | None = None  # the case file's stem, when it was given as a path
+
+    @property
+    def run_name(self) -> str:
+        """What names the case's default run folder: the file a user gave (a copy of a shipped
+        case keeps the shipped [case] name), or the shipped case's name."""
+        return self.file_stem or self.name
 
     @property
     def name(self) -> str:
@@ -204,7 +211,10 @@ def load_case(name_or_path: str, overrides: list[str] | tuple = ()) -> Case:
     if overrides:
         source += " (with --set)"
     resolved = resolve_sections(raw, source)
-    return cross_check(resolved, source)
+    case = cross_check(resolved, source)
+    if Path(name_or_path).exists():
+        case.file_stem = path.stem
+    return case
 
 
 def cross_check(r: dict, source: str) -> Case:

@@ -28,7 +28,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("case", metavar="CASE")
     run.add_argument("--solver", required=True, choices=["sph", "fem"])
     run.add_argument("--out", metavar="DIR", type=Path,
-                     help="the run directory itself (default runs/<case>/<solver>/)")
+                     help="the run directory itself (default runs/<case file name>/<solver>/, or "
+                     "runs/<case>/<solver>/ for a shipped case given by name)")
     run.add_argument("--set", dest="sets", metavar="K=V", action="append", default=[],
                      help="override a case key, e.g. --set sph.spacing=2e-3 (repeatable)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -62,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "with the SPH particles and the FEM mesh where those solvers exist.")
     show.add_argument("case", metavar="CASE")
     show.add_argument("--out", metavar="FILE.png", type=Path,
-                      help="image file (default reports/<case>/geometry.png)")
+                      help="image file (default reports/<case file name>/geometry.png)")
     show.add_argument("--set", dest="sets", metavar="K=V", action="append", default=[])
 
     sub.add_parser("schema", help="print every case key with its default, unit and range",
@@ -88,12 +89,12 @@ def dispatch(args) -> int:
     from .case import load_case
 
     if args.command == "run":
-        from .harness import run_case
+        from .harness import default_run_dir, run_case
 
         case = load_case(args.case, args.sets)
         code, summary = run_case(case, args.solver, args.out, quiet=args.quiet,
                                  resume=args.resume, force=args.force)
-        out = args.out or Path("runs") / case.name / args.solver
+        out = args.out or default_run_dir(case, args.solver)
         if code == 0:
             print(f"completed: {out} ({summary['wall_time_s']:.1f} s)")
         else:
@@ -103,7 +104,7 @@ def dispatch(args) -> int:
         from .show import draw_case
 
         case = load_case(args.case, args.sets)
-        out = args.out or Path("reports") / case.name / "geometry.png"
+        out = args.out or Path("reports") / case.run_name / "geometry.png"
         notes = draw_case(case, out)
         for note in notes:
             print(note)

@@ -28,7 +28,9 @@ def solver_module(name: str):
 
 
 def default_run_dir(case: Case, solver: str) -> Path:
-    return Path("runs") / case.name / solver
+    """runs/<case file stem>/<solver>/ for a case given as a file, runs/<name>/<solver>/ for a
+    shipped case given by name."""
+    return Path("runs") / case.run_name / solver
 
 
 def check_problem(case: Case, solver: str) -> dict:
