@@ -128,3 +128,33 @@ def test_a_ladder_rung_that_did_not_complete_is_named_with_its_reason(tmp_path):
     ladder = pd.read_csv(tmp_path / "reports" / "homogeneous_compression" / "ladder.csv")
     assert len(ladder) == 3 and not ((ladder["solver"] == "fem")
                                      & (ladder["resolution"] == 0.002)).any()
+
+
+def test_a_killed_run_is_shown_as_interrupted(tmp_path):
+    """A run whose process is gone while its summary says "running" reads "interrupted" on the
+    case page, in the runs table and in the failed "completes" check."""
+    import subprocess
+    import sys
+
+    case = load_case("homogeneous_compression")
+    root = tmp_path / "runs"
+    entries = []
+    for solver in ("sph", "fem"):
+        directory = root / "homogeneous_compression" / solver / "default-x"
+        synthetic_run(directory, solver, case, 1.0, 1e-3)
+        entries.append(dict(case="homogeneous_compression", solver=solver, label="default",
+                            study="default", sets=[], meta=[], directory=str(directory),
+                            status="completed"))
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True)
+    path = root / "homogeneous_compression" / "fem" / "default-x" / "summary.json"
+    summary = json.loads(path.read_text())
+    summary.update(status="running", reason="", pid=int(gone.stdout))
+    path.write_text(json.dumps(summary))
+    report.write_index(root, entries)
+    checks = {c.name: c for c in report.build(root, tmp_path / "reports")}
+    assert not checks["[default] fem completes"].passed
+    assert checks["[default] fem completes"].note.endswith("interrupted")
+    runs = pd.read_csv(tmp_path / "reports" / "homogeneous_compression" / "runs.csv")
+    assert runs.set_index("solver")["status"].to_dict() == dict(sph="completed",
+                                                                 fem="interrupted")

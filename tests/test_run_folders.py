@@ -6,13 +6,17 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
+
+import numpy as np
 
 from verification.case import CASES_DIR, load_case
 from verification.cli import main
-from verification.rundir import RunWriter
+from verification.rundir import RunWriter, run_state
 
 ROOT = Path(__file__).resolve().parent.parent
 FAST_FEM = ["--solver", "fem", "--quiet", "--set", "fem.mesh_size=4e-3"]
@@ -115,3 +119,32 @@ def test_a_copied_case_runs_beside_the_shipped_one(tmp_path):
                              capture_output=True, text=True)
     assert refused.returncode == 2 and "another case" in refused.stderr
     assert {p: p.read_bytes() for p in shipped.rglob("*") if p.is_file()} == before
+
+
+def test_a_killed_run_reads_interrupted_and_resumes(tmp_path):
+    out = tmp_path / "run"
+    env = dict(os.environ, WORKBENCH_CHECKPOINT_S="1", PYTHONPATH=str(ROOT))
+    command = [sys.executable, "-m", "verification", "run", "homogeneous_compression",
+               "--solver", "sph", "--quiet", "--out", str(out), "--set", "sph.spacing=2e-3"]
+    proc = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if (out / "checkpoint.npz").exists():
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run finished before it could be killed: make it longer"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed = summary_of(out)
+    assert killed["status"] == "running" and killed["pid"] == proc.pid
+    assert run_state(killed) == "interrupted"
+    resumed = subprocess.run(command + ["--resume"], cwd=ROOT, env=env, capture_output=True,
+                             text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    summary = summary_of(out)
+    assert summary["status"] == "completed" and run_state(summary) == "completed"
+    assert "resumed from checkpoint" in (out / "log.txt").read_text()
+    assert not (out / "checkpoint.npz").exists()
+    history = np.loadtxt(out / "history.csv", delimiter=",", skiprows=1, usecols=2)
+    assert history[-1] >= 0.5 - 1e-9 and np.all(np.diff(history) > 0)

@@ -9,11 +9,12 @@ from __future__ import annotations
 import importlib
 import os
 import shutil
+import sys
 import traceback
 from pathlib import Path
 
 from .case import Case
-from .rundir import ResumeError, RunWriter, reuse_refusal
+from .rundir import ResumeError, RunWriter, read_summary, reuse_refusal, run_state
 from .runner import code_version
 from .schema import CaseError
 
@@ -95,6 +96,10 @@ def run_case(case: Case, solver: str, out: Path | None = None, quiet: bool = Fal
     out = Path(out) if out is not None else default_run_dir(case, solver)
     preflight_output(out, case.resolved_toml(), force)
     problem = check_problem(case, solver)
+    if not resume and not quiet and run_state(read_summary(out)) == "interrupted" and (
+            out / "checkpoint.npz").exists():
+        print(f"note: {out} holds an interrupted run; starting afresh (--resume continues it "
+              "from its checkpoint)", file=sys.stderr)
     try:
         writer = RunWriter(out, solver, case.resolved_toml(), quiet=quiet, resume=resume)
     except ResumeError as exc:

@@ -17,6 +17,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from . import metrics  # noqa: E402
+from .rundir import run_state  # noqa: E402
 from .runner import code_version  # noqa: E402
 
 INDEX = "index.json"
@@ -160,7 +161,7 @@ def compare_pair(report: CaseReport, pair, study: str, out: Path) -> None:
         lambda key: compare[key])
     tag = f"[{study}]"
     rows = []
-    status = {r.solver: r.summary.get("status") for r in pair}
+    status = {r.solver: run_state(r.summary) for r in pair}
     for run in pair:
         # A refused run has a summary only: no resolved case, no history.
         wrote = (run.directory / "history.csv").exists()
@@ -182,7 +183,8 @@ def compare_pair(report: CaseReport, pair, study: str, out: Path) -> None:
         for run in pair:
             if not run.completed:
                 report.checks.append(Check(report.name, f"{tag} {run.solver} completes", "status",
-                                           0.0, math.inf, run.summary.get("reason", "")))
+                                           0.0, math.inf, run.summary.get("reason", "")
+                                           or str(status[run.solver])))
         report.sections.append((f"Comparison ({study})", "".join(html_parts)))
         return
     case = sph.case
@@ -460,7 +462,7 @@ def ladder_section(report: CaseReport, entries, case, out: Path) -> None:
     if left_out:
         items = "".join(
             f"<li>{e['solver'].upper()} {e['label']} ({run.spacing:g} m): "
-            f"{html.escape(str(run.summary.get('status')))}: "
+            f"{html.escape(str(run_state(run.summary)))}: "
             f"{html.escape(str(run.summary.get('reason', ''))[:400])}</li>"
             for e, run in left_out)
         text += f"<p>Rungs left out of the table and the fit (not completed):</p><ul>{items}</ul>"
@@ -504,7 +506,7 @@ def stability_section(report: CaseReport, entries, case) -> None:
         ok = stability_verdict(variant, s, energy)
         rows.append(dict(variant=variant.name, solver=e["solver"],
                          description=variant.description, criterion=variant.criterion,
-                         status=s.get("status"), reason=s.get("reason", "")[:160],
+                         status=run_state(s), reason=s.get("reason", "")[:160],
                          energy_error=energy,
                          max_penetration=s.get("max_penetration", math.nan),
                          area_drift=area_drift(run) if len(history) else math.nan,
