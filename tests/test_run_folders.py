@@ -46,7 +46,8 @@ def test_force_writes_beside_foreign_files_and_keeps_them(tmp_path, capsys):
     (out / "fields" / "drawing.svg").write_text("<svg/>")
     code = main(["run", "homogeneous_compression", *FAST_FEM, "--out", str(out), "--force"])
     assert code == 0, capsys.readouterr().err
-    assert summary_of(out)["status"] == "completed"
+    summary = summary_of(out)
+    assert summary["status"] == "completed" and summary["compile_s"] >= 0.0
     assert (out / "notes.txt").read_text() == "my notes"
     assert (out / "fields" / "drawing.svg").read_text() == "<svg/>"
 

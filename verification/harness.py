@@ -10,8 +10,12 @@ import importlib
 import os
 import shutil
 import sys
+import time
 import traceback
+from contextlib import contextmanager
 from pathlib import Path
+
+from numba.core import event
 
 from .case import Case
 from .rundir import ResumeError, RunWriter, read_summary, reuse_refusal, run_state
@@ -48,6 +52,42 @@ def check_problem(case: Case, solver: str) -> dict:
         raise CaseError(case.source, key, getattr(exc, "message", str(exc)),
                         show_value=False) from None
     return problem
+
+
+COMPILING = "compiling kernels (first run only)"
+
+
+class CompileListener(event.Listener):
+    """Announces numba's first compilation of a run and adds up the time spent compiling onto
+    the writer, which reports it apart from the run's wall time. Compilations nest (a kernel
+    compiles the kernels it calls), so only the outermost spans are timed."""
+
+    def __init__(self, writer: RunWriter):
+        self.writer = writer
+        self.depth = 0
+        self.began = 0.0
+        self.seconds = 0.0
+        self.spans = 0
+
+    def on_start(self, ev) -> None:
+        if self.depth == 0:
+            if self.spans == 0:
+                self.writer.announce(COMPILING)
+            self.began = time.perf_counter()
+        self.depth += 1
+
+    def on_end(self, ev) -> None:
+        self.depth -= 1
+        if self.depth == 0:
+            spent = time.perf_counter() - self.began
+            self.seconds += spent
+            self.spans += 1
+            self.writer.compile_s += spent
+
+    @contextmanager
+    def installed(self):
+        with event.install_listener("numba:compile", self):
+            yield self
 
 
 MIN_FREE_BYTES = 64 * 2**20
@@ -110,7 +150,8 @@ def run_case(case: Case, solver: str, out: Path | None = None, quiet: bool = Fal
     if resume:
         writer.log("resumed from checkpoint")
     try:
-        extra = module.run(problem, writer) or {}
+        with CompileListener(writer).installed():
+            extra = module.run(problem, writer) or {}
     except module.PhysicalFailure as exc:
         writer.log(f"FAILED: {exc}")
         return EXIT_FAILED, writer.finish("failed", str(exc), version)
@@ -121,5 +162,5 @@ def run_case(case: Case, solver: str, out: Path | None = None, quiet: bool = Fal
         writer.log(traceback.format_exc())
         writer.finish("failed", f"internal error: {type(exc).__name__}: {exc}", version)
         raise
-    extra = {k: v for k, v in dict(extra).items() if k != "wall_time_s"}
+    extra = {k: v for k, v in dict(extra).items() if k not in ("wall_time_s", "compile_s")}
     return EXIT_OK, writer.finish("completed", "", {**extra, **version})

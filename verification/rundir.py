@@ -241,6 +241,8 @@ class RunWriter:
         self._bar = None
         self.target = None
         self.elapsed_before = 0.0  # wall time spent before a resume
+        self.compile_before = 0.0  # of it, compiling kernels
+        self.compile_s = 0.0  # compiling kernels since this writer started (the harness adds)
         self.checkpoint_interval_s = float(
             checkpoint_interval_s if checkpoint_interval_s is not None
             else os.environ.get("WORKBENCH_CHECKPOINT_S", 120.0))
@@ -267,7 +269,8 @@ class RunWriter:
         self.flush()
         progress = dict(rows=self.rows, marker_rows=self.marker_rows,
                         snapshots=self.snapshots, extra_columns=self.extra_columns,
-                        elapsed=self.elapsed_before + time.time() - self.started)
+                        elapsed=self.elapsed_before + time.time() - self.started,
+                        compile=self.compile_before + self.compile_s)
         arrays = {f"s_{k}": np.asarray(v) for k, v in state.items()}
         arrays["writer_progress"] = np.array(json.dumps(progress))
         path = self.directory / "checkpoint.npz"
@@ -299,6 +302,7 @@ class RunWriter:
         self.snapshots = [tuple(s) for s in progress["snapshots"]]
         self.extra_columns = progress["extra_columns"]
         self.elapsed_before = progress["elapsed"]
+        self.compile_before = progress.get("compile", 0.0)
         self.flush()
         self._write_pvd()
 
@@ -373,6 +377,16 @@ class RunWriter:
         if message:
             self._bar.set_postfix_str(message, refresh=False)
 
+    def announce(self, message: str) -> None:
+        """A line for the log and, unless quiet, for the person waiting at the terminal."""
+        self.log(message)
+        if self.quiet:
+            return
+        if self._bar is not None:
+            self._bar.write(message, file=sys.stderr)
+        else:
+            print(message, file=sys.stderr, flush=True)
+
     def log(self, message: str) -> None:
         with open(self.directory / "log.txt", "a") as fh:
             fh.write(f"[{time.time() - self.started:9.2f} s] {message}\n")
@@ -418,9 +432,13 @@ class RunWriter:
         atomic_write(self.directory / "fields" / "fields.pvd", text)
 
     def _summary(self, fields: dict) -> dict:
+        # compiling kernels is reported apart: it happens on a machine's first run only
+        elapsed = self.elapsed_before + time.time() - self.started
+        compile_s = self.compile_before + self.compile_s
         summary = dict(
             solver=self.solver,
-            wall_time_s=self.elapsed_before + time.time() - self.started,
+            wall_time_s=elapsed - compile_s,
+            compile_s=compile_s,
             snapshots=[dict(reduction=r, file=f"fields/{n}", time=t)
                        for r, n, t in self.snapshots],
             versions=self._versions,
