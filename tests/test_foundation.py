@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 
 import meshio
@@ -48,13 +49,47 @@ def test_defaults_fill_every_key_the_file_leaves_out():
     assert case.resolved["dies"][0]["model"] == "rigid"
 
 
-def test_schema_command_lists_every_key(capsys):
+def uncomment(text: str, prefix: str = "# ") -> str:
+    """The template with `prefix` taken off the lines that start with it."""
+    return "\n".join(line.removeprefix(prefix) for line in text.splitlines()) + "\n"
+
+
+def test_schema_prints_a_toml_template_that_is_a_valid_case(capsys, tmp_path):
+    """`schema` is TOML as printed and, with its "# key = value" lines uncommented, a case the
+    loader accepts, holding every key at its default; no line runs past 100 columns."""
     assert main(["schema"]) == 0
     text = capsys.readouterr().out
+    assert max(len(line) for line in text.splitlines()) <= 100
+    tomllib.loads(text)
     for section in schema.SECTIONS:
         for key in section.keys:
-            assert f"  {key.name} " in text, key.name
-    assert "poisson_ratio            = (required)     # float; >= 0 and < 0.5" in text
+            assert re.search(rf"^#{{1,2}} {key.name} = ", text, re.M), key.name
+    assert not re.search(r"= (True|False)\b", text)
+    path = tmp_path / "from_schema.toml"
+    path.write_text(uncomment(text))
+    case = load_case(str(path))
+    example = schema.TEMPLATE_EXAMPLE
+    for section in schema.SECTIONS:
+        if section.many:
+            continue
+        for key in section.keys:
+            if key.default not in (schema.REQUIRED, schema.ABSENT) and key.name not in (
+                    example.get(section.name, {})):
+                assert case.resolved[section.name][key.name] == key.default, key.name
+    assert case.resolved["materials"]["aluminium"]["swift_k"] == 180e6
+    assert [d["side"] for d in case.resolved["dies"]] == ["above", "below"]
+    # the other workpiece shapes' keys ("## key = value") work when uncommented by hand
+    rectangle = []
+    for line in uncomment(text).splitlines():
+        if line.startswith(("## width = ", "## height = ")):
+            line = line.removeprefix("## ")
+        elif line == 'shape = "disk"':
+            line = 'shape = "rectangle"'
+        elif line.startswith("diameter = "):
+            continue
+        rectangle.append(line)
+    path.write_text("\n".join(rectangle) + "\n")
+    assert load_case(str(path)).resolved["workpiece"]["shape"] == "rectangle"
 
 
 def test_show_draws_each_case(tmp_path, capsys):

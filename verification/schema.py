@@ -9,10 +9,14 @@ parameters without importing this package.
 from __future__ import annotations
 
 import difflib
+import json
 import math
 import re
+import textwrap
 from dataclasses import dataclass, field
 from typing import Any
+
+import numpy as np
 
 import fem_reference.parameters as fem_parameters
 import sph.parameters as sph_parameters
@@ -73,15 +77,6 @@ class Key:
         if self.max is not None:
             parts.append(f"{'<' if self.max_exclusive else '<='} {self.max:g}")
         return " and ".join(parts)
-
-    def default_text(self) -> str:
-        if self.default is REQUIRED:
-            return "(required)"
-        if self.default is ABSENT:
-            return "(optional)"
-        if isinstance(self.default, str):
-            return f'"{self.default}"'
-        return format_value(self.default)
 
 
 def key_from_spec(spec: dict) -> Key:
@@ -389,21 +384,123 @@ def resolve_sections(raw: dict, source: str) -> dict:
     return resolved
 
 
+# What the `schema` template shows for the keys that have no default: with every "# key = "
+# line uncommented, the template is this case (an aluminium disk between two flat rigid dies).
+TEMPLATE_EXAMPLE = {
+    "case": {"name": "my_case"},
+    "materials": {"aluminium": {"youngs_modulus": 70e9, "poisson_ratio": 0.3, "density": 2710.0,
+                                "yield_stress": 34e6, "hardening": "swift", "swift_k": 180e6,
+                                "swift_n": 0.2}},
+    "workpiece": {"material": "aluminium", "shape": "disk", "diameter": 0.04},
+    "dies": [
+        {"name": "upper", "side": "above", "profile": [[-0.05, 0.02], [0.05, 0.02]],
+         "velocity": [0.0, -4.0], "material": "aluminium", "thickness": 0.004},
+        {"name": "lower", "side": "below", "profile": [[-0.05, -0.02], [0.05, -0.02]],
+         "velocity": [0.0, 4.0]},
+    ],
+    "loading": {"force_die": "upper"},
+}
+# Keys of another choice than the example's (a rectangle or polygon workpiece): shown as
+# "## key = value", to uncomment by hand.
+TEMPLATE_ALTERNATIVES = {
+    "workpiece": {"width": 0.04, "height": 0.04,
+                  "vertices": [[-0.02, -0.02], [0.02, -0.02], [0.02, 0.02], [-0.02, 0.02]]},
+}
+TEMPLATE_WIDTH = 100
+
+
+def toml_value(value: Any) -> str:
+    """`value` written as TOML (true/false, quoted strings, inline arrays)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, int):
+        return repr(value)
+    if isinstance(value, float):
+        if value == 0.0 or 1e-3 <= abs(value) < 1e5:
+            return repr(value)
+        return np.format_float_scientific(value, unique=True, trim="-")  # 7e+10, exactly
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    raise TypeError(f"no TOML form for {type(value)}")
+
+
+def value_lines(name: str, value: Any, prefix: str) -> list[str]:
+    """`prefix + name = value`, an array spread over lines where it would not fit."""
+    line = f"{prefix}{name} = {toml_value(value)}"
+    if len(line) <= TEMPLATE_WIDTH or not isinstance(value, list):
+        return [line]
+    return ([f"{prefix}{name} = ["] + [f"{prefix}    {toml_value(v)}," for v in value]
+            + [f"{prefix}]"])
+
+
+def doc_lines(text: str) -> list[str]:
+    return textwrap.wrap(text, TEMPLATE_WIDTH, initial_indent="## ", subsequent_indent="##   ")
+
+
+def key_doc(key: Key, example: bool) -> str:
+    bits = [key.kind]
+    if key.unit:
+        bits.append(key.unit)
+    if key.range_text():
+        bits.append(key.range_text())
+    if key.default is REQUIRED:
+        state = "required (an example value below)"
+    elif key.default is ABSENT:
+        state = "optional, no default" + (" (an example value below)" if example else "")
+    else:
+        state = f"default {toml_value(key.default)}"
+    return f"{key.name}: {key.doc + '. ' if key.doc else ''}{', '.join(bits)}; {state}"
+
+
+def section_lines(section: Section, example: dict, alternatives: dict, header: str) -> list[str]:
+    lines = [header]
+    for key in section.keys:
+        if key.name in example:
+            value, prefix = example[key.name], "# "
+        elif key.default not in (REQUIRED, ABSENT):
+            value, prefix = key.default, "# "
+        elif key.name in alternatives:
+            value, prefix = alternatives[key.name], "## "
+        else:
+            raise AssertionError(f"the template has no value for {section.name}.{key.name}")
+        lines += doc_lines(key_doc(key, key.name in example))
+        lines += value_lines(key.name, value, prefix)
+    return lines
+
+
 def schema_text() -> str:
-    """Every key with its default, unit and range, as printed by `schema`."""
-    lines = ["# Case-file schema (TOML). Units SI. Generated from verification/schema.py.", ""]
+    """Every key with its default, unit and range, as a TOML template a case can start from.
+
+    Lines "## ..." document; lines "# key = value" hold a key's default, or an example value
+    where it has none: remove the "# " to set a key. With every such line uncommented the
+    template is a valid case (TEMPLATE_EXAMPLE with every default written out).
+    """
+    lines = doc_lines("Case-file template (TOML, SI units), generated from "
+                      "verification/schema.py. Lines '# key = value' hold a key's default, or an "
+                      "example where it has none: remove the '# ' to set a key (with all of "
+                      "them uncommented this is a valid case). Lines '## key = value' belong to "
+                      "another choice than the example's. The [sph] and [fem] sections are "
+                      "each solver's own, [compare] the verification harness's.")
     for section in SECTIONS:
-        header = {"named": f"[{section.name}.NAME]", "array": f"[[{section.name}]]"}.get(
-            section.many, f"[{section.name}]")
-        lines.append(f"{header}    # {section.doc}" + ("" if section.required else " (optional)"))
-        for key in section.keys:
-            bits = [key.kind]
-            if key.unit:
-                bits.append(f"unit {key.unit}")
-            rng = key.range_text()
-            if rng:
-                bits.append(rng)
-            lines.append(f"  {key.name:<24} = {key.default_text():<14} # {'; '.join(bits)}"
-                         + (f" - {key.doc}" if key.doc else ""))
+        example = TEMPLATE_EXAMPLE.get(section.name, {})
+        alternatives = TEMPLATE_ALTERNATIVES.get(section.name, {})
         lines.append("")
-    return "\n".join(lines)
+        lines += doc_lines(f"[{section.name}]: {section.doc}"
+                           + ("" if section.required else " (optional section)"))
+        if section.many == "named":
+            for name, table in example.items():
+                lines += section_lines(section, table, alternatives,
+                                       f"[{section.name}.{name}]")
+        elif section.many == "array":
+            first, *others = example
+            lines += section_lines(section, first, alternatives, f"[[{section.name}]]")
+            for table in others:
+                lines += ["", f"[[{section.name}]]"]
+                for key in section.keys:
+                    if key.name in table:
+                        lines += value_lines(key.name, table[key.name], "# ")
+        else:
+            lines += section_lines(section, example, alternatives, f"[{section.name}]")
+    return "\n".join(lines) + "\n"
