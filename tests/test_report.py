@@ -158,3 +158,37 @@ def test_a_killed_run_is_shown_as_interrupted(tmp_path):
     runs = pd.read_csv(tmp_path / "reports" / "homogeneous_compression" / "runs.csv")
     assert runs.set_index("solver")["status"].to_dict() == dict(sph="completed",
                                                                  fem="interrupted")
+
+
+def test_the_case_page_shows_what_the_runs_used(tmp_path):
+    """Runs made with `--set contact.friction=0.2`: "Assumptions of this case" shows their
+    resolved case (friction = 0.2, not the file's 0.0) and the override; the footer lists the
+    runs' package versions and thread counts."""
+    from verification.harness import run_case
+
+    root = tmp_path / "runs"
+    override = "contact.friction=0.2"
+    fast = {"sph": "sph.spacing=4e-3", "fem": "fem.mesh_size=4e-3"}
+    entries = []
+    for solver in ("sph", "fem"):
+        sets = [override, fast[solver], "loading.reduction=0.2", "loading.snapshots=[0.2]"]
+        directory = root / "homogeneous_compression" / solver / "default-x"
+        code, summary = run_case(load_case("homogeneous_compression", sets), solver, directory,
+                                 quiet=True)
+        assert code == 0 and summary["overrides"] == sets
+        entries.append(dict(case="homogeneous_compression", solver=solver, label="default",
+                            study="default", sets=sets, meta=[], directory=str(directory),
+                            status="completed"))
+    report.write_index(root, entries)
+    report.build(root, tmp_path / "reports")
+    page = (tmp_path / "reports" / "homogeneous_compression" / "index.html").read_text()
+    assumptions = page.split("<h2>Assumptions of this case</h2>")[1]
+    assert "friction = 0.2\n" in assumptions and "friction = 0.0" not in assumptions
+    assert override in assumptions and "sph.spacing=4e-3" in assumptions
+    assert "Resolved case of the SPH default, FEM default run(s)" not in assumptions  # differ
+    assert assumptions.count("<h3>Resolved case of the") == 2
+    versions = json.loads((root / "homogeneous_compression" / "sph" / "default-x" /
+                           "summary.json").read_text())["versions"]
+    footer = page.split("<footer>")[1]
+    assert f"numpy {versions['numpy']}" in footer and "Threads per run: FEM " in footer
+    assert "<footer>" in (tmp_path / "reports" / "index.html").read_text()

@@ -112,6 +112,7 @@ class Case:
     profiles: dict  # die name -> geometry.Profile
     h0: float
     file_stem: str | None = None  # the case file's stem, when it was given as a path
+    overrides: tuple = ()  # the `--set` overrides layered over the file, as given
 
     @property
     def run_name(self) -> str:
@@ -214,6 +215,7 @@ def load_case(name_or_path: str, overrides: list[str] | tuple = ()) -> Case:
     case = cross_check(resolved, source)
     if Path(name_or_path).exists():
         case.file_stem = path.stem
+    case.overrides = tuple(overrides)
     return case
 
 

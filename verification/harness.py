@@ -146,7 +146,7 @@ def run_case(case: Case, solver: str, out: Path | None = None, quiet: bool = Fal
         raise CaseError(str(out), "--resume", str(exc).split(": ", 1)[-1],
                         show_value=False) from None
     writer.target = problem["loading"]["reduction"]
-    version = dict(code_version=code_version(solver))
+    version = dict(code_version=code_version(solver), overrides=list(case.overrides))
     if resume:
         writer.log("resumed from checkpoint")
     try:

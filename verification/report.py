@@ -43,6 +43,7 @@ class CaseReport:
     checks: list = field(default_factory=list)
     sections: list = field(default_factory=list)  # (title, html)
     tables: dict = field(default_factory=dict)
+    environment: list = field(default_factory=list)  # the runs whose versions the footer lists
 
 
 class StaleRunError(RuntimeError):
@@ -138,7 +139,9 @@ def build(root: Path, reports: Path, allow_stale: bool = False,
         ladder_section(report, entries, case, out)
         stability_section(report, entries, case)
         explain_failures(report.checks)
-        write_case_html(report, out)
+        runs = runs_of(entries, case)
+        report.environment = [run for _, run in runs]
+        write_case_html(report, out, runs)
         all_checks += report.checks
         case_reports.append(report)
     write_summary_html(case_reports, reports)
@@ -157,8 +160,6 @@ def pair_of(entries, case, study):
 def compare_pair(report: CaseReport, pair, study: str, out: Path) -> None:
     sph, fem = pair
     prefix = "" if study == "default" else "coarse_"
-    tol = (lambda key: compare[f"coarse_{key}"]) if study == "coarse" else (
-        lambda key: compare[key])
     tag = f"[{study}]"
     rows = []
     status = {r.solver: run_state(r.summary) for r in pair}
@@ -189,6 +190,11 @@ def compare_pair(report: CaseReport, pair, study: str, out: Path) -> None:
         return
     case = sph.case
     compare = case["compare"]
+
+    def tol(key: str) -> float:
+        """The tolerance `key` of this study (its coarse_ variant on the coarse rung)."""
+        return compare[f"{prefix}{key}"]
+
     h0 = sph_h0(sph)
     note = die_model_note(sph.case, fem.case)
     if note:
@@ -561,27 +567,76 @@ def checks_html(checks) -> str:
             f"<th>measured</th><th>result</th><th>note</th></tr>{rows}</table>")
 
 
-def write_case_html(report: CaseReport, out: Path) -> None:
+def write_case_html(report: CaseReport, out: Path, runs=()) -> None:
     from .rundir import atomic_write
 
     for name, table in report.tables.items():
         atomic_write(out / f"{name}.csv", table.to_csv(index=False))
-    assumptions = case_assumptions(report.name)
     body = [f"<h1>{html.escape(report.name)}</h1>", "<h2>Checks</h2>", checks_html(report.checks)]
     for title, content in report.sections:
         body.append(f"<h2>{html.escape(title)}</h2>{content}")
-    body.append("<h2>Assumptions of this case</h2><pre>" + html.escape(assumptions) + "</pre>")
+    body.append("<h2>Assumptions of this case</h2>" + case_assumptions(report.name, runs))
+    body.append(environment_html(report.environment))
     atomic_write(out / "index.html", f"<!doctype html><meta charset=utf-8>{STYLE}"
                  f"<title>{html.escape(report.name)}</title>" + "\n".join(body))
 
 
-def case_assumptions(name: str) -> str:
+def run_overrides(entry: dict, run) -> list[str]:
+    """The `--set` overrides a run was made with: its summary's record, else the index's."""
+    recorded = run.summary.get("overrides")
+    return list(recorded if recorded is not None else entry.get("sets", []))
+
+
+def case_assumptions(name: str, runs=()) -> str:
+    """What the runs used: each run's overrides, then the resolved case (every key, defaults
+    filled in) of the runs compared, read from their run folders. Without runs, the case
+    file."""
     from .case import find_case_file
 
-    try:
-        return find_case_file(name).read_text()
-    except Exception:  # a user's case file may have moved since the run
-        return "(case file not found)"
+    rows = [dict(solver=e["solver"], label=e["label"], study=e["study"],
+                 status=run_state(run.summary),
+                 overrides=" ".join(run_overrides(e, run)) or "(none)")
+            for e, run in runs]
+    shown = [(e, run) for e, run in runs if e["study"] == "default"] or [
+        (e, run) for e, run in runs if e["study"] == "coarse"]
+    texts: dict[str, list[str]] = {}
+    for e, run in shown:
+        path = run.directory / "resolved_case.toml"
+        if path.exists():
+            texts.setdefault(path.read_text(), []).append(f"{e['solver'].upper()} {e['label']}")
+    if not rows or not texts:
+        try:
+            text = find_case_file(name).read_text()
+        except Exception:  # a user's case file may have moved since the run
+            text = "(case file not found)"
+        return f"<p>The case file (no run folder to read):</p><pre>{html.escape(text)}</pre>"
+    parts = ["<p>The <code>--set</code> overrides of each run (over the case file):</p>",
+             table_html(pd.DataFrame(rows))]
+    for text, users in texts.items():
+        parts.append(f"<h3>Resolved case of the {', '.join(users)} run(s)</h3>"
+                     f"<pre>{html.escape(text)}</pre>")
+    return "".join(parts)
+
+
+def environment_html(runs) -> str:
+    """Footer: the package versions and thread counts the runs were made with."""
+    versions, threads = {}, {}
+    for run in runs:
+        try:
+            summary = run.summary
+        except (OSError, ValueError):
+            continue
+        for package, version in (summary.get("versions") or {}).items():
+            versions.setdefault(package, set()).add(str(version or "absent"))
+        count = summary.get("numba_threads", summary.get("threads"))
+        if count is not None:
+            threads.setdefault(summary.get("solver", "?"), set()).add(str(count))
+    if not versions and not threads:
+        return ""
+    listed = ", ".join(f"{p} {' / '.join(sorted(v))}" for p, v in sorted(versions.items()))
+    counted = "; ".join(f"{s.upper()} {' / '.join(sorted(c))}" for s, c in sorted(threads.items()))
+    return (f"<hr><footer><p>Package versions of the runs: {html.escape(listed)}.</p>"
+            f"<p>Threads per run: {html.escape(counted)}.</p></footer>")
 
 
 def write_summary_html(reports_list, reports: Path) -> None:
@@ -591,7 +646,8 @@ def write_summary_html(reports_list, reports: Path) -> None:
     failed = [c for c in checks if not c.passed]
     links = " ".join(f'<a href="{r.name}/index.html">{r.name}</a>' for r in reports_list)
     body = (f"<h1>SPH / FEM verification</h1><p>{len(checks) - len(failed)} of {len(checks)} "
-            f"checks pass. Cases: {links}</p>{checks_html(checks)}")
+            f"checks pass. Cases: {links}</p>{checks_html(checks)}"
+            + environment_html([run for r in reports_list for run in r.environment]))
     atomic_write(reports / "index.html",
                  f"<!doctype html><meta charset=utf-8>{STYLE}<title>verification</title>{body}")
     atomic_write(reports / "summary.csv", pd.DataFrame(
