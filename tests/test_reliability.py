@@ -94,7 +94,7 @@ def test_sigkill_then_resume_equals_uninterrupted(solver, tmp_path):
     assert_same_outputs(tmp_path / "whole", out)
 
 
-# ---------------------------------------------------------------- FEM (fem_reference owner)
+# ---------------------------------------------------------------- FEM
 def test_fem_sigkill_then_resume_equals_uninterrupted(tmp_path):
     """FEM disk (4 mm mesh, to 20 %, checkpoint after every increment) killed with SIGKILL
     after 5 history rows, then --resume: history.csv equal as text and every VTU field equal

@@ -101,7 +101,7 @@ def test_stale_runs_are_refused(tmp_path):
 
 def test_a_ladder_rung_that_did_not_complete_is_named_with_its_reason(tmp_path):
     """A failed FEM rung is left out of the ladder table and its fit, and the case page says
-    which rung, its status and its reason (it was dropped without a word before)."""
+    which rung, its status and its reason."""
     root = tmp_path / "runs"
     entries = []
     rungs = (("sph", "default", "default", "sph.spacing=0.001"),

@@ -1,4 +1,4 @@
-"""Command line: `python -m verification {run,verify,show,schema,report,bench}`.
+"""Command line: `python -m verification {run,verify,show,schema,report}`.
 
 Exit codes: 0 done, 2 invalid input (one line naming file and key), 3 the run failed
 physically (diverged, did not converge, penetrated a die).

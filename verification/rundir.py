@@ -5,7 +5,7 @@ A solver is handed a `RunWriter` and calls `history`, `markers`, `snapshot`, `pr
 rename), so a reader never sees half a file. Layout (docs/contracts.md):
 
     history.csv  markers.csv  fields/fields.pvd  fields/snapshot_NNN.vtu
-    summary.json  resolved_case.toml  log.txt
+    summary.json  resolved_case.toml  log.txt  checkpoint.npz (while a run is unfinished)
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import sys
 import time
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -50,7 +51,9 @@ class ResumeError(RuntimeError):
     """A run cannot be resumed (no checkpoint, or the case changed since)."""
 
 
-def atomic_write(path: Path, data: str | bytes) -> None:
+def atomic_write(path: Path | str, data: str | bytes) -> None:
+    """Write `data` to `path` through a temporary file and a rename: a reader sees the old
+    file or the new one, never half of one."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     mode = "wb" if isinstance(data, bytes) else "w"
@@ -107,7 +110,7 @@ def run_state(summary: dict | None) -> str | None:
     return status
 
 
-def read_summary(directory: Path) -> dict | None:
+def read_summary(directory: Path | str) -> dict | None:
     """A run folder's summary.json, or None where it has none (or half of one)."""
     try:
         return json.loads((Path(directory) / "summary.json").read_text())
@@ -200,7 +203,7 @@ def writing_now(summary: dict) -> bool:
             and time.time() - heartbeat < HEARTBEAT_STALE_S)
 
 
-def package_versions() -> dict:
+def package_versions() -> dict[str, str | None]:
     versions = {"python": platform.python_version()}
     for name in PACKAGES:
         try:
@@ -223,23 +226,29 @@ class RunWriter:
     resolved_case : str
         The resolved case as TOML text, written beside every output.
     quiet : bool
-        No progress bar on stderr.
+        No progress bar, and no announcements, on stderr.
+    resume : bool
+        Continue from the directory's checkpoint (ResumeError where there is none, or where the
+        case changed since).
+    checkpoint_interval_s : float, optional
+        Seconds between checkpoints (default: $WORKBENCH_CHECKPOINT_S, else 120).
     """
 
-    def __init__(self, directory: Path, solver: str, resolved_case: str, quiet: bool = False,
-                 resume: bool = False, checkpoint_interval_s: float | None = None):
+    def __init__(self, directory: Path | str, solver: str, resolved_case: str,
+                 quiet: bool = False, resume: bool = False,
+                 checkpoint_interval_s: float | None = None) -> None:
         self.directory = Path(directory)
         self.solver = solver
         self.quiet = quiet
         self.started = time.time()
         self.rows: list[dict] = []
-        self.marker_rows: list[list] = []
+        self.marker_rows: list[list[float | int]] = []
         self.snapshots: list[tuple[float, str, float]] = []
         self.extra_columns: list[str] = []
         self.last_flush = 0.0
         self.finished = False
-        self._bar = None
-        self.target = None
+        self._bar: Any = None  # the tqdm bar, made at the first progress report
+        self.target: float | None = None  # the reduction the bar runs to
         self.elapsed_before = 0.0  # wall time spent before a resume
         self.compile_before = 0.0  # of it, compiling kernels
         self.compile_s = 0.0  # compiling kernels since this writer started (the harness adds)
@@ -247,7 +256,7 @@ class RunWriter:
             checkpoint_interval_s if checkpoint_interval_s is not None
             else os.environ.get("WORKBENCH_CHECKPOINT_S", 120.0))
         self.last_checkpoint = time.time()
-        self._solver_state = None
+        self._solver_state: dict[str, np.ndarray] | None = None
         self._versions, self._commit = package_versions(), git_commit()  # once: heartbeats
         if resume:
             self._load_checkpoint(resolved_case)
@@ -282,7 +291,7 @@ class RunWriter:
         os.replace(tmp, path)
         self.last_checkpoint = time.time()
 
-    def resume_state(self) -> dict | None:
+    def resume_state(self) -> dict[str, np.ndarray] | None:
         """The solver state of the checkpoint this writer resumed from, or None."""
         return self._solver_state
 
@@ -454,7 +463,7 @@ class RunWriter:
         return summary
 
 
-def _json_default(value):
+def _json_default(value: Any) -> Any:
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, np.ndarray):
