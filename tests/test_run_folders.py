@@ -149,3 +149,24 @@ def test_a_killed_run_reads_interrupted_and_resumes(tmp_path):
     assert not (out / "checkpoint.npz").exists()
     history = np.loadtxt(out / "history.csv", delimiter=",", skiprows=1, usecols=2)
     assert history[-1] >= 0.5 - 1e-9 and np.all(np.diff(history) > 0)
+
+
+def test_a_folder_another_live_process_writes_is_refused(tmp_path, capsys):
+    """Two runs must not write one folder: a running summary whose owner is alive is refused
+    (exit 2), and accepted once that process is gone (then the run is "interrupted")."""
+    case = load_case("homogeneous_compression", ["fem.mesh_size=4e-3"])
+    out = tmp_path / "run"
+    RunWriter(out, "fem", case.resolved_toml(), quiet=True)  # abandoned, as by a crash
+    owner = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        summary = summary_of(out)
+        summary["pid"] = owner.pid
+        (out / "summary.json").write_text(json.dumps(summary))
+        code = main(["run", "homogeneous_compression", *FAST_FEM, "--out", str(out)])
+        err = capsys.readouterr().err
+        assert code == 2 and f"a run is writing into it right now (pid {owner.pid}" in err
+    finally:
+        owner.kill()
+        owner.wait()
+    assert run_state(summary_of(out)) == "interrupted"
+    assert main(["run", "homogeneous_compression", *FAST_FEM, "--out", str(out)]) == 0

@@ -96,7 +96,9 @@ def dispatch(args) -> int:
                                  resume=args.resume, force=args.force)
         out = args.out or default_run_dir(case, args.solver)
         if code == 0:
-            print(f"completed: {out} ({summary['wall_time_s']:.1f} s)")
+            compiling = summary.get("compile_s") or 0.0
+            extra = f", and {compiling:.1f} s compiling kernels" if compiling >= 0.1 else ""
+            print(f"completed: {out} ({summary['wall_time_s']:.1f} s{extra})")
         else:
             print(f"failed: {summary['reason']}\n  run directory: {out}", file=sys.stderr)
         return code

@@ -197,10 +197,12 @@ def reuse_refusal(directory: Path, resolved_case: str) -> str | None:
 
 
 def writing_now(summary: dict) -> bool:
-    """A running summary whose owner is alive here and whose heartbeat is fresh."""
+    """A running summary whose owner is another live process here, with a fresh heartbeat
+    (this process's own unfinished writer is one it abandoned, as a crash would)."""
     heartbeat = summary.get("heartbeat") or 0.0
-    return (summary.get("status") == "running" and owner_alive(summary) is True
-            and time.time() - heartbeat < HEARTBEAT_STALE_S)
+    mine = summary.get("pid") == os.getpid() and summary.get("host") == socket.gethostname()
+    return (summary.get("status") == "running" and not mine
+            and owner_alive(summary) is True and time.time() - heartbeat < HEARTBEAT_STALE_S)
 
 
 def package_versions() -> dict[str, str | None]:
