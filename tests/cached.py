@@ -26,7 +26,8 @@ def verify_run(case: str, solver: str, rung: str = "default") -> Path:
     root = Path(os.environ.get("WORKBENCH_RUN_ROOT", RUN_ROOT))
     specs = default_specs(case) if rung == "default" else coarse_specs(case)
     spec = next(s for s in specs if s.solver == solver)
-    results = run_all([spec], root, workers=1, progress=False)
+    # the default worker count, as verify's: the FEM's thread share is in the run's key
+    results = run_all([spec], root, progress=False)
     return Path(results[spec]["directory"])
 
 

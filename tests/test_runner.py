@@ -1,5 +1,7 @@
 """The sweep runner: identical runs are made once, finished runs are never made again."""
 
+import pytest
+
 from verification import runner
 from verification.runner import RunSpec
 
@@ -7,8 +9,8 @@ from verification.runner import RunSpec
 def test_specs_that_resolve_to_the_same_case_run_once(tmp_path, monkeypatch):
     made = []
 
-    def fake_pending(todo, results, scheduler, workers, progress):
-        for spec, directory in todo:
+    def fake_pending(todo, results, environment, client, workers, progress):
+        for spec, directory, _ in todo:
             made.append(directory)
             results[spec] = dict(status="completed")
 
@@ -101,8 +103,9 @@ def test_full_set_leaves_out_the_cases_that_say_so():
 
 
 def test_runs_sharing_the_machine_get_their_share_of_fem_threads(tmp_path, monkeypatch):
-    """execute hands FEM_NUM_THREADS to the run's process, unless the user's environment
-    already sets it."""
+    """A local sweep of n workers gives each FEM run the cores divided by n, unless the user's
+    environment sets FEM_NUM_THREADS; execute puts the sweep's thread settings into the run's
+    process environment, whatever the worker's own say."""
     import subprocess
 
     seen = []
@@ -112,12 +115,79 @@ def test_runs_sharing_the_machine_get_their_share_of_fem_threads(tmp_path, monke
         return subprocess.CompletedProcess(command, 0, "", "")
 
     monkeypatch.setattr(subprocess, "run", fake_run)
+    monkeypatch.setattr(runner, "usable_cores", lambda: 4)
     spec = RunSpec("homogeneous_compression", "fem", (), "coarse", "coarse")
     monkeypatch.delenv("FEM_NUM_THREADS", raising=False)
-    runner.execute(spec, str(tmp_path / "a"), 1)
+    shared = runner.local_environment(workers=4)
+    alone = runner.local_environment(workers=1)
     monkeypatch.setenv("FEM_NUM_THREADS", "2")
-    runner.execute(spec, str(tmp_path / "b"), 1)
-    assert seen == ["1", "2"]
+    user = runner.local_environment(workers=4)
+    for name, environment in (("a", shared), ("b", alone), ("c", user)):
+        runner.execute(spec, str(tmp_path / name), environment)
+    numba_threads = dict(shared.threads)["NUMBA_NUM_THREADS"]
+    assert seen == ["1", str(min(4, numba_threads)), str(min(2, numba_threads))]
+
+
+def environment_with(monkeypatch, **versions):
+    real = runner.package_versions()
+    monkeypatch.setattr(runner, "package_versions", lambda: dict(real, **versions))
+    return runner.local_environment(workers=1)
+
+
+def test_the_cache_key_follows_package_versions(tmp_path, monkeypatch):
+    """A run made with other numpy, gmsh or pypardiso (or one that was missing) is not reused:
+    the run folder's key changes with each version."""
+    spec = RunSpec("homogeneous_compression", "fem", (), "coarse", "coarse")
+    base = spec.directory(tmp_path, environment_with(monkeypatch))
+    assert spec.directory(tmp_path, environment_with(monkeypatch)) == base
+    seen = {base}
+    for package, version in (("numpy", "0.0.1"), ("gmsh", "0.0.1"), ("pypardiso", None),
+                             ("scikit-fem", "0.0.1"), ("numba", "0.0.1")):
+        other = spec.directory(tmp_path, environment_with(monkeypatch, **{package: version}))
+        assert other.parent == base.parent and other not in seen, package
+        seen.add(other)
+
+
+def test_the_cache_key_follows_the_thread_counts(tmp_path, monkeypatch):
+    """FEM_NUM_THREADS (as execute will set it) and numba's thread count are in the key of the
+    runs whose numbers depend on them: an FEM run's key changes with both, an SPH run's with
+    numba's only."""
+    fem = RunSpec("homogeneous_compression", "fem", (), "coarse", "coarse")
+    sph = RunSpec("homogeneous_compression", "sph", (), "coarse", "coarse")
+    here = runner.probe()
+    monkeypatch.delenv("FEM_NUM_THREADS", raising=False)
+
+    def planned(numba_threads=4, cores=4, per_host=1, env=()):
+        found = dict(here, numba_threads=numba_threads, cores=cores,
+                     env={**here["env"], "FEM_NUM_THREADS": None, **dict(env)})
+        return runner.plan_environment({"w": found}, {here["host"]: per_host})
+
+    base = planned()
+    assert dict(base.threads)["FEM_NUM_THREADS"] == 4
+    for other in (planned(per_host=2), planned(env={"FEM_NUM_THREADS": "1"}),
+                  planned(numba_threads=2)):
+        assert fem.key(other) != fem.key(base)
+    assert sph.key(planned(per_host=2)) == sph.key(base)
+    assert sph.key(planned(numba_threads=2)) != sph.key(base)
+
+
+def test_workers_that_disagree_are_refused():
+    """One sweep, one environment: workers with other package versions or thread settings
+    raise, naming both workers; a run on a worker with other code than the client's is not
+    started."""
+    here = runner.probe()
+    other = dict(here, versions=dict(here["versions"], numpy="0.0.1"))
+    with pytest.raises(runner.EnvironmentMismatch, match="workers a and b differ in versions"):
+        runner.plan_environment({"a": here, "b": other}, {here["host"]: 2})
+    environment = runner.plan_environment({"a": here}, {here["host"]: 1})
+    moved = dict(here, code=dict(here["code"], sph="0123456789abcdef"))
+    assert "0123456789abcdef" in environment.mismatch(moved, "sph")
+    assert environment.mismatch(moved, "fem") == ""
+    spec = RunSpec("homogeneous_compression", "sph", (), "coarse", "coarse")
+    bad = runner.RunEnvironment(tuple(sorted(dict(environment.code, sph="x").items())),
+                                environment.versions, environment.threads)
+    summary = runner.execute(spec, "/nonexistent/run", bad)
+    assert summary["status"] == "error" and "code version" in summary["reason"]
 
 
 def test_the_sweep_starts_with_its_longest_runs(tmp_path):

@@ -1,8 +1,9 @@
 """Run many (case, solver, overrides) combinations, cached, through dask.distributed.
 
-A run is cached under a hash of its resolved case, its solver and the code version (the
-source of that solver and of the harness that feeds it), so a second `verify` skips finished
-runs and an interrupted one starts again only what had not finished.
+A run is cached under a hash of its resolved case, its solver, the code version (the source
+of that solver and of the harness that feeds it), the versions of the packages its numbers
+depend on and the thread counts it runs with, so a second `verify` skips finished runs and an
+interrupted one starts again only what had not finished.
 """
 
 from __future__ import annotations
@@ -10,15 +11,25 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import platform
+import socket
 import sys
 import time
 from dataclasses import dataclass, field
+from importlib import metadata
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 HARNESS_FILES = ["case.py", "geometry.py", "schema.py", "rundir.py", "harness.py"]
 SOLVER_DIRS = {"sph": "sph", "fem": "fem_reference"}
 FINISHED = ("completed", "failed", "refused")
+# The packages whose round-off or meshing reaches a run's numbers (the FEM's remesh path
+# depends on gmsh's and numpy's last bits).
+KEY_PACKAGES = ("numpy", "numba", "scipy", "scikit-fem", "gmsh", "meshio", "pypardiso")
+# The thread settings each solver's numbers depend on (parallel sums, PARDISO's factors).
+THREAD_VARIABLES = {"sph": ("NUMBA_NUM_THREADS", "SPH_NUM_THREADS"),
+                    "fem": ("NUMBA_NUM_THREADS", "FEM_NUM_THREADS", "MKL_NUM_THREADS")}
+USER_THREAD_VARIABLES = ("FEM_NUM_THREADS", "SPH_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def code_version(solver: str) -> str:
@@ -32,6 +43,135 @@ def code_version(solver: str) -> str:
     return digest.hexdigest()[:16]
 
 
+def package_versions() -> dict:
+    """Python's and each KEY_PACKAGES version as installed here (None when missing)."""
+    versions = {"python": platform.python_version()}
+    for name in KEY_PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (a SLURM or container CPU set, not the machine's)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def probe() -> dict:
+    """What a run started from this process would depend on besides its case: run on every
+    dask worker (`client.run`) before a sweep, and here for a local one."""
+    import numba
+
+    return dict(host=socket.gethostname(), pid=os.getpid(), python=sys.executable,
+                code={s: code_version(s) for s in SOLVER_DIRS}, versions=package_versions(),
+                cores=usable_cores(), numba_threads=int(numba.config.NUMBA_NUM_THREADS),
+                env={k: os.environ.get(k) for k in USER_THREAD_VARIABLES})
+
+
+class EnvironmentMismatch(RuntimeError):
+    """The workers of a cluster do not run the client's code, or disagree among themselves."""
+
+
+@dataclass(frozen=True)
+class RunEnvironment:
+    """The code, package versions and thread settings every run of a sweep gets.
+
+    All three are part of each run's cache key; `threads` is set in each run's process
+    environment (execute), so the key says what the run actually used.
+    """
+
+    code: tuple  # (solver, code version) pairs
+    versions: tuple  # (package, version or None) pairs
+    threads: tuple  # (variable, value) pairs; a variable left out is unset in the run
+
+    def key_text(self, solver: str) -> str:
+        threads = {k: v for k, v in self.threads if k in THREAD_VARIABLES[solver]}
+        return json.dumps(dict(code=dict(self.code)[solver], versions=dict(self.versions),
+                               threads=threads), sort_keys=True)
+
+    def run_env(self, base: dict) -> dict:
+        """`base` (a process environment) with this sweep's thread settings."""
+        env = {k: v for k, v in base.items() if k not in USER_THREAD_VARIABLES}
+        env.update({k: str(v) for k, v in self.threads})
+        return env
+
+    def mismatch(self, here: dict, solver: str) -> str:
+        """Why a run of `solver` must not start in the process `here` (a probe()); "" if it
+        may."""
+        code = dict(self.code)[solver]
+        if here["code"][solver] != code:
+            return (f"worker {here['host']} (pid {here['pid']}) has {solver} code version "
+                    f"{here['code'][solver]}, the client {code}")
+        versions = dict(self.versions)
+        if here["versions"] != versions:
+            differ = [f"{k} {here['versions'].get(k)} against {v}"
+                      for k, v in versions.items() if here["versions"].get(k) != v]
+            return (f"worker {here['host']} (pid {here['pid']}) has other packages than the "
+                    f"sweep was planned with: {', '.join(differ)}")
+        return ""
+
+
+def plan_environment(probes: dict, threads_per_host: dict) -> RunEnvironment:
+    """One environment for every run of a sweep, from the probes of the processes that will
+    start them (name -> probe()) and the task threads on each host.
+
+    The processes must agree on packages and on the thread variables a user set; numba's
+    thread count is the smallest any of them has, and the FEM's, unless FEM_NUM_THREADS is
+    set, each host's cores shared by its task threads (the runs on one host share its cores).
+    """
+    (first, reference), *others = probes.items()
+    for name, other in others:
+        for part in ("code", "versions", "env"):
+            if other[part] != reference[part]:
+                raise EnvironmentMismatch(
+                    f"workers {first} and {name} differ in {part}: {reference[part]} "
+                    f"against {other[part]}")
+    numba_threads = min(p["numba_threads"] for p in probes.values())
+    env = reference["env"]
+    if env.get("FEM_NUM_THREADS"):
+        fem_threads = int(env["FEM_NUM_THREADS"])
+    else:
+        fem_threads = min(p["cores"] // threads_per_host[p["host"]] for p in probes.values())
+    threads = dict(NUMBA_NUM_THREADS=numba_threads,
+                   FEM_NUM_THREADS=max(1, min(numba_threads, fem_threads)))  # as the FEM caps
+    threads.update({k: v for k, v in env.items() if v and k not in threads})
+    return RunEnvironment(tuple(sorted(reference["code"].items())),
+                          tuple(sorted(reference["versions"].items())),
+                          tuple(sorted(threads.items())))
+
+
+def local_environment(workers: int | None = None) -> RunEnvironment:
+    """The environment of a sweep on this machine with `workers` runs at a time (default:
+    one per core). It depends on the nominal worker count only, not on how many runs are
+    left, so that a cached run keeps its key however many runs a later sweep has to make."""
+    here = probe()
+    return plan_environment({"local": here}, {here["host"]: workers or usable_cores()})
+
+
+def remote_environment(client, timeout_s: float = 120.0) -> RunEnvironment:
+    """The environment of a sweep on a cluster: every worker must run the client's code."""
+    client.wait_for_workers(1, timeout=timeout_s)
+    probes = client.run(probe)
+    nthreads = client.nthreads()
+    client_code = {s: code_version(s) for s in SOLVER_DIRS}
+    for address, found in probes.items():
+        for solver, version in client_code.items():
+            if found["code"][solver] != version:
+                raise EnvironmentMismatch(
+                    f"worker {address} ({found['host']}) runs {solver} code version "
+                    f"{found['code'][solver]}, this client {version}: install the same "
+                    f"code on the workers (from {found['python']})")
+    per_host = {}
+    for address, found in probes.items():
+        per_host[found["host"]] = per_host.get(found["host"], 0) + nthreads[address]
+    return plan_environment(probes, per_host)
+
+
 @dataclass(frozen=True)
 class RunSpec:
     """One run: a case, a solver, overrides, and a label saying what it is for."""
@@ -43,16 +183,18 @@ class RunSpec:
     study: str = "default"  # "default" | "coarse" | "ladder" | "stability"
     meta: tuple = field(default=(), compare=False)
 
-    def key(self, root: Path) -> str:
+    def key(self, environment: RunEnvironment | None = None) -> str:
         from .case import load_case
 
+        environment = environment or local_environment()
         resolved = load_case(self.case, list(self.sets)).resolved_toml()
         digest = hashlib.sha256(
-            f"{self.solver}\n{code_version(self.solver)}\n{resolved}".encode())
+            f"{self.solver}\n{environment.key_text(self.solver)}\n{resolved}".encode())
         return digest.hexdigest()[:12]
 
-    def directory(self, root: Path) -> Path:
-        return Path(root) / self.case / self.solver / f"{self.label}-{self.key(root)}"
+    def directory(self, root: Path, environment: RunEnvironment | None = None) -> Path:
+        return (Path(root) / self.case / self.solver
+                / f"{self.label}-{self.key(environment)}")
 
 
 def read_summary(directory: Path) -> dict | None:
@@ -62,33 +204,43 @@ def read_summary(directory: Path) -> dict | None:
         return None
 
 
-def execute(spec: RunSpec, directory: str, fem_threads: int | None = None) -> dict:
-    """Run one spec into `directory` (from a dask worker); returns its summary.
+def execute(spec: RunSpec, directory: str, environment: RunEnvironment | None = None,
+            resume: bool = False) -> dict:
+    """Run one spec into `directory` (an absolute path, from a dask worker); returns its
+    summary.
 
     Each run is its own process (`python -m verification run`): a solver that crashes, leaks
     or installs signal handlers (gmsh does) cannot take the worker down with it. Input the
     harness refuses (e.g. a time step above the stability bound) is a result too: the summary
     says "refused" with the message, and no solver output is written.
 
-    fem_threads: FEM_NUM_THREADS for the run's process, unless the environment sets it (the
-    FEM's numbers do not depend on it; its threads would only contend with the other runs').
+    environment: the sweep's (run_all); a worker whose code or packages differ from it runs
+    nothing. Its thread settings are the run process's. The process imports this worker's
+    copy of the code and runs in the run folder's parent: the worker's own working directory
+    never matters. resume: continue an interrupted run from its checkpoint.
     """
     import subprocess
 
     from .rundir import atomic_write
 
+    environment = environment or local_environment()
+    here = probe()
+    refused = environment.mismatch(here, spec.solver)
+    if refused:
+        return dict(status="error", solver=spec.solver, reason=refused)
     directory = Path(directory)
     command = [sys.executable, "-m", "verification", "run", spec.case, "--solver",
                spec.solver, "--out", str(directory), "--quiet"]
     for item in spec.sets:
         command += ["--set", item]
-    interrupted = read_summary(directory) or {}
-    if interrupted.get("status") == "running" and (directory / "checkpoint.npz").exists():
-        command.append("--resume")  # an interrupted sweep picks up where this run stopped
-    env = dict(os.environ)
-    if fem_threads and "FEM_NUM_THREADS" not in env:
-        env["FEM_NUM_THREADS"] = str(fem_threads)
-    done = subprocess.run(command, capture_output=True, text=True, cwd=os.getcwd(), env=env)
+    if resume:
+        command.append("--resume")
+    env = environment.run_env(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get(
+        "PYTHONPATH", "").split(os.pathsep) if p])
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    done = subprocess.run(command, capture_output=True, text=True, cwd=directory.parent,
+                          env=env)
     summary = read_summary(directory)
     if done.returncode == 2:
         directory.mkdir(parents=True, exist_ok=True)
@@ -105,48 +257,64 @@ def execute(spec: RunSpec, directory: str, fem_threads: int | None = None) -> di
 def run_all(specs: list[RunSpec], root: Path, scheduler: str | None = None,
             workers: int | None = None, progress: bool = True) -> dict[RunSpec, dict]:
     """Run every spec not already finished under `root`; returns spec -> summary (with its
-    run `directory`)."""
-    root = Path(root)
-    results, todo = {}, []
-    directories, first_of, shared = {}, {}, {}
-    for spec in dict.fromkeys(specs):
-        # Computed once: the key hashes the code, which must not move under a running sweep.
-        # Specs that resolve to the same case (the coarse rung and the ladder rung at the
-        # coarse factor) share the directory of the first one: one run serves both.
-        key = (spec.case, spec.solver, spec.key(root))
-        first = shared[spec] = first_of.setdefault(key, spec)
-        directories[spec] = directories.get(first) or first.directory(root)
-        if first is not spec:
-            continue
-        summary = read_summary(directories[spec])
-        if summary and summary.get("status") in FINISHED:
-            results[spec] = summary
-        else:
-            todo.append((spec, directories[spec]))
-    if progress:
-        print(f"verify: {len(results)} runs cached, {len(todo)} to run", file=sys.stderr)
-    if todo:
-        # longest first, so the last worker does not start the biggest job at the end
-        todo.sort(key=lambda item: -expected_cost(item[0], root))
-        run_pending(todo, results, scheduler, workers, progress)
+    run `directory`).
+
+    scheduler: the address of a dask scheduler whose workers make the runs (their code is
+    checked against this one's first: EnvironmentMismatch), else a local cluster of
+    `workers`. `root` is made absolute here, so runs land where this process looks for them
+    whatever a worker's working directory.
+    """
+    from dask.distributed import Client
+
+    root = Path(root).expanduser().resolve()
+    client = Client(scheduler) if scheduler else None
+    try:
+        environment = remote_environment(client) if client else local_environment(workers)
+        results, todo, busy = {}, [], []
+        directories, first_of, shared = {}, {}, {}
+        for spec in dict.fromkeys(specs):
+            # Computed once: the key hashes the code, which must not move under a running
+            # sweep. Specs that resolve to the same case (the coarse rung and the ladder rung
+            # at the coarse factor) share the directory of the first one: one run serves both.
+            key = (spec.case, spec.solver, spec.key(environment))
+            first = shared[spec] = first_of.setdefault(key, spec)
+            directories[spec] = directories.get(first) or first.directory(root, environment)
+            if first is not spec:
+                continue
+            summary = read_summary(directories[spec])
+            if summary and summary.get("status") in FINISHED:
+                results[spec] = summary
+            else:
+                resume = bool(summary and summary.get("status") == "running" and (
+                    directories[spec] / "checkpoint.npz").exists())
+                todo.append((spec, directories[spec], resume))
+        if progress:
+            print(f"verify: {len(results) - len(busy)} runs cached, {len(todo)} to run",
+                  file=sys.stderr)
+            if busy:
+                print(f"verify: {len(busy)} runs are being made by another process, not "
+                      f"started again (first: {busy[0]})", file=sys.stderr)
+        if todo:
+            # longest first, so the last worker does not start the biggest job at the end
+            todo.sort(key=lambda item: -expected_cost(item[0], root))
+            run_pending(todo, results, environment, client, workers, progress)
+    finally:
+        if client is not None:
+            client.close()
     for spec, first in shared.items():
         results[spec] = dict(results[first], directory=str(directories[spec]))
     return results
 
 
-def run_pending(todo, results, scheduler, workers, progress) -> None:
-    """Run `todo` ((spec, directory) pairs) in the order given, into `results`."""
+def run_pending(todo, results, environment, client, workers, progress) -> None:
+    """Run `todo` ((spec, directory, resume) triples) in the order given, into `results`,
+    on `client`'s cluster, else on a local one of `workers`."""
     from dask.distributed import Client, LocalCluster, as_completed
     from tqdm import tqdm
 
-    fem_threads = None
-    if scheduler:
-        client = Client(scheduler)
-        cluster = None
-    else:
-        n = workers or min(len(todo), os.cpu_count() or 1)
-        # the runs share this machine's cores: an FEM run's compiled passes take its share
-        fem_threads = max(1, (os.cpu_count() or 1) // n)
+    cluster = None
+    if client is None:
+        n = min(workers or usable_cores(), len(todo))
         # Workers only wait on run subprocesses (see execute), so threads are enough.
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=False,
                                dashboard_address=None, silence_logs=40)
@@ -154,8 +322,8 @@ def run_pending(todo, results, scheduler, workers, progress) -> None:
     try:
         futures = {}
         # dask's priorities keep the given order (highest first)
-        for rank, (spec, directory) in enumerate(todo):
-            future = client.submit(execute, spec, str(directory), fem_threads,
+        for rank, (spec, directory, resume) in enumerate(todo):
+            future = client.submit(execute, spec, str(directory), environment, resume,
                                    key=f"run-{directory.name}", pure=False,
                                    priority=len(todo) - rank)
             futures[future] = spec
@@ -176,8 +344,8 @@ def run_pending(todo, results, scheduler, workers, progress) -> None:
             print(f"verify: ran {len(futures)} in {time.time() - started:.0f} s",
                   file=sys.stderr)
     finally:
-        client.close()
         if cluster is not None:
+            client.close()
             cluster.close()
 
 
