@@ -213,3 +213,92 @@ def test_the_sweep_starts_with_its_longest_runs(tmp_path):
     timed.mkdir(parents=True)
     (timed / "summary.json").write_text(json.dumps(dict(status="completed", wall_time_s=5000.0)))
     assert runner.expected_cost(disk, tmp_path) == 5000.0
+
+
+def dead_pid() -> int:
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)
+    return int(done.stdout)
+
+
+def fabricated_run(directory, pid, host=None, heartbeat=None, checkpoint=False):
+    """A run folder as a killed run leaves it: summary.json says "running"."""
+    import json
+    import socket
+    import time
+
+    directory.mkdir(parents=True)
+    (directory / "summary.json").write_text(json.dumps(dict(
+        status="running", reason="", solver="sph", pid=pid, host=host or socket.gethostname(),
+        heartbeat=time.time() if heartbeat is None else heartbeat)))
+    if checkpoint:
+        (directory / "checkpoint.npz").write_bytes(b"")
+
+
+def test_an_interrupted_run_is_resumed_or_rerun_and_a_live_one_left_alone(tmp_path,
+                                                                           monkeypatch):
+    """A "running" summary whose owner is gone is interrupted: resumed when it has a
+    checkpoint, else made again. One whose owner lives (here, or on another host with a fresh
+    heartbeat) is not started a second time, and verify lists it."""
+    import os
+    import time
+
+    from verification.verify import index_entries, unfinished
+
+    started = {}
+
+    def fake_pending(todo, results, environment, client, workers, progress):
+        for spec, _, resume in todo:
+            started[spec.label] = resume
+            results[spec] = dict(status="completed")
+
+    monkeypatch.setattr(runner, "run_pending", fake_pending)
+    environment = runner.local_environment()
+    monkeypatch.setattr(runner, "local_environment", lambda workers=None: environment)
+    specs = {label: RunSpec("homogeneous_compression", "sph", (f"sph.cfl={cfl}",), label)
+             for label, cfl in (("killed_with_checkpoint", 0.1), ("killed", 0.11),
+                                ("alive_here", 0.12), ("alive_elsewhere", 0.13),
+                                ("silent_elsewhere", 0.14))}
+    folder = {label: spec.directory(tmp_path, environment) for label, spec in specs.items()}
+    fabricated_run(folder["killed_with_checkpoint"], dead_pid(), checkpoint=True)
+    fabricated_run(folder["killed"], dead_pid())
+    fabricated_run(folder["alive_here"], os.getpid(), checkpoint=True)
+    fabricated_run(folder["alive_elsewhere"], 1, host="elsewhere.invalid")
+    fabricated_run(folder["silent_elsewhere"], 1, host="elsewhere.invalid",
+                   heartbeat=time.time() - 2 * 3600)
+    results = runner.run_all(list(specs.values()), tmp_path, progress=False)
+    assert started == {"killed_with_checkpoint": True, "killed": False,
+                       "silent_elsewhere": False}
+    for label in ("alive_here", "alive_elsewhere"):
+        assert results[specs[label]]["status"] == "running"
+        assert "being made by pid" in results[specs[label]]["reason"]
+    lines = unfinished(list(specs.values()), results)
+    assert sorted(line.split()[0] for line in lines) == ["running", "running"]
+    states = {e["label"]: e["status"] for e in index_entries(list(specs.values()), tmp_path,
+                                                             results)}
+    assert states["alive_here"] == "running" and states["killed"] == "completed"
+
+
+def test_a_run_process_killed_mid_run_reads_interrupted(tmp_path, monkeypatch):
+    """execute reports a run whose process died leaving a "running" summary as interrupted
+    (verify prints it so), not as an error."""
+    import subprocess
+
+    from verification.verify import unfinished
+
+    spec = RunSpec("homogeneous_compression", "sph", (), "coarse", "coarse")
+    directory = tmp_path / "run"
+    gone = dead_pid()
+
+    def killed(command, **kwargs):
+        fabricated_run(directory, gone)
+        return subprocess.CompletedProcess(command, -9, "", "")
+
+    monkeypatch.setattr(subprocess, "run", killed)
+    summary = runner.execute(spec, str(directory), runner.local_environment())
+    assert summary["status"] == "interrupted" and "exit -9" in summary["reason"]
+    line, = unfinished([spec], {spec: dict(summary, directory=str(directory))})
+    assert line.startswith("interrupted homogeneous_compression/sph/coarse")

@@ -221,7 +221,7 @@ def execute(spec: RunSpec, directory: str, environment: RunEnvironment | None = 
     """
     import subprocess
 
-    from .rundir import atomic_write
+    from .rundir import atomic_write, run_state
 
     environment = environment or local_environment()
     here = probe()
@@ -248,8 +248,10 @@ def execute(spec: RunSpec, directory: str, environment: RunEnvironment | None = 
                        solver=spec.solver, code_version=code_version(spec.solver))
         atomic_write(directory / "summary.json", json.dumps(summary, indent=2) + "\n")
     elif summary is None or done.returncode not in (0, 3):
+        # a process killed mid-run leaves a "running" summary: the next sweep resumes it
+        status = "interrupted" if run_state(summary) == "interrupted" else "error"
         tail = done.stderr.strip().splitlines()[-3:]
-        summary = dict(summary or {}, status="error", solver=spec.solver,
+        summary = dict(summary or {}, status=status, solver=spec.solver,
                        reason=f"exit {done.returncode}: " + " | ".join(tail))
     return summary
 
@@ -281,13 +283,13 @@ def run_all(specs: list[RunSpec], root: Path, scheduler: str | None = None,
             directories[spec] = directories.get(first) or first.directory(root, environment)
             if first is not spec:
                 continue
-            summary = read_summary(directories[spec])
-            if summary and summary.get("status") in FINISHED:
-                results[spec] = summary
+            plan = pending(directories[spec])
+            if isinstance(plan, dict):
+                results[spec] = plan
+                if plan.get("status") == "running":
+                    busy.append(directories[spec])
             else:
-                resume = bool(summary and summary.get("status") == "running" and (
-                    directories[spec] / "checkpoint.npz").exists())
-                todo.append((spec, directories[spec], resume))
+                todo.append((spec, directories[spec], plan))
         if progress:
             print(f"verify: {len(results) - len(busy)} runs cached, {len(todo)} to run",
                   file=sys.stderr)
@@ -304,6 +306,22 @@ def run_all(specs: list[RunSpec], root: Path, scheduler: str | None = None,
     for spec, first in shared.items():
         results[spec] = dict(results[first], directory=str(directories[spec]))
     return results
+
+
+def pending(directory: Path) -> dict | bool:
+    """What a sweep does with a run folder: its summary when the run is finished or is being
+    made by a live process elsewhere (never started twice), else whether to resume it (an
+    interrupted run with a checkpoint) rather than start it afresh."""
+    from .rundir import run_state
+
+    summary = read_summary(directory)
+    state = run_state(summary)
+    if state in FINISHED:
+        return summary
+    if state == "running":
+        return dict(summary, reason=f"being made by pid {summary.get('pid')} on "
+                    f"{summary.get('host')}")
+    return state == "interrupted" and (Path(directory) / "checkpoint.npz").exists()
 
 
 def run_pending(todo, results, environment, client, workers, progress) -> None:

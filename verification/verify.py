@@ -29,15 +29,33 @@ def verify(cases, quick: bool = False, sets=(), scheduler: str | None = None,
         print(f"{key} set: leaves out {', '.join(left)} ([compare] {key} = false; name a case "
               "to run it)")
     results = run_all(specs, root, scheduler=scheduler, workers=workers)
+    for line in unfinished(specs, results):
+        print(line)
     report.write_index(root, index_entries(specs, root, results))
     return write_reports(root, reports)
 
 
+def unfinished(specs, results: dict) -> list[str]:
+    """One line per run this sweep has no result of: interrupted (its process died; the next
+    verify resumes it), still running elsewhere, or ended in an error."""
+    from .rundir import run_state
+
+    lines = []
+    for s in dict.fromkeys(specs):
+        state = run_state(results[s])
+        if state in ("interrupted", "running", "error"):
+            lines.append(f"{state:<11} {s.case}/{s.solver}/{s.label}: "
+                         f"{results[s].get('reason', '')} ({results[s]['directory']})")
+    return lines
+
+
 def index_entries(specs, root: Path, results: dict) -> list[dict]:
-    """What the report reads: each run's case, solver, study and directory."""
+    """What the report reads: each run's case, solver, study, directory and state."""
+    from .rundir import run_state
+
     return [dict(case=s.case, solver=s.solver, label=s.label, study=s.study,
                  sets=list(s.sets), meta=[list(m) for m in s.meta],
-                 directory=results[s]["directory"], status=results[s].get("status"))
+                 directory=results[s]["directory"], status=run_state(results[s]))
             for s in specs]
 
 
