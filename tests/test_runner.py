@@ -302,3 +302,40 @@ def test_a_run_process_killed_mid_run_reads_interrupted(tmp_path, monkeypatch):
     assert summary["status"] == "interrupted" and "exit -9" in summary["reason"]
     line, = unfinished([spec], {spec: dict(summary, directory=str(directory))})
     assert line.startswith("interrupted homogeneous_compression/sph/coarse")
+
+
+def test_a_case_given_by_path_runs_under_the_root(tmp_path, monkeypatch):
+    """`verify /abs/my_block.toml` and `verify cases/my_block.toml` put their runs in
+    ROOT/my_block/, not in a folder named after the path; a shipped case given by its path
+    shares the folder of its name."""
+    import shutil
+
+    from verification.case import find_case_file
+
+    cases = tmp_path / "cases"
+    cases.mkdir()
+    shutil.copy(find_case_file("homogeneous_compression"), cases / "my_block.toml")
+    monkeypatch.chdir(tmp_path)
+    root = tmp_path / "runs"
+    environment = runner.local_environment()
+    folders = set()
+    for case in (str(cases / "my_block.toml"), "cases/my_block.toml"):
+        directory = RunSpec(case, "sph", (), "coarse", "coarse").directory(root, environment)
+        assert directory.parent == root / "my_block" / "sph", case
+        folders.add(directory)
+    assert len(folders) == 1, "the same case file under two names is one run"
+    shipped = str(find_case_file("homogeneous_compression"))
+    assert RunSpec(shipped, "fem").directory(root, environment).parent == (
+        root / "homogeneous_compression" / "fem")
+
+    made = []
+
+    def fake_pending(todo, results, *args):
+        for spec, directory, _ in todo:
+            made.append(directory)
+            results[spec] = dict(status="completed")
+
+    monkeypatch.setattr(runner, "run_pending", fake_pending)
+    monkeypatch.setattr(runner, "local_environment", lambda workers=None: environment)
+    runner.run_all([RunSpec(str(cases / "my_block.toml"), "sph")], "runs", progress=False)
+    assert made and made[0].is_absolute() and made[0].is_relative_to(root / "my_block")

@@ -172,6 +172,12 @@ def remote_environment(client, timeout_s: float = 120.0) -> RunEnvironment:
     return plan_environment(probes, per_host)
 
 
+def case_folder(case: str) -> str:
+    """The run folder of a case under a run root: the file's stem for a case path (so
+    `verify /abs/my_disk.toml` writes under the root), the name for a shipped case."""
+    return Path(case).stem
+
+
 @dataclass(frozen=True)
 class RunSpec:
     """One run: a case, a solver, overrides, and a label saying what it is for."""
@@ -193,7 +199,7 @@ class RunSpec:
         return digest.hexdigest()[:12]
 
     def directory(self, root: Path, environment: RunEnvironment | None = None) -> Path:
-        return (Path(root) / self.case / self.solver
+        return (Path(root) / case_folder(self.case) / self.solver
                 / f"{self.label}-{self.key(environment)}")
 
 
@@ -388,10 +394,10 @@ def expected_cost(spec: RunSpec, root: Path | None = None) -> float:
     ladders)."""
     if root is not None:
         timed = [s.get("wall_time_s") or 0.0
-                 for s in map(read_summary, Path(root, spec.case, spec.solver).glob(
+                 for s in map(read_summary, Path(root, case_folder(spec.case), spec.solver).glob(
                      f"{spec.label}-*")) if s]
         if any(timed):
             return float(max(timed))
     scale = dict(spec.meta).get("scale", 1.0)
-    base = DEFAULT_RUN_WALL_S.get((spec.case, spec.solver), UNKNOWN_CASE_WALL_S)
+    base = DEFAULT_RUN_WALL_S.get((case_folder(spec.case), spec.solver), UNKNOWN_CASE_WALL_S)
     return base * (1.0 / scale) ** (3 if spec.solver == "sph" else 2.5)
