@@ -19,11 +19,17 @@ venv: $(STAMP)
 
 # The full set writes reports/ and then asserts the default-resolution tolerances (pytest -m
 # slow, reusing the cached runs). QUICK=1: the coarse rung of the cases with [compare] quick = true.
+# SCHEDULER=tcp://host:port: the runs go to that dask cluster, ROOT=/shared/path: the run cache
+# (a folder the workers see at the same path; docs/cluster.md).
 # The paper's own setting (disk_compression_paper, ~1 h of SPH) is left out of both: `make paper`.
 # The tests run after the reports even when a check failed; either failing fails the target.
+VERIFY_ARGS = $(if $(QUICK),--quick) $(if $(SCHEDULER),--scheduler $(SCHEDULER)) \
+	$(if $(ROOT),--root $(ROOT))
+SLOW_ENV = $(if $(ROOT),WORKBENCH_RUN_ROOT=$(ROOT)) $(if $(SCHEDULER),WORKBENCH_SCHEDULER=$(SCHEDULER))
 verify: $(STAMP)
-	status=0; $(PY) -m verification verify $(if $(QUICK),--quick,) || status=$$?; \
-	$(if $(QUICK),,$(PY) -m pytest -q -m 'slow and not paper' || status=$$?;) exit $$status
+	status=0; $(PY) -m verification verify $(VERIFY_ARGS) || status=$$?; \
+	$(if $(QUICK),,$(SLOW_ENV) $(PY) -m pytest -q -m 'slow and not paper' || status=$$?;) \
+	exit $$status
 
 paper: $(STAMP)
 	status=0; $(PY) -m verification verify disk_compression_paper || status=$$?; \

@@ -1,9 +1,10 @@
 """The runs `make verify` makes, for the slow tests that assert on them.
 
 A slow test of a shipped case at its default resolution reads the run from the verify run
-cache (`WORKBENCH_RUN_ROOT`, default runs/verify/) when a finished run of the same resolved
-case and the same code is there, and makes (and caches) it otherwise: `make verify` then
-runs each such case once, not once for its report and again for the test.
+cache (`WORKBENCH_RUN_ROOT`, default runs/verify/; `WORKBENCH_SCHEDULER`, the cluster that
+made them, if any) when a finished run of the same resolved case, code and environment is
+there, and makes (and caches) it otherwise: `make verify` then runs each such case once, not
+once for its report and again for the test.
 """
 
 from __future__ import annotations
@@ -26,8 +27,9 @@ def verify_run(case: str, solver: str, rung: str = "default") -> Path:
     root = Path(os.environ.get("WORKBENCH_RUN_ROOT", RUN_ROOT))
     specs = default_specs(case) if rung == "default" else coarse_specs(case)
     spec = next(s for s in specs if s.solver == solver)
-    # the default worker count, as verify's: the FEM's thread share is in the run's key
-    results = run_all([spec], root, progress=False)
+    # verify's cluster and default worker count: the FEM's thread share is in the run's key
+    results = run_all([spec], root, scheduler=os.environ.get("WORKBENCH_SCHEDULER") or None,
+                      progress=False)
     return Path(results[spec]["directory"])
 
 

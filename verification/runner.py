@@ -73,7 +73,11 @@ def probe() -> dict:
                 env={k: os.environ.get(k) for k in USER_THREAD_VARIABLES})
 
 
-class EnvironmentMismatch(RuntimeError):
+class ClusterError(RuntimeError):
+    """The cluster cannot make this sweep's runs (no workers, or not the client's code)."""
+
+
+class EnvironmentMismatch(ClusterError):
     """The workers of a cluster do not run the client's code, or disagree among themselves."""
 
 
@@ -155,7 +159,11 @@ def local_environment(workers: int | None = None) -> RunEnvironment:
 
 def remote_environment(client, timeout_s: float = 120.0) -> RunEnvironment:
     """The environment of a sweep on a cluster: every worker must run the client's code."""
-    client.wait_for_workers(1, timeout=timeout_s)
+    try:
+        client.wait_for_workers(1, timeout=timeout_s)
+    except TimeoutError:
+        raise ClusterError(f"the scheduler at {client.scheduler.address} has had no worker "
+                           f"for {timeout_s:.0f} s") from None
     probes = client.run(probe)
     nthreads = client.nthreads()
     client_code = {s: code_version(s) for s in SOLVER_DIRS}
@@ -268,14 +276,17 @@ def run_all(specs: list[RunSpec], root: Path, scheduler: str | None = None,
     run `directory`).
 
     scheduler: the address of a dask scheduler whose workers make the runs (their code is
-    checked against this one's first: EnvironmentMismatch), else a local cluster of
+    checked against this one's first: ClusterError), else a local cluster of
     `workers`. `root` is made absolute here, so runs land where this process looks for them
     whatever a worker's working directory.
     """
     from dask.distributed import Client
 
     root = Path(root).expanduser().resolve()
-    client = Client(scheduler) if scheduler else None
+    try:
+        client = Client(scheduler, timeout=60) if scheduler else None
+    except OSError as exc:
+        raise ClusterError(f"cannot reach the scheduler at {scheduler}: {exc}") from None
     try:
         environment = remote_environment(client) if client else local_environment(workers)
         results, todo, busy = {}, [], []

@@ -19,7 +19,7 @@ def shipped_cases() -> list[str]:
 def verify(cases, quick: bool = False, sets=(), scheduler: str | None = None,
            root: Path = RUN_ROOT, reports: Path = REPORTS, workers: int | None = None) -> int:
     from . import report
-    from .runner import run_all
+    from .runner import ClusterError, run_all
 
     names = list(cases) or shipped_cases()
     specs = [spec for name in names for spec in specs_for(name, quick, sets, bool(cases))]
@@ -28,7 +28,11 @@ def verify(cases, quick: bool = False, sets=(), scheduler: str | None = None,
         key = "quick" if quick else "full"
         print(f"{key} set: leaves out {', '.join(left)} ([compare] {key} = false; name a case "
               "to run it)")
-    results = run_all(specs, root, scheduler=scheduler, workers=workers)
+    try:
+        results = run_all(specs, root, scheduler=scheduler, workers=workers)
+    except ClusterError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     for line in unfinished(specs, results):
         print(line)
     report.write_index(root, index_entries(specs, root, results))
