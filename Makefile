@@ -1,5 +1,6 @@
 # Two commands on a fresh machine: `make verify` and `make test`.
-# Each builds .venv when it is missing or pyproject.toml changed (stamp file).
+# Each builds .venv when it is missing or pyproject.toml or constraints.txt changed (stamp
+# file), with the exact versions of constraints.txt.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -9,10 +10,10 @@ export NUMBA_CACHE_DIR
 
 .PHONY: verify paper test bench lint venv clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
 	touch $(STAMP)
 
 venv: $(STAMP)
