@@ -5,8 +5,6 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
-export NUMBA_CACHE_DIR
 
 .PHONY: verify paper test bench lint venv clean
 
@@ -46,5 +44,8 @@ bench: $(STAMP)
 lint: $(STAMP)
 	$(PY) -m ruff check sph fem_reference verification tests
 
+# The environment and tool caches only: runs/ (the run cache) and reports/ are results, and
+# numba's cache lives in the user's cache folder (NUMBA_CACHE_DIR where set), shared with every
+# other entry point. .numba_cache is where earlier Makefiles put it.
 clean:
-	rm -rf $(VENV) .numba_cache
+	rm -rf $(VENV) .numba_cache .pytest_cache .ruff_cache *.egg-info
