@@ -192,8 +192,8 @@ def test_workers_that_disagree_are_refused():
 
 def test_the_sweep_starts_with_its_longest_runs(tmp_path):
     """Longest expected first: in the full sweep of the shipped cases, from an empty run root,
-    the forging's default FEM run (930 s measured; it ended a sweep alone when its guess was
-    the disk's) comes first and its 1.5x-coarser rung before the disk's default FEM run. A run
+    the forging's default FEM run (the longest; it ended a sweep alone when its guess was the
+    disk's) comes first and its 1.5x-coarser rung before the disk's default FEM run. A run
     already timed under the root (any code version) is expected to take that time."""
     import json
 

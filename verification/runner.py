@@ -384,11 +384,9 @@ def run_pending(todo, results, environment, client, workers, progress) -> None:
             cluster.close()
 
 
-# Wall time (s) of each shipped case's default run, one thread beside another run on the
-# 2-core machine (make verify from empty caches at da220ce): what orders a sweep before any
-# run of it has been timed here. With the guess by resolution alone (at 5bfcf27) the forging's
-# 930 s FEM run started 422 s into the sweep and finished alone, 1353 s in, where the runs'
-# total was 2527 s; at da220ce, ordered by this table, the sweep took 938 s for 1834 s of runs.
+# Wall time (s) of each shipped case's default run, one thread beside another run on two
+# cores: it orders a sweep before any of its runs has been timed under the run root, so the
+# longest (the forging's FEM) starts first instead of ending the sweep alone.
 DEFAULT_RUN_WALL_S = {
     ("die_forging", "fem"): 614.0, ("die_forging", "sph"): 163.0,
     ("disk_compression", "fem"): 103.0, ("disk_compression", "sph"): 85.0,
