@@ -131,10 +131,12 @@ def plan_environment(probes: dict, threads_per_host: dict) -> RunEnvironment:
     (first, reference), *others = probes.items()
     for name, other in others:
         for part in ("code", "versions", "env"):
-            if other[part] != reference[part]:
+            differ = {k: (v, other[part].get(k)) for k, v in reference[part].items()
+                      if other[part].get(k) != v}
+            if differ:
                 raise EnvironmentMismatch(
-                    f"workers {first} and {name} differ in {part}: {reference[part]} "
-                    f"against {other[part]}")
+                    f"workers {first} and {name} differ in {part}: " + ", ".join(
+                        f"{k} {a} against {b}" for k, (a, b) in differ.items()))
     numba_threads = min(p["numba_threads"] for p in probes.values())
     env = reference["env"]
     if env.get("FEM_NUM_THREADS"):
