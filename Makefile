@@ -1,29 +1,34 @@
 # Two commands on a fresh machine: `make verify` and `make test`.
-# Each builds .venv when it is missing or pyproject.toml changed (stamp file).
+# Each builds .venv when it is missing or pyproject.toml or constraints.txt changed (stamp
+# file), with the exact versions of constraints.txt.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
-export NUMBA_CACHE_DIR
 
 .PHONY: verify paper test bench lint venv clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
 	touch $(STAMP)
 
 venv: $(STAMP)
 
 # The full set writes reports/ and then asserts the default-resolution tolerances (pytest -m
 # slow, reusing the cached runs). QUICK=1: the coarse rung of the cases with [compare] quick = true.
+# SCHEDULER=tcp://host:port: the runs go to that dask cluster, ROOT=/shared/path: the run cache
+# (a folder the workers see at the same path; docs/cluster.md).
 # The paper's own setting (disk_compression_paper, ~1 h of SPH) is left out of both: `make paper`.
 # The tests run after the reports even when a check failed; either failing fails the target.
+VERIFY_ARGS = $(if $(QUICK),--quick) $(if $(SCHEDULER),--scheduler $(SCHEDULER)) \
+	$(if $(ROOT),--root $(ROOT))
+SLOW_ENV = $(if $(ROOT),WORKBENCH_RUN_ROOT=$(ROOT)) $(if $(SCHEDULER),WORKBENCH_SCHEDULER=$(SCHEDULER))
 verify: $(STAMP)
-	status=0; $(PY) -m verification verify $(if $(QUICK),--quick,) || status=$$?; \
-	$(if $(QUICK),,$(PY) -m pytest -q -m 'slow and not paper' || status=$$?;) exit $$status
+	status=0; $(PY) -m verification verify $(VERIFY_ARGS) || status=$$?; \
+	$(if $(QUICK),,$(SLOW_ENV) $(PY) -m pytest -q -m 'slow and not paper' || status=$$?;) \
+	exit $$status
 
 paper: $(STAMP)
 	status=0; $(PY) -m verification verify disk_compression_paper || status=$$?; \
@@ -39,5 +44,8 @@ bench: $(STAMP)
 lint: $(STAMP)
 	$(PY) -m ruff check sph fem_reference verification tests
 
+# The environment and tool caches only: runs/ (the run cache) and reports/ are results, and
+# numba's cache lives in the user's cache folder (NUMBA_CACHE_DIR where set), shared with every
+# other entry point. .numba_cache is where earlier Makefiles put it.
 clean:
-	rm -rf $(VENV) .numba_cache
+	rm -rf $(VENV) .numba_cache .pytest_cache .ruff_cache *.egg-info

@@ -1,5 +1,7 @@
 """The sweep runner: identical runs are made once, finished runs are never made again."""
 
+import pytest
+
 from verification import runner
 from verification.runner import RunSpec
 
@@ -7,8 +9,8 @@ from verification.runner import RunSpec
 def test_specs_that_resolve_to_the_same_case_run_once(tmp_path, monkeypatch):
     made = []
 
-    def fake_pending(todo, results, scheduler, workers, progress):
-        for spec, directory in todo:
+    def fake_pending(todo, results, environment, client, workers, progress):
+        for spec, directory, _ in todo:
             made.append(directory)
             results[spec] = dict(status="completed")
 
@@ -101,8 +103,9 @@ def test_full_set_leaves_out_the_cases_that_say_so():
 
 
 def test_runs_sharing_the_machine_get_their_share_of_fem_threads(tmp_path, monkeypatch):
-    """execute hands FEM_NUM_THREADS to the run's process, unless the user's environment
-    already sets it."""
+    """A local sweep of n workers gives each FEM run the cores divided by n, unless the user's
+    environment sets FEM_NUM_THREADS; execute puts the sweep's thread settings into the run's
+    process environment, whatever the worker's own say."""
     import subprocess
 
     seen = []
@@ -112,18 +115,85 @@ def test_runs_sharing_the_machine_get_their_share_of_fem_threads(tmp_path, monke
         return subprocess.CompletedProcess(command, 0, "", "")
 
     monkeypatch.setattr(subprocess, "run", fake_run)
+    monkeypatch.setattr(runner, "usable_cores", lambda: 4)
     spec = RunSpec("homogeneous_compression", "fem", (), "coarse", "coarse")
     monkeypatch.delenv("FEM_NUM_THREADS", raising=False)
-    runner.execute(spec, str(tmp_path / "a"), 1)
+    shared = runner.local_environment(workers=4)
+    alone = runner.local_environment(workers=1)
     monkeypatch.setenv("FEM_NUM_THREADS", "2")
-    runner.execute(spec, str(tmp_path / "b"), 1)
-    assert seen == ["1", "2"]
+    user = runner.local_environment(workers=4)
+    for name, environment in (("a", shared), ("b", alone), ("c", user)):
+        runner.execute(spec, str(tmp_path / name), environment)
+    numba_threads = dict(shared.threads)["NUMBA_NUM_THREADS"]
+    assert seen == ["1", str(min(4, numba_threads)), str(min(2, numba_threads))]
+
+
+def environment_with(monkeypatch, **versions):
+    real = runner.package_versions()
+    monkeypatch.setattr(runner, "package_versions", lambda: dict(real, **versions))
+    return runner.local_environment(workers=1)
+
+
+def test_the_cache_key_follows_package_versions(tmp_path, monkeypatch):
+    """A run made with other numpy, gmsh or pypardiso (or one that was missing) is not reused:
+    the run folder's key changes with each version."""
+    spec = RunSpec("homogeneous_compression", "fem", (), "coarse", "coarse")
+    base = spec.directory(tmp_path, environment_with(monkeypatch))
+    assert spec.directory(tmp_path, environment_with(monkeypatch)) == base
+    seen = {base}
+    for package, version in (("numpy", "0.0.1"), ("gmsh", "0.0.1"), ("pypardiso", None),
+                             ("scikit-fem", "0.0.1"), ("numba", "0.0.1")):
+        other = spec.directory(tmp_path, environment_with(monkeypatch, **{package: version}))
+        assert other.parent == base.parent and other not in seen, package
+        seen.add(other)
+
+
+def test_the_cache_key_follows_the_thread_counts(tmp_path, monkeypatch):
+    """FEM_NUM_THREADS (as execute will set it) and numba's thread count are in the key of the
+    runs whose numbers depend on them: an FEM run's key changes with both, an SPH run's with
+    numba's only."""
+    fem = RunSpec("homogeneous_compression", "fem", (), "coarse", "coarse")
+    sph = RunSpec("homogeneous_compression", "sph", (), "coarse", "coarse")
+    here = runner.probe()
+    monkeypatch.delenv("FEM_NUM_THREADS", raising=False)
+
+    def planned(numba_threads=4, cores=4, per_host=1, env=()):
+        found = dict(here, numba_threads=numba_threads, cores=cores,
+                     env={**here["env"], "FEM_NUM_THREADS": None, **dict(env)})
+        return runner.plan_environment({"w": found}, {here["host"]: per_host})
+
+    base = planned()
+    assert dict(base.threads)["FEM_NUM_THREADS"] == 4
+    for other in (planned(per_host=2), planned(env={"FEM_NUM_THREADS": "1"}),
+                  planned(numba_threads=2)):
+        assert fem.key(other) != fem.key(base)
+    assert sph.key(planned(per_host=2)) == sph.key(base)
+    assert sph.key(planned(numba_threads=2)) != sph.key(base)
+
+
+def test_workers_that_disagree_are_refused():
+    """One sweep, one environment: workers with other package versions or thread settings
+    raise, naming both workers; a run on a worker with other code than the client's is not
+    started."""
+    here = runner.probe()
+    other = dict(here, versions=dict(here["versions"], numpy="0.0.1"))
+    with pytest.raises(runner.EnvironmentMismatch, match="workers a and b differ in versions"):
+        runner.plan_environment({"a": here, "b": other}, {here["host"]: 2})
+    environment = runner.plan_environment({"a": here}, {here["host"]: 1})
+    moved = dict(here, code=dict(here["code"], sph="0123456789abcdef"))
+    assert "0123456789abcdef" in environment.mismatch(moved, "sph")
+    assert environment.mismatch(moved, "fem") == ""
+    spec = RunSpec("homogeneous_compression", "sph", (), "coarse", "coarse")
+    bad = runner.RunEnvironment(tuple(sorted(dict(environment.code, sph="x").items())),
+                                environment.versions, environment.threads)
+    summary = runner.execute(spec, "/nonexistent/run", bad)
+    assert summary["status"] == "error" and "code version" in summary["reason"]
 
 
 def test_the_sweep_starts_with_its_longest_runs(tmp_path):
     """Longest expected first: in the full sweep of the shipped cases, from an empty run root,
-    the forging's default FEM run (930 s measured; it ended a sweep alone when its guess was
-    the disk's) comes first and its 1.5x-coarser rung before the disk's default FEM run. A run
+    the forging's default FEM run (the longest; it ended a sweep alone when its guess was the
+    disk's) comes first and its 1.5x-coarser rung before the disk's default FEM run. A run
     already timed under the root (any code version) is expected to take that time."""
     import json
 
@@ -143,3 +213,129 @@ def test_the_sweep_starts_with_its_longest_runs(tmp_path):
     timed.mkdir(parents=True)
     (timed / "summary.json").write_text(json.dumps(dict(status="completed", wall_time_s=5000.0)))
     assert runner.expected_cost(disk, tmp_path) == 5000.0
+
+
+def dead_pid() -> int:
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)
+    return int(done.stdout)
+
+
+def fabricated_run(directory, pid, host=None, heartbeat=None, checkpoint=False):
+    """A run folder as a killed run leaves it: summary.json says "running"."""
+    import json
+    import socket
+    import time
+
+    directory.mkdir(parents=True)
+    (directory / "summary.json").write_text(json.dumps(dict(
+        status="running", reason="", solver="sph", pid=pid, host=host or socket.gethostname(),
+        heartbeat=time.time() if heartbeat is None else heartbeat)))
+    if checkpoint:
+        (directory / "checkpoint.npz").write_bytes(b"")
+
+
+def test_an_interrupted_run_is_resumed_or_rerun_and_a_live_one_left_alone(tmp_path,
+                                                                           monkeypatch):
+    """A "running" summary whose owner is gone is interrupted: resumed when it has a
+    checkpoint, else made again. One whose owner lives (here, or on another host with a fresh
+    heartbeat) is not started a second time, and verify lists it."""
+    import os
+    import time
+
+    from verification.verify import index_entries, unfinished
+
+    started = {}
+
+    def fake_pending(todo, results, environment, client, workers, progress):
+        for spec, _, resume in todo:
+            started[spec.label] = resume
+            results[spec] = dict(status="completed")
+
+    monkeypatch.setattr(runner, "run_pending", fake_pending)
+    environment = runner.local_environment()
+    monkeypatch.setattr(runner, "local_environment", lambda workers=None: environment)
+    specs = {label: RunSpec("homogeneous_compression", "sph", (f"sph.cfl={cfl}",), label)
+             for label, cfl in (("killed_with_checkpoint", 0.1), ("killed", 0.11),
+                                ("alive_here", 0.12), ("alive_elsewhere", 0.13),
+                                ("silent_elsewhere", 0.14))}
+    folder = {label: spec.directory(tmp_path, environment) for label, spec in specs.items()}
+    fabricated_run(folder["killed_with_checkpoint"], dead_pid(), checkpoint=True)
+    fabricated_run(folder["killed"], dead_pid())
+    fabricated_run(folder["alive_here"], os.getpid(), checkpoint=True)
+    fabricated_run(folder["alive_elsewhere"], 1, host="elsewhere.invalid")
+    fabricated_run(folder["silent_elsewhere"], 1, host="elsewhere.invalid",
+                   heartbeat=time.time() - 2 * 3600)
+    results = runner.run_all(list(specs.values()), tmp_path, progress=False)
+    assert started == {"killed_with_checkpoint": True, "killed": False,
+                       "silent_elsewhere": False}
+    for label in ("alive_here", "alive_elsewhere"):
+        assert results[specs[label]]["status"] == "running"
+        assert "being made by pid" in results[specs[label]]["reason"]
+    lines = unfinished(list(specs.values()), results)
+    assert sorted(line.split()[0] for line in lines) == ["running", "running"]
+    states = {e["label"]: e["status"] for e in index_entries(list(specs.values()), tmp_path,
+                                                             results)}
+    assert states["alive_here"] == "running" and states["killed"] == "completed"
+
+
+def test_a_run_process_killed_mid_run_reads_interrupted(tmp_path, monkeypatch):
+    """execute reports a run whose process died leaving a "running" summary as interrupted
+    (verify prints it so), not as an error."""
+    import subprocess
+
+    from verification.verify import unfinished
+
+    spec = RunSpec("homogeneous_compression", "sph", (), "coarse", "coarse")
+    directory = tmp_path / "run"
+    gone = dead_pid()
+
+    def killed(command, **kwargs):
+        fabricated_run(directory, gone)
+        return subprocess.CompletedProcess(command, -9, "", "")
+
+    monkeypatch.setattr(subprocess, "run", killed)
+    summary = runner.execute(spec, str(directory), runner.local_environment())
+    assert summary["status"] == "interrupted" and "exit -9" in summary["reason"]
+    line, = unfinished([spec], {spec: dict(summary, directory=str(directory))})
+    assert line.startswith("interrupted homogeneous_compression/sph/coarse")
+
+
+def test_a_case_given_by_path_runs_under_the_root(tmp_path, monkeypatch):
+    """`verify /abs/my_block.toml` and `verify cases/my_block.toml` put their runs in
+    ROOT/my_block/, not in a folder named after the path; a shipped case given by its path
+    shares the folder of its name."""
+    import shutil
+
+    from verification.case import find_case_file
+
+    cases = tmp_path / "cases"
+    cases.mkdir()
+    shutil.copy(find_case_file("homogeneous_compression"), cases / "my_block.toml")
+    monkeypatch.chdir(tmp_path)
+    root = tmp_path / "runs"
+    environment = runner.local_environment()
+    folders = set()
+    for case in (str(cases / "my_block.toml"), "cases/my_block.toml"):
+        directory = RunSpec(case, "sph", (), "coarse", "coarse").directory(root, environment)
+        assert directory.parent == root / "my_block" / "sph", case
+        folders.add(directory)
+    assert len(folders) == 1, "the same case file under two names is one run"
+    shipped = str(find_case_file("homogeneous_compression"))
+    assert RunSpec(shipped, "fem").directory(root, environment).parent == (
+        root / "homogeneous_compression" / "fem")
+
+    made = []
+
+    def fake_pending(todo, results, *args):
+        for spec, directory, _ in todo:
+            made.append(directory)
+            results[spec] = dict(status="completed")
+
+    monkeypatch.setattr(runner, "run_pending", fake_pending)
+    monkeypatch.setattr(runner, "local_environment", lambda workers=None: environment)
+    runner.run_all([RunSpec(str(cases / "my_block.toml"), "sph")], "runs", progress=False)
+    assert made and made[0].is_absolute() and made[0].is_relative_to(root / "my_block")
