@@ -1,5 +1,5 @@
 """What each piece of the SPH method changes: an ablation table for the disk and homogeneous
-cases (SPH paper-method issue, item 5).
+cases.
 
     python -m verification.ablation [--spacing-factor 2] [--fem disk_compression=RUN_DIR]
                                     [--out reports/ablation]

@@ -18,7 +18,7 @@ def resolution_sets(case: Case, solver: str, factor: float) -> tuple:
 
 
 def reference_sets(case: Case, solver: str) -> tuple:
-    """The FEM reference models rigid dies only (its issue's scope): a case whose dies are
+    """The FEM reference models rigid dies only (its scope): a case whose dies are
     elastic particle bodies in SPH is compared against the FEM with the same dies rigid, and
     the report says so."""
     if solver != "fem":
