@@ -13,6 +13,7 @@ import tomli_w
 
 from verification.case import CASES_DIR, load_case
 from verification.cli import main
+from verification.schema import CaseError
 
 DISK = tomllib.loads((CASES_DIR / "disk_compression.toml").read_text())
 F = "disk.toml"
@@ -147,3 +148,15 @@ def test_full_disk_fails_at_start(tmp_path, capsys, monkeypatch):
     assert err == (f"error: {out}: --out: only 1.0 MiB free on this disk; a run needs at least "
                    "64 MiB")
     assert not out.exists()
+
+
+def test_a_name_with_a_newline_is_refused_on_one_line(tmp_path):
+    """A die named "\\n" appears in the key path of its own error: escaped, still one line."""
+    raw = tomllib.loads((CASES_DIR / "die_forging.toml").read_text())
+    raw["dies"][0]["name"] = "\n"
+    path = tmp_path / "edited.toml"
+    path.write_text(tomli_w.dumps(raw))
+    with pytest.raises(CaseError) as caught:
+        load_case(str(path))
+    message = str(caught.value)
+    assert "\n" not in message and message.startswith("edited.toml: dies.\\n.name")

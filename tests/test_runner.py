@@ -339,3 +339,17 @@ def test_a_case_given_by_path_runs_under_the_root(tmp_path, monkeypatch):
     monkeypatch.setattr(runner, "local_environment", lambda workers=None: environment)
     runner.run_all([RunSpec(str(cases / "my_block.toml"), "sph")], "runs", progress=False)
     assert made and made[0].is_absolute() and made[0].is_relative_to(root / "my_block")
+
+
+def test_a_refused_run_folder_is_left_alone_and_not_cached(tmp_path):
+    """A cache folder holding a file no run wrote is refused by `run --out`: the sweep reports
+    an error (run again next time), writes no summary there and keeps the file."""
+    spec = RunSpec("homogeneous_compression", "fem", (), "coarse", "coarse")
+    directory = tmp_path / "run"
+    directory.mkdir()
+    (directory / "notes.txt").write_text("mine")
+    summary = runner.execute(spec, str(directory), runner.local_environment())
+    assert summary["status"] == "error" and "--force" in summary["reason"]
+    assert summary["status"] not in runner.FINISHED
+    assert sorted(p.name for p in directory.iterdir()) == ["notes.txt"]
+    assert (directory / "notes.txt").read_text() == "mine"

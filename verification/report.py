@@ -119,6 +119,12 @@ def check_versions(entries, allow_stale: bool) -> None:
 # --------------------------------------------------------------------------- building
 
 
+def report_folder(case: str) -> str:
+    """A case's report folder under reports/: the case file's stem for a case given by path,
+    the name of a shipped case (the run folders under the run root are named the same way)."""
+    return Path(case).stem
+
+
 def build(root: Path, reports: Path, allow_stale: bool = False,
           entries: list[dict] | None = None) -> list[Check]:
     """Write the reports for the runs listed in `root`'s index (or in `entries`)."""
@@ -129,7 +135,7 @@ def build(root: Path, reports: Path, allow_stale: bool = False,
     all_checks = []
     case_reports = []
     for case in cases:
-        out = reports / case
+        out = reports / report_folder(case)
         out.mkdir(parents=True, exist_ok=True)
         report = CaseReport(case)
         for study in ("default", "coarse"):
@@ -644,7 +650,8 @@ def write_summary_html(reports_list, reports: Path) -> None:
 
     checks = [c for r in reports_list for c in r.checks]
     failed = [c for c in checks if not c.passed]
-    links = " ".join(f'<a href="{r.name}/index.html">{r.name}</a>' for r in reports_list)
+    links = " ".join(f'<a href="{report_folder(r.name)}/index.html">{r.name}</a>'
+                     for r in reports_list)
     body = (f"<h1>SPH / FEM verification</h1><p>{len(checks) - len(failed)} of {len(checks)} "
             f"checks pass. Cases: {links}</p>{checks_html(checks)}"
             + environment_html([run for r in reports_list for run in r.environment]))

@@ -258,7 +258,12 @@ def execute(spec: RunSpec, directory: str, environment: RunEnvironment | None = 
     done = subprocess.run(command, capture_output=True, text=True, cwd=directory.parent,
                           env=env)
     summary = read_summary(directory)
-    if done.returncode == 2:
+    if done.returncode == 2 and ": --out: " in done.stderr:
+        # the folder was refused (a file the run did not write, or a live writer): nothing
+        # of it is touched and the run is not cached as final
+        summary = dict(status="error", solver=spec.solver,
+                       reason=done.stderr.strip().removeprefix("error: "))
+    elif done.returncode == 2:
         directory.mkdir(parents=True, exist_ok=True)
         summary = dict(status="refused", reason=done.stderr.strip().removeprefix("error: "),
                        solver=spec.solver, code_version=code_version(spec.solver))

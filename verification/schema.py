@@ -30,7 +30,13 @@ class CaseError(Exception):
         where = f"{source}: {key}" if key else f"{source}"
         if show_value and value is not None:
             where += f" = {format_value(value)}"
-        super().__init__(f"{where}: {message}")
+        super().__init__(one_line(f"{where}: {message}"))
+
+
+def one_line(text: str) -> str:
+    """`text` with its control characters escaped: a key path holds user strings (a die's
+    name), and the error must stay one line."""
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode() for c in text)
 
 
 def format_value(value: Any) -> str:
