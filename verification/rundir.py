@@ -205,9 +205,10 @@ def writing_now(summary: dict) -> bool:
             and owner_alive(summary) is True and time.time() - heartbeat < HEARTBEAT_STALE_S)
 
 
-def package_versions() -> dict[str, str | None]:
+def package_versions(names=PACKAGES) -> dict[str, str | None]:
+    """Python's version and each named package's as installed here (None when missing)."""
     versions = {"python": platform.python_version()}
-    for name in PACKAGES:
+    for name in names:
         try:
             versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:

@@ -11,13 +11,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import platform
 import socket
 import sys
 import time
 from dataclasses import dataclass, field
-from importlib import metadata
 from pathlib import Path
+
+from . import rundir
 
 ROOT = Path(__file__).resolve().parent.parent
 HARNESS_FILES = ["case.py", "geometry.py", "schema.py", "rundir.py", "harness.py"]
@@ -45,13 +45,7 @@ def code_version(solver: str) -> str:
 
 def package_versions() -> dict:
     """Python's and each KEY_PACKAGES version as installed here (None when missing)."""
-    versions = {"python": platform.python_version()}
-    for name in KEY_PACKAGES:
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            versions[name] = None
-    return versions
+    return rundir.package_versions(KEY_PACKAGES)
 
 
 def usable_cores() -> int:
