@@ -17,6 +17,8 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit
 
+from .quadrature import edge_shape, gauss3
+
 # Largest kink (angle between adjacent segment normals) of a die polyline that the contact
 # normal is blended across: a sampled arc (chord angles of a few degrees) is smoothed, a
 # designed corner is not.
@@ -45,9 +47,8 @@ def _segments(surface, side):
 def _nearest_segments(x, p0, t, length2, segment, along, offset, dist2):
     """For each point x[i] the nearest segment j of a polyline (segment j: p0[j] + s t[j],
     0 <= s <= 1): j, s, the offset x - (p0 + s t) and its squared length. The first of equal
-    distances (numpy's argmin: the first NaN, if any); the same operations in the same order
-    as the array expression it replaces, so the same bits. Per point, not a points x segments
-    array: the forging's sampled fillets made that 31 % of its FEM run.
+    distances (numpy's argmin: the first NaN, if any). Per point, not a points x segments
+    array: a sampled fillet has many segments, and that array would be most of the work.
 
     Parameters
     ----------
@@ -81,9 +82,8 @@ def _nearest_segments(x, p0, t, length2, segment, along, offset, dist2):
 def _die_gaps(x, surface, t, length, nrm, vertex_normal, blend, sign, k, best, gap, normal,
               tangent, which):
     """RigidContact.gaps for die k (its surface polyline translated to `surface`): the points x
-    whose nearest die so far is k take its gap, blended normal and tangent. The same
-    operations in the same order as the array expressions this replaced (2 dies x ~25 small
-    numpy operations per call: 0.41 ms of a 1 mm disk evaluation's contact, which took 0.7 ms).
+    whose nearest die so far is k take its gap, blended normal and tangent (one compiled
+    pass instead of a few dozen small array operations per die and call).
 
     Parameters
     ----------
@@ -127,11 +127,9 @@ def _die_gaps(x, surface, t, length, nrm, vertex_normal, blend, sign, k, best, g
 
 class RigidContact:
     def __init__(self, edges, X, dies, friction, k_normal, friction_ratio, size):
-        from .model import _edge_shape, _gauss3
-
         self.edges = np.asarray(edges)  # (B, 3) node ids (end, middle, end)
-        xi, wq = _gauss3()
-        self.N, dN = _edge_shape(xi)  # (3 points, 3 nodes)
+        xi, wq = gauss3()
+        self.N, dN = edge_shape(xi)  # (3 points, 3 nodes)
         jac = np.hypot(*np.einsum("qa,bak->kbq", dN, X[self.edges]))
         self.weights = (jac * wq[None]).ravel()  # (B * 3,) reference length of each point
         # the mesh node nearest each contact point (Gauss points 0, 1, 2 of an edge lie
@@ -155,10 +153,10 @@ class RigidContact:
 
         The normal is the nearest segment's, blended towards the vertex normal (the mean of the
         two segment normals) within half the shorter adjacent segment of each vertex whose kink
-        is under SMOOTH_KINK_DEG: a sampled fillet then has a continuous normal, where the
-        segment normal jumped by the chord angle (2 degrees on the forging's 2 mm fillets) each
-        time a contact point's nearest segment changed, and Newton cycled at relative
-        residuals of 1e-5 - 1e-3. Sharp corners keep their jump; a straight die is unchanged."""
+        is under SMOOTH_KINK_DEG: a sampled fillet then has a continuous normal (the segment
+        normal jumps by the chord angle whenever a contact point's nearest segment changes,
+        and Newton cycles between the two). Sharp corners keep their jump; a straight die is
+        unchanged."""
         n = len(x)
         best = np.full(n, np.inf)
         gap = np.full(n, np.inf)

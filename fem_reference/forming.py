@@ -93,12 +93,9 @@ def marker_map(model: Model, markers: np.ndarray):
 
 
 # (gmsh algorithm, re-equilibration stages, element size factor) tried in turn at a
-# remesh: another mesh of the same outline when the first one's re-equilibration fails
-# (the forging at 2 mm, 56 %: the frontal-Delaunay mesh's did, relative residual 0.03),
-# then finer ones (for this remesh only; the next remesh goes back to the case's size). The
-# half-size mesh: the 1 mm forging at 60.4 % (4e64cc3) failed on the first three (relative
-# residual 1.3e-4 on the 0.75 x mesh) and, resumed from its checkpoint with this fourth,
-# re-equilibrated on 20 856 elements and reached 70 % (32 remeshes)
+# remesh: another mesh of the same outline when the first one's re-equilibration fails (a
+# different mesh resolves the contact zone differently), then finer ones, for this remesh
+# only (the next remesh goes back to the case's size).
 REMESH_ATTEMPTS = ((6, 8, 1.0), (5, 32, 1.0), (6, 32, 0.75), (5, 64, 0.5))
 
 
@@ -136,7 +133,7 @@ def die_work(f0, f1, d0, d1, exponent=None) -> float:
     The trapezoidal rule is exact for a linear force only; a force rising like s^p from first
     contact (p ~ 0.5 for a disk pressed flat, p ~ 0.2 for a Swift-hardening block just past
     yield) makes it low by 0.5 - 1 / (1 + p) of the increment's work, whatever the increment.
-    From s0 = 0 the exponent must be given (measured by the caller); without it, and when
+    From s0 = 0 the exponent must be given (the caller estimates it); without it, and when
     the forces change sign, the trapezoidal rule."""
     step = np.asarray(d1, float) - np.asarray(d0, float)
     length = float(np.hypot(*step))
@@ -168,9 +165,7 @@ def remesh_size(problem: dict, die_disp: dict):
 # An element's smallest angle triggers a remesh only once it has also lost this share of the
 # angle it had when its mesh was made: where the outline itself has a sharp corner (a fold
 # pressed against a die), every fresh mesh has a small angle there, and a remesh on the
-# absolute threshold alone came back after every increment (the 1 mm forging at 57 %: 9
-# remeshes in 6e-4 of reduction, each new mesh at 9.4 deg < 10, until a re-equilibration
-# failed on all three meshes).
+# absolute threshold alone would come back after every increment.
 ANGLE_LOSS = 0.2
 
 
@@ -453,9 +448,8 @@ def run(problem: dict, writer) -> dict:
             try:
                 u, out, hist, it = re_equilibrate(new, loads, stages, len(remesh_log) + 1)
                 # a remesh must hand on a mesh that can go on: a re-equilibration that
-                # folds an element past the hard limits failed (the forging at 51 %: a fresh
-                # mesh came out of it at a Jacobian ratio of ~3e-8, eqps 3.8 -> 12.7). Past
-                # the remesh triggers only, the next increment remeshes again.
+                # folds an element past the hard limits failed. Past the remesh triggers
+                # only, the next increment remeshes again.
                 j_new = float(jacobian_ratio(new, u).min())
                 angle_new = float(new.quality(u).min())
                 if j_new < p["min_jacobian_ratio"] or angle_new < p["min_angle"]:
@@ -493,8 +487,8 @@ def run(problem: dict, writer) -> dict:
             # force the next increment's work starts from
             acc["die_force"][k] = info["die_force"][k].copy()
         # the force history before the remesh: a quadratic fit over its last 10 % of
-        # reduction (single rows scatter by ~1 % on coarse meshes, a two-row slope more;
-        # the disk's force curve is convex, which a straight line misses by ~1 %)
+        # reduction (single rows scatter on coarse meshes, and a convex force curve is
+        # missed by a straight line)
         recent = [w for w in writer.rows if w["reduction"] >= r - 0.1]
         degree = min(2, len(recent) - 1)
         fit = (np.polyfit([w["reduction"] for w in recent], [w["force"] for w in recent],
@@ -524,8 +518,8 @@ def run(problem: dict, writer) -> dict:
         acc["last_remesh_increment"] = stats.increments
         if controller.get("last_du") is not None:
             # the last increment's displacement field, moved to the new nodes: the next
-            # increment's predictor (without it Newton from the bare committed state can take
-            # 15-20 iterations on penalty contact, or fail)
+            # increment's predictor (without it Newton from the bare committed state on
+            # penalty contact is slow, or fails)
             nodes, _ = remesh.probes(old.positions(), old.enodes, old.mesh.t.T, model.X,
                                      old.boundary_edges)
             controller["last_du"] = (nodes @ controller["last_du"].reshape(-1, 2)).ravel()

@@ -6,15 +6,12 @@ Two back ends behind one small interface (`factor(A)`, then `solve(b)`):
   in that order with diagonal pivoting on every call;
 - MKL PARDISO through pypardiso (x86-64, where the `mkl` wheel exists): the analysis (METIS
   ordering, symbolic factorisation) is done once for the pattern, each Newton iteration pays
-  the numeric factorisation only. On the 1 mm disk's tangent (12 072 unknowns) that costs
-  ~24 ms against SuperLU's ~50 ms, the same solution to ~1e-10 (benchmarks/bench_fem.py).
+  the numeric factorisation only, about half SuperLU's time (benchmarks/bench_fem.py).
 
-With PARDISO's default settings (weighted matching and scaling on, two refinement steps) the
-disk's tangents came out wrong: the first tangent of the 3 mm disk solved to a residual of
-1.05 |b|, and the 2 mm disk to 50 % took 3644 Newton iterations instead of 754. Matching
-and scaling are off here; pivots below 1e-13 |A| are perturbed, and up to REFINEMENT_STEPS
-of iterative refinement (where the residual asks for it) restore the accuracy (residuals ~1e-13 |b|,
-tests/test_fem_linear.py).
+PARDISO's default weighted matching and scaling solve the contact tangents here wrongly (a
+residual of the order of |b|), so both are off; pivots below 1e-13 |A| are perturbed, and up
+to REFINEMENT_STEPS of iterative refinement (where the residual asks for it) restore the
+accuracy (tests/test_fem_linear.py).
 """
 
 from __future__ import annotations
@@ -26,12 +23,11 @@ import os
 import numpy as np
 
 # Iterative refinement is done here, not by PARDISO, and only where the first solution's
-# relative residual |A x - b| / |b| is above REFINE_ABOVE: PARDISO's own (iparm 8 = 4) took 3
-# or 4 steps on every solve of the 1 mm disk's tangent, 5.5-7.7 ms of solve phase against
-# 0.8-2.1 ms without, where the unrefined residual was already 1.1e-14 - 1.9e-14 (against
-# 1.7e-16). With no refinement at all (or 1 step) the re-equilibration after a remesh of
-# test_fem_remesh's small-angle compression failed. With iparm 8 = 0 PARDISO still refines
-# (2 steps) when it perturbed a pivot.
+# relative residual |A x - b| / |b| is above REFINE_ABOVE: PARDISO's own (iparm 8 = 4) refines
+# every solve, also those already accurate to round-off, at several times the solve's cost.
+# Some refinement is needed: a perturbed pivot leaves the re-equilibration after a remesh
+# without convergence. With iparm 8 = 0 PARDISO still refines (2 steps) when it perturbed a
+# pivot.
 REFINEMENT_STEPS = 4
 REFINE_ABOVE = 1e-12
 
@@ -77,16 +73,12 @@ class PardisoLU:
                              (13, 0)):  # no weighted matching (the module docstring says why)
             solver.set_iparm(iparm, value)
         if "MKL_NUM_THREADS" not in os.environ:
-            # the model's thread count (model.choose_threads; 1 where make verify runs two
-            # solver processes on the 2 cores: MKL's idle threads spin, and the 2 mm disk to
-            # 50 % beside another run took 32.3 s of CPU with 2 threads, 17.5 s with one).
-            # The factors' round-off depends on it (1.5e-13 of a 1 mm disk solution between
-            # 1 and 2 threads), and on two threads it is not even repeatable: two
-            # factorisations of one 12 100-unknown matrix differed in the last bits. One
-            # thread repeats them exactly: FEM_NUM_THREADS=1 for runs equal to the last bit.
-            # (PARDISO's two-level factorisation, iparm 24 = 10, repeated them on two threads
-            # too and was ~5 % faster, but its solve phase crashed once numba's OpenMP
-            # (libgomp) pool had started.)
+            # the model's thread count (model.choose_threads): MKL's idle threads spin, which
+            # costs CPU where two solver processes share the cores. The factors' round-off
+            # depends on the count, and on several threads it is not repeatable; one thread
+            # repeats it exactly: FEM_NUM_THREADS=1 for runs equal to the last bit.
+            # (PARDISO's two-level factorisation, iparm 24 = 10, is repeatable on several
+            # threads, but its solve phase crashes once numba's OpenMP pool has started.)
             solver.libmkl.MKL_Set_Num_Threads(int(threads))
         self.threads = int(threads)
         self._solver = solver
@@ -98,7 +90,7 @@ class PardisoLU:
 
     def _call(self, phase: int, A, b):
         # pypardiso's _call_pardiso makes one-based copies of A's index arrays on every call
-        # (0.4 MB each on the 1 mm disk, twice per Newton iteration); the pattern is fixed
+        # (twice per Newton iteration); the pattern is fixed, so they are made once
         s = self._solver
         ia, ja = self._index
         x = np.zeros_like(b)

@@ -301,17 +301,16 @@ def _yield_point(mp, e):
     if law == 1.0:
         return mp[4] + mp[5] * e, mp[5]
     base = mp[8] + e
-    # one power (the slope is n sigma_y / base), as exp(n log base): 3-4 calls per plastic
-    # point, and the Hencky update of a 1 mm disk state took 279 ns per point against 293 ns
-    # with `**`, the same to 5e-14
+    # one power (the slope is n sigma_y / base), as exp(n log base): a little cheaper than
+    # `**`, and called 3-4 times per plastic point
     sy = mp[6] * np.exp(mp[7] * np.log(base))
     return sy, mp[7] * sy / base
 
 
 # Series coefficients of the compiled scalar functions, y^k terms for k = 0..10: atanh(sqrt y) /
 # sqrt y = sum y^k / (2k + 1), cosh(sqrt y) = sum y^k / (2k)!, sinh(sqrt y) / sqrt y = sum
-# y^k / (2k + 1)!. Horner on constants: the divisions in the recursion (20 per point for
-# cosh / sinh, one chain) took ~40 ns of the ~290 ns per point of the Hencky update.
+# y^k / (2k + 1)!. Horner on constants: the vectorised recursion divides at every term, a
+# serial chain of divisions per point.
 _ATANH_SERIES = np.array([1.0 / (2 * k + 1) for k in range(11)])
 _COSH_SERIES = np.array([1.0 / math.factorial(2 * k) for k in range(11)])
 _SINH_SERIES = np.array([1.0 / math.factorial(2 * k + 1) for k in range(11)])

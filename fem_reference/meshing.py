@@ -3,7 +3,7 @@
 The outline is resampled at the local element size between its corners (so a densely sampled
 arc does not force tiny boundary elements), meshed by gmsh with order-2 triangles, and the
 mid-side nodes of boundary edges are then moved onto the original outline, so a sampled arc
-becomes a curved P2 edge. The same function meshes a deformed outline (remeshing, issue 6).
+becomes a curved P2 edge. The same function meshes a deformed outline (remesh.py).
 """
 
 from __future__ import annotations
@@ -99,10 +99,9 @@ def project_to_outline(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     return p0[j] + s[i, j][:, None] * t[j]
 
 
-# Wall-clock limit of one gmsh mesh generation. A remesh of the 1.5 mm forging at 59 % (an
-# element of 0.07 degrees in the outline it came from) never returned from gmsh's 2D
-# generation; with the limit it fails as a RuntimeError, and the remesh tries its next gmsh
-# algorithm. Normal generations here take well under a second.
+# Wall-clock limit of one gmsh mesh generation: on a badly distorted outline gmsh's 2D
+# generation can run forever; with the limit it fails as a RuntimeError, and the remesh tries
+# its next gmsh algorithm. Normal generations here take well under a second.
 GMSH_TIMEOUT_S = 60.0
 
 
@@ -125,7 +124,7 @@ def _generate(boundary, lc, size, algorithm):
                  for i in range(len(tags))]
         # one element edge per outline segment: gmsh would otherwise split a segment a bit
         # longer than the local size in two, at its chord midpoint, off a curved outline by
-        # the sagitta (1e-4 m on a 4 mm mesh of a 20 mm disk: -1.7e-3 of the area)
+        # the sagitta (the area would shrink)
         for line in lines:
             gmsh.model.geo.mesh.setTransfiniteCurve(line, 2)
         loop = gmsh.model.geo.addCurveLoop(lines)

@@ -1,10 +1,10 @@
 """Total-Lagrangian (from the last meshed configuration) quasi-static J2 solid on P2 triangles.
 
-Kinematics: F = I + Grad u on the reference mesh (the mesh as generated; a remesh makes a new
-reference, issue 6). Volumetric locking is removed with an element-mean dilatation (F-bar,
-de Souza Neto et al. 1996): F_bar = (J_bar / J)^(1/2) F in plane strain, J_bar the element mean
-of J, so P2 displacement + P0 dilatation (a stable pair). The internal force is
-int P : Grad(du) dV with P = J sigma(F_bar) F^-T.
+Kinematics: F = I + Grad u on the reference mesh (the mesh as generated; a remesh makes the
+deformed configuration the new reference, remesh.py). Volumetric locking is removed with an
+element-mean dilatation (F-bar, de Souza Neto et al. 1996): F_bar = (J_bar / J)^(1/2) F in
+plane strain, J_bar the element mean of J, so P2 displacement + P0 dilatation (a stable pair).
+The internal force is int P : Grad(du) dV with P = J sigma(F_bar) F^-T.
 
 Stress: Hencky J2 with the exponential map (material.py), objective for any rotation. The
 state per quadrature point (be, eqps, F_bar_n) is committed only when an increment converges.
@@ -33,6 +33,8 @@ import scipy.sparse.linalg as spla
 from numba import njit, prange
 
 from . import material as mat
+from .contact import RigidContact
+from .quadrature import edge_shape, gauss3
 
 CSTEP = 1e-30  # complex-step size: no subtractive cancellation, so any tiny value works
 
@@ -134,8 +136,8 @@ def first_piola_tangent(material: dict, F, jbar, state: State, fbar: bool):
     The compiled kernel below, one pass per point: the material (log map, return map)
     differentiated in closed form with respect to the three trial be components, the
     kinematics F, J_bar -> F_bar -> trial be -> P by the chain rule, for the four directions
-    of dF and for dJ_bar. Equal to complex steps through the whole of first_piola to ~1e-13
-    (test_fem_assembly), at ~1/10 of the vectorised cost."""
+    of dF and for dJ_bar. Equal to complex steps through the whole of first_piola to round-off
+    (test_fem_assembly)."""
     P, L, Nj, out = piola_compiled(material, F, jbar, state, fbar, True)
     out.pop("yielding")
     return P, L, Nj, out
@@ -541,7 +543,6 @@ class Model:
                                 if pressure_facets is not None else None)
         self.contact = None
         if dies:
-            from .contact import RigidContact
             h = contact_size or float(np.sqrt(self.volume.mean() * 2.0))
             self.contact = RigidContact(self.boundary_edges, self.X, dies,
                                         friction, contact_penalty * material["youngs_modulus"]
@@ -571,8 +572,8 @@ class Model:
         self.boundary_facets = facets
         nodes = np.unique(self.boundary_edges)
         # tributary lengths int N_a dS (3-point Gauss on each quadratic edge)
-        xi, wq = _gauss3()
-        N, dN = _edge_shape(xi)
+        xi, wq = gauss3()
+        N, dN = edge_shape(xi)
         Xe = self.X[self.boundary_edges]  # (B, 3, 2)
         jac = np.hypot(*np.einsum("qa,bak->kbq", dN, Xe))  # (B, Q)
         contrib = np.einsum("qa,bq,q->ba", N, jac, wq)
@@ -584,8 +585,8 @@ class Model:
     def _pressure_matrix(self, facet_mask):
         """M with f_ext = -p M x: follower pressure on the chosen boundary edges (exact)."""
         edges = self.boundary_edges[np.asarray(facet_mask, bool)]
-        xi, wq = _gauss3()
-        N, dN = _edge_shape(xi)
+        xi, wq = gauss3()
+        N, dN = edge_shape(xi)
         rot = np.array([[0.0, 1.0], [-1.0, 0.0]])  # outward normal * ds = rot @ dx/dxi
         block = np.einsum("q,qa,qb,kl->akbl", wq, N, dN, rot).reshape(6, 6)
         d = np.stack([2 * edges, 2 * edges + 1], axis=-1).reshape(len(edges), 6)
@@ -596,7 +597,7 @@ class Model:
 
     def _gauge_rows(self):
         """Rigid translation in x and rotation held at zero (free modes between frictionless
-        dies), measured as int u dV and the skew part of the volume-weighted affine fit
+        dies), taken as int u dV and the skew part of the volume-weighted affine fit
         u ~ c + A (X - Xc). Any homogeneous stretch or shear about the centroid, and any
         solution symmetric about a vertical axis through it, satisfies both exactly."""
         b = self.basis
@@ -809,23 +810,10 @@ class Model:
         return self._rec
 
 
-def _gauss3():
-    xi = 0.5 + 0.5 * np.array([-np.sqrt(0.6), 0.0, np.sqrt(0.6)])
-    return xi, np.array([5.0, 8.0, 5.0]) / 18.0
-
-
-def _edge_shape(xi):
-    """Quadratic edge shape functions on [0, 1], node order (end 0, middle, end 1)."""
-    N = np.column_stack([(1 - xi) * (1 - 2 * xi), 4 * xi * (1 - xi), xi * (2 * xi - 1)])
-    dN = np.column_stack([4 * xi - 3, 4 - 8 * xi, 4 * xi - 1])
-    return N, dN
-
-
 # Diagonal pivot threshold of the factorisation in the fixed symmetric order: a diagonal entry
 # is kept as pivot unless it is below this fraction of its column's largest entry (the gauge
 # rows' zero diagonal fills in before it is reached, so pivoting is rare). SuperLU's supernode
-# relaxation 1 and panel size 4 (defaults 10 or so and 10): the 1 mm disk's factorisation in
-# 0.058 s instead of 0.073 s CPU, the same solution to 1e-14.
+# relaxation 1 and panel size 4 (defaults ~10) suit the small, sparse factors of a 2D mesh.
 PIVOT_THRESHOLD = 0.01
 
 
@@ -899,10 +887,8 @@ class Sparsity:
         """Order the bordered matrix once (SuperLU's MMD on A^T + A: it depends on the pattern
         only, which is fixed) and gather every later matrix with its rows and columns in that
         order, factored in natural order with diagonal pivoting (SymmetricMode, threshold
-        PIVOT_THRESHOLD). Partial pivoting on the column-permuted matrix let the fill grow as
-        the tangent loses diagonal dominance with plastic flow (2 mm disk at 20 %: 552 k
-        factor entries against 305 k with the symmetric order, twice the time per solve, the
-        same solution to 1e-13)."""
+        PIVOT_THRESHOLD): partial pivoting on the column-permuted matrix lets the fill grow
+        as the tangent loses diagonal dominance with plastic flow."""
         lu = spla.splu(self.bordered(data).tocsc(), permc_spec="MMD_AT_PLUS_A")
         q = np.argsort(lu.perm_c)  # q[k] = original index at position k
         inv = np.empty_like(q)

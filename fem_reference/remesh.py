@@ -1,15 +1,19 @@
-"""Remeshing of the deformed workpiece (issue 6): outline, new mesh, state transfer.
+"""Remeshing of the deformed workpiece: outline, new mesh, state transfer.
 
 The solver is total Lagrangian from the last meshed configuration. A remesh takes the current
 (deformed) configuration as the new reference: the outline of the deformed P2 mesh (vertices,
 mid-side nodes and points in between, so curved edges stay curved) is meshed again with gmsh
-(meshing.py) at the case's size function, the new displacement is zero (F = I), and the state
-at the old quadrature points is moved to the new ones: recovered to the old nodes (element
-least-squares fits averaged at the nodes, Model.nodal_average) and evaluated at the new
-quadrature points with scikit-fem's probe construction (the old deformed mesh's isoparametric
-map inverted at each point), clamped into the nearest old element for points just outside
-the old mesh (nearest-point fallback: the new outline differs from the old one by a small
-fraction of the element size).
+(meshing.py) at the case's size function, and the new displacement is zero (F = I).
+
+State transfer (transfer_state): the elastic log strain 1/2 ln be, eqps and the yield ratio
+q / sigma_y at the old quadrature points are each projected onto the continuous P2 field of
+the old mesh in L2 (its consistent mass matrix: one global solve, l2_projection), and that
+nodal field is interpolated at the new quadrature points (probes: the old deformed mesh's
+isoparametric map inverted at each point, as scikit-fem's Basis.probes does; a point just
+outside the old mesh takes the value at the nearest point of the old boundary curve). The
+projection smooths the deviator, so it is rescaled to the carried yield ratio, and be =
+exp(2 eps). The contact state of each new contact point comes from the nearest old one
+(transfer_contact).
 
 Before meshing, laps are closed (resolve_laps: a free surface that touches or crosses
 itself becomes one body) and the boundary edges in contact with a die are kept as they are
@@ -33,6 +37,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .meshing import mesh_outline
+from .quadrature import edge_shape, gauss3
 
 # boundary points sampled on each quadratic edge (the end point belongs to the next edge)
 EDGE_SAMPLES = 16
@@ -46,7 +51,6 @@ def outline(model, u=None, keep=None) -> np.ndarray:
     the new mesh has that edge again (kept_contact_edges).
 
     Raises RuntimeError when the boundary is not one closed loop (a body torn in two)."""
-    from .model import _edge_shape
 
     x = model.positions(u)
     edges = model.boundary_edges  # oriented with the body on the left: a CCW traversal
@@ -63,7 +67,7 @@ def outline(model, u=None, keep=None) -> np.ndarray:
         raise RuntimeError(f"remesh: the boundary has several loops ({len(order)} of "
                            f"{len(edges)} edges in the first)")
     xi = np.arange(EDGE_SAMPLES) / EDGE_SAMPLES
-    N, _ = _edge_shape(xi)
+    N, _ = edge_shape(xi)
     pts = np.einsum("qa,bak->bqk", N, x[edges[order]])
     if keep is None:
         return pts.reshape(-1, 2)
@@ -141,9 +145,8 @@ def probes(x_nodes: np.ndarray, enodes: np.ndarray, t: np.ndarray, points: np.nd
 def nearest_on_boundary(x_nodes, boundary_edges, points, samples: int = 16):
     """The nearest point of the P2 boundary curve (each edge as `samples` chords) to each
     point."""
-    from .model import _edge_shape
 
-    N, _ = _edge_shape(np.linspace(0.0, 1.0, samples + 1))
+    N, _ = edge_shape(np.linspace(0.0, 1.0, samples + 1))
     curve = np.einsum("qa,bak->bqk", N, x_nodes[boundary_edges])  # (B, samples + 1, 2)
     p0 = curve[:, :-1].reshape(-1, 2)
     seg = curve[:, 1:].reshape(-1, 2) - p0
@@ -160,8 +163,7 @@ def _locate(x_nodes, enodes, t, pts, candidates):
     """(element, reference coordinates, outside mask) of points: among the `candidates`
     nearest element centroids, the first element holding the point, else the one its
     reference coordinates leave by the least. (Elements of a mesh stretched 2-3 x lie far
-    from their centroids' nearest neighbours: 8 candidates missed 1.5 % of the points of
-    the 4 mm disk at 58 %.)"""
+    from their centroids' nearest neighbours, so a handful of candidates is not enough.)"""
     from scipy.spatial import cKDTree
 
     n = len(pts)
@@ -334,10 +336,9 @@ def transfer_state(old_model, new_model, method=None, restore_yield=True):
 
 def contact_stretch(model) -> np.ndarray:
     """Reference length / current length of the boundary at each contact point."""
-    from .model import _edge_shape, _gauss3
 
-    xi, _ = _gauss3()
-    _, dN = _edge_shape(xi)
+    xi, _ = gauss3()
+    _, dN = edge_shape(xi)
     edges = model.contact.edges
     ref = np.hypot(*np.einsum("qa,bak->kbq", dN, model.X[edges]))
     cur = np.hypot(*np.einsum("qa,bak->kbq", dN, model.positions()[edges]))
@@ -349,8 +350,7 @@ def transfer_contact(old_model, new_model) -> None:
 
     The penalty acts per unit reference length (RigidContact.weights); a remesh makes the
     current length the reference, so a stretched contact face would come back stiffer by its
-    stretch (1.3-2.5 x under the dies at 50-70 %), its penetration and force out of balance
-    (relative residual ~0.75 on the 4 mm disk at 58 %). So the new weights carry the old
+    stretch, its penetration and force out of balance. So the new weights carry the old
     reference length per current length, and the penalty per current length is unchanged.
     Also carried: the committed tangential traction (per unit weight), the die each point
     touched and the committed die positions."""
@@ -374,16 +374,11 @@ def clip_to_dies(points: np.ndarray, dies: list, die_disp: dict, model=None) -> 
     up to that deepest penetration (onto the surface without a model or contact).
 
     Contact acts at the Gauss points of the boundary edges: between them and at the edge
-    ends, a P2 edge folding onto a die can dip into it by ~1 % of the element size (4e-5 m
-    on the 4 mm disk at 58 %, where the contact points penetrate by 1e-6 - 4e-6 m). A new
-    mesh of that outline puts contact points there: 10 x the penetration and a contact force
-    out of balance by a factor 2. (The run does not clip: on that disk clipping removed 4e-4
-    of the area and the force after the remesh came out 2.7 % low against 1.9 % unclipped;
-    the re-equilibration handles the dips.) Points no deeper than the contact points are
-    left alone:
-    the die force is stiff in the penetration (1e-6 m over the 17 mm height of that disk is
-    4 % of its force; moving the corner of the compressed block by its 5e-7 m penetration
-    changed the force by 0.14 %)."""
+    ends, a P2 edge folding onto a die can dip into it by ~1 % of the element size, far more
+    than the contact points penetrate. A new mesh of that outline puts contact points there,
+    with a contact force far out of balance. (The forming run does not clip: clipping removes
+    area, and the re-equilibration handles the dips.) Points no deeper than the contact
+    points are left alone: the die force is stiff in the penetration."""
     x = np.array(points, float)
     reference = None
     if model is not None and model.contact is not None:
@@ -562,13 +557,12 @@ def nearest_on_curve(x_nodes, boundary_edges, points, samples: int = 16,
                      iterations: int = 4):
     """The nearest point of the P2 boundary curve to each point: the nearest of `samples`
     chords per edge (nearest_on_boundary), then Newton on the edge's quadratic parameter
-    (the chords are off the curve by their sagitta, ~1e-6 m on a 3 mm mesh of a 10 mm
-    disk: as much as the contact penetration)."""
-    from .model import _edge_shape
+    (the chords are off the curve by their sagitta, which can be as large as the contact
+    penetration)."""
 
     nodes = x_nodes[boundary_edges]  # (B, 3, 2)
     s_grid = np.linspace(0.0, 1.0, samples + 1)
-    N, _ = _edge_shape(s_grid)
+    N, _ = edge_shape(s_grid)
     curve = np.einsum("qa,bak->bqk", N, nodes)
     p0 = curve[:, :-1].reshape(-1, 2)
     seg = curve[:, 1:].reshape(-1, 2) - p0
@@ -583,14 +577,14 @@ def nearest_on_curve(x_nodes, boundary_edges, points, samples: int = 16,
     xe = nodes[edge]
     for _ in range(iterations):
         # minimise |x(s) - p|^2: x(s) = sum N_a(s) x_a, x'' = 4 (x_0 - 2 x_1 + x_2)
-        N, dN = _edge_shape(s)
+        N, dN = edge_shape(s)
         x = np.einsum("na,nak->nk", N, xe)
         dx = np.einsum("na,nak->nk", dN, xe)
         ddx = 4.0 * (xe[:, 0] - 2.0 * xe[:, 1] + xe[:, 2])
         r = x - points
         g, hess = (r * dx).sum(1), (dx * dx).sum(1) + (r * ddx).sum(1)
         s = np.clip(s - g / np.where(hess > 0, hess, np.inf), 0.0, 1.0)
-    N, _ = _edge_shape(s)
+    N, _ = edge_shape(s)
     return np.einsum("na,nak->nk", N, xe)
 
 
@@ -599,27 +593,23 @@ def fit_boundary_to(mesh, old_model, hold=None):
     edges (the contact points) lie on the old deformed boundary curve.
 
     The new P2 edges interpolate points of the old curve at their nodes only; between them
-    they miss it by ~1e-6 m on a 3 mm mesh (the old curve kinks at its own vertices), the
-    contact penetration itself (~1e-6 m at a penalty of 10 E / h: 1e-6 m is ~200 MPa of
-    contact pressure on that mesh). Left alone, the new contact zone starts out narrower
-    (disk at 30 %: +-12.3 mm against +-15.3 mm) with its points 2 x deeper, and the
-    re-equilibration moves the stress state it was handed (measured: the die force 10 %
-    low after it, 4.7 % with the fit). A least-squares fit of the node offsets (3 Gauss
-    points per edge on 3 nodes, vertices shared: not exact) brings the new Gauss points
-    towards the old curve, those within FIT_MAX_MISS edge lengths of it; the nodes move by
-    ~1e-6 m. Nodes at the positions `hold` (k, 2) (the kept contact edges' nodes, already
-    on the old curve) are held where they are."""
+    they miss it (the old curve kinks at its own vertices) by about the contact penetration
+    itself. Left alone, the new contact zone starts out narrower with its points deeper, and
+    the re-equilibration moves the stress state it was handed (the die force drops). A
+    least-squares fit of the node offsets (3 Gauss points per edge on 3 nodes, vertices
+    shared: not exact) brings the new Gauss points towards the old curve, those within
+    FIT_MAX_MISS edge lengths of it. Nodes at the positions `hold` (k, 2) (the kept contact
+    edges' nodes, already on the old curve) are held where they are."""
     import scipy.sparse.linalg as spla
     from scipy.spatial import cKDTree
 
-    from .model import _edge_shape, _gauss3
 
     facets = mesh.boundary_facets()
     edges = np.column_stack([mesh.facets[0, facets], mesh.nvertices + facets,
                              mesh.facets[1, facets]])
     X = mesh.doflocs.T.copy()
-    xi, _ = _gauss3()
-    N, _ = _edge_shape(xi)
+    xi, _ = gauss3()
+    N, _ = edge_shape(xi)
     gauss = np.einsum("qa,bak->bqk", N, X[edges]).reshape(-1, 2)
     target = nearest_on_curve(old_model.positions(), old_model.boundary_edges, gauss)
     length = np.repeat(np.hypot(*(X[edges[:, 2]] - X[edges[:, 0]]).T), 3)
@@ -659,13 +649,10 @@ def kept_contact_edges(model, size) -> np.ndarray:
     contact point in a die, no longer than KEEP_CONTACT_STRETCH local sizes and turning by
     no more than KEEP_MAX_TURN.
 
-    The contact force hangs on ~1e-6 m of penetration (1e-6 m is ~200 MPa at a penalty of
-    10 E / h on a 3 mm mesh), and the old contact face is wavy at that scale (disk at 30 %,
-    3 mm: 0.6 - 2.3 um deep from point to point, and points 42 um off the die between two
-    in it): new edges through it put their contact points elsewhere on it. Measured on that
-    disk, the die force after the re-equilibration: -10.3 % on a new mesh, -0.5 % on the
-    old mesh itself with the same stress transfer; keeping the contact edges is the old
-    mesh's contact discretisation on the new mesh."""
+    The contact force hangs on a penetration of about a micrometre, and the old contact face
+    is wavy at that scale: new edges through it put their contact points elsewhere on it,
+    and the die force drops after the re-equilibration. Keeping the contact edges keeps the
+    old mesh's contact discretisation on the new mesh."""
     c = model.contact
     if c is None:
         return np.zeros(len(model.boundary_edges), bool)
@@ -676,10 +663,8 @@ def kept_contact_edges(model, size) -> np.ndarray:
     length = np.hypot(*(b - a).T)
     local = size(m)
     # the tangent turn along the quadratic edge, end to end: a contact edge lies along its
-    # die (under 2 deg on flat faces, ~60 deg round a 2 mm fillet; the 3 mm disk's edges at
-    # the contact front, half on the die, 30-90 deg: resampling them cost 5 % of the die
-    # force); an edge at the contact front of the forging folded back onto itself (174 deg:
-    # a hook the next remesh must not keep)
+    # die (a few degrees on flat faces, more round a fillet or at the contact front); one
+    # folded back onto itself (near 180 deg) is a hook the next remesh must not keep
     t0, t1 = 4 * m - 3 * a - b, a - 4 * m + 3 * b
     turn = np.degrees(np.abs(np.arctan2(t0[:, 0] * t1[:, 1] - t0[:, 1] * t1[:, 0],
                                         (t0 * t1).sum(1))))

@@ -34,10 +34,8 @@ class Stats:
 
 
 def _dot(a, b) -> float:
-    """a . b without BLAS: OpenBLAS runs dot products of vectors this long (the 1 mm disk's 12 k
-    dofs) on its thread pool, whose threads then spin on the shared 2-core machine: 7 ms per
-    norm, and the factorisation beside them slowed from 0.058 to 0.099 s (1 mm disk to 5 %:
-    28.4 s of CPU against 12.1 s with one BLAS thread, the same iterates)."""
+    """a . b without BLAS: OpenBLAS runs dot products of vectors this long on its thread pool,
+    whose spinning threads then slow the factorisation beside them on a shared machine."""
     return float(np.einsum("i,i->", a, b))
 
 
@@ -57,21 +55,17 @@ def _free_residual(model: Model, R):
     return r
 
 
-# Energy-slope tolerance of the line search: |s(alpha)| <= LINE_SEARCH_TOL |s(0)|. On the 2 mm
-# disk to 50 %, 0.2 takes 926 Newton iterations, 0.3 959, 0.5 970, 0.8 far more (280 to 15 %
-# against 188 at 0.5): the plastic tangent at the contact edge overshoots, and the tighter
-# search stops the bouncing between elastic and plastic states sooner.
+# Energy-slope tolerance of the line search: |s(alpha)| <= LINE_SEARCH_TOL |s(0)|. The plastic
+# tangent at the contact edge overshoots, and a tight search stops the bouncing between
+# elastic and plastic states sooner (fewer Newton iterations than a loose one).
 LINE_SEARCH_TOL = 0.2
 
 
 # Largest nodal move of one Newton step, in units of the smallest element at that node. The
 # plastic tangent is soft along the flow (Swift hardening at eqps ~ 1 is ~5e-4 E), so a residual
-# left by elastic/plastic switching near the contact edge can produce steps of 12 mm (2 mm disk,
-# near its centre at 45 %): every one of 4 halvings inverted an element and the increment was
-# cut back (33 of the 1 mm disk's 45 cutbacks to 50 % were such). 1 mm disk to 50 %, CPU s /
-# increments / cutbacks: 189.5 / 120 / 45 before; 174.6 / 88 / 21 with the cap and up to 8
-# halvings; 143.2 / 75 / 11 with 8 line-search evaluations as well (LINE_SEARCH_TRIES). The
-# cap at 0.25 or 1.0 did worse.
+# left by elastic/plastic switching near the contact edge can produce steps of many elements,
+# which invert an element at every halving and cut the increment back. Capped, the step stays
+# in the region where the tangent holds; up to INVERSION_HALVINGS halvings for the rest.
 STEP_CAP = 0.5
 INVERSION_HALVINGS = 8
 
@@ -91,8 +85,8 @@ def _step_cap(model: Model, u, du) -> float:
     return 1.0 if ratio <= STEP_CAP else STEP_CAP / ratio
 
 
-# Energy-slope evaluations of the line search (inversion halvings not counted): the 1 mm disk to
-# 50 % in 143 s CPU with 8, 175 s with 4 (11 against 21 cutbacks).
+# Energy-slope evaluations of the line search (inversion halvings not counted): a search cut
+# short leaves a poor step, and the increment is more often cut back.
 LINE_SEARCH_TRIES = 8
 
 
@@ -153,15 +147,14 @@ def _full_step(model: Model, u, du):
 
 
 # Iterations granted beyond newton_max_iter to an increment that is converging quadratically
-# when it reaches the limit: on the 2 mm disk most cutbacks came at a relative residual of
-# 3e-7 - 5e-7 after 20 iterations, one iteration short, and each cost 20 wasted iterations.
+# when it reaches the limit: one or two iterations short of convergence, a cutback would
+# throw away all the iterations already made.
 EXTRA_ITERATIONS = 4
 
 
 # Iterations granted beyond newton_max_iter to an increment whose relative residual is below
-# STEADY_LEVEL and still falls steadily (halved over the last three iterations): on the 1 mm
-# disk to 50 %, 32 increments failed at 20 iterations, 17 of them at relative residuals of
-# 8e-8 - 1e-2, and each failure cost its 21 iterations and two half increments after it.
+# STEADY_LEVEL and still falls steadily (halved over the last three iterations): a cutback
+# costs the iterations made and two half increments after it.
 STEADY_EXTRA_ITERATIONS = 10
 STEADY_LEVEL = 1e-1
 
@@ -268,7 +261,7 @@ def newton(model: Model, loads: Loads, params: dict, stats: Stats | None = None,
 def _step_towards(step: float, remaining: float) -> float:
     """The increment to take towards a stop `remaining` away: the whole rest when it is
     within 0.1 % of the step, half of it when it is under two steps (two even increments
-    instead of a full one and a sliver: a 2e-5 sliver before a snapshot costs as many Newton
+    instead of a full one and a sliver: a sliver before a snapshot costs as many Newton
     iterations as a full increment)."""
     if remaining <= step * (1.0 + 1e-3):
         return remaining
@@ -278,11 +271,10 @@ def _step_towards(step: float, remaining: float) -> float:
 
 
 def _next_step(step: float, taken: float, it: int, params: dict) -> float:
-    """Step after a converged increment. Newton costs about the same per increment whatever
-    its size here (15 iterations at 1.5 %, 8 at 0.25 % on the 2 mm disk), so the step grows
-    back after a cutback unless the increment was hard: x 2 after a very easy one (at most
-    half of easy_iterations), x 1.5 after an easy one. A step shortened only to land on a
-    stop does not shrink the step that follows."""
+    """Step after a converged increment. Newton's iterations grow slowly with the increment's
+    size here, so the step grows back after a cutback unless the increment was hard: x 2
+    after a very easy one (at most half of easy_iterations), x 1.5 after an easy one. A step
+    shortened only to land on a stop does not shrink the step that follows."""
     easy = params.get("easy_iterations", 12)
     base = max(step, taken)
     if it <= easy // 2:
@@ -335,8 +327,7 @@ def advance(model: Model, start: float, stop: float, load_at, params: dict, stat
             if cuts >= params.get("predictor_cutbacks", 2):
                 # the last converged increment, scaled to the shorter step, stays the predictor
                 # for the first retries: without it every contact point starts a whole die
-                # increment deep and Newton fails where it converges with it (2 mm disk at
-                # 10 %: 20 iterations without convergence vs 12 with the predictor)
+                # increment deep, and Newton can fail where it converges with it
                 last_du = None
             if cuts > params["max_cutbacks"] or step < params["min_increment"]:
                 exc.args = (f"increment {stats.increments + 1} ({start:g} -> {new:.6g}): "

@@ -172,7 +172,7 @@ def test_new_boundary_fitted_onto_the_old_curve():
     (least squares: 3 Gauss points per edge on 2 nodes' worth of freedom, and the old curve
     kinks at its vertices, so not to zero) brings that to 1.0e-6 / 3.5e-7 m; the nodes move
     by about that much only."""
-    from fem_reference.model import _edge_shape, _gauss3
+    from fem_reference.quadrature import edge_shape, gauss3
 
     old = disk_model(2e-3, 6)
     X = old.X
@@ -185,7 +185,7 @@ def test_new_boundary_fitted_onto_the_old_curve():
         facets = m.boundary_facets()
         edges = np.column_stack([m.facets[0, facets], m.nvertices + facets,
                                  m.facets[1, facets]])
-        N, _ = _edge_shape(_gauss3()[0])
+        N, _ = edge_shape(gauss3()[0])
         g = np.einsum("qa,bak->bqk", N, m.doflocs.T[edges]).reshape(-1, 2)
         foot = remesh.nearest_on_curve(old.positions(), old.boundary_edges, g)
         d = np.hypot(*(g - foot).T)
