@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
 from . import material as mat
+from . import remesh
 from .errors import InputError, PhysicalFailure
 from .meshing import mesh_outline, size_function
-from .model import Model
+from .model import Loads, Model
 from .parameters import defaults
-from .solver import NotConverged, Stats, advance, newton
+from .solver import Controller, NotConverged, Stats, advance, newton
 
 
 def settings(problem: dict) -> dict:
@@ -85,11 +88,9 @@ def build_model(problem: dict, m=None) -> Model:
 def marker_map(model: Model, markers: np.ndarray):
     """Sparse (n, N) interpolation of nodal values at material points of the reference mesh
     (a point just outside the meshed curve takes the nearest boundary point's value)."""
-    from .remesh import probes
-
     if len(markers) == 0:
         return None
-    return probes(model.X, model.enodes, model.mesh.t.T, markers, model.boundary_edges)[0]
+    return remesh.probes(model.X, model.enodes, model.mesh.t.T, markers, model.boundary_edges)[0]
 
 
 # (gmsh algorithm, re-equilibration stages, element size factor) tried in turn at a
@@ -188,68 +189,279 @@ def jacobian_ratio(model: Model, u=None):
     return J.min(1) / J.mean(1)
 
 
-def run(problem: dict, writer) -> dict:
-    from . import remesh
+@dataclass
+class RunState:
+    """Everything a forming run carries from one increment to the next (and checkpoints):
+    the current model and its mesh bookkeeping, the energy accounts, the extremes the
+    summary reports, the remesh log and the increment controller."""
 
-    started = time.perf_counter()
-    check(problem)
-    p = settings(problem)
-    load = problem["loading"]
-    h0, target, vc = load["h0"], load["reduction"], load["closing_speed"]
-    t_build = time.perf_counter()
-    model = build_model(problem)
-    t_build = time.perf_counter() - t_build
-    initial = (model.u.copy(), model.state.copy())
-    material = problem["workpiece"]["material"]
-    h_c = contact_size(problem)
-    velocity = {d["name"]: np.asarray(d["velocity"], float) for d in problem["dies"]}
-    sides = {d["name"]: d["side"] for d in problem["dies"]}
-    force_die = load["force_die"]
-    # markers are material points: their position in the current reference mesh, and the
-    # interpolation of the displacement there
-    marker_base = np.asarray(load["markers"], float).reshape(-1, 2)
-    probe = marker_map(model, marker_base)
-    # volume ratio of the current reference mesh to the original body (1 until a remesh)
-    j0 = np.ones((model.ne, model.nq))
-    remesh_log = []
-    writer.log(f"fem: {model.ne} P2 elements, {model.nn} nodes, {model.nq} quadrature points "
-               f"per element, volumetric = {p['volumetric']}, contact penalty "
-               f"{model.contact.kn:.3g} N/m^3, mu = {model.contact.mu:g}")
+    model: Model
+    probe: object  # sparse (markers, nodes) interpolation on the current mesh, or None
+    marker_base: np.ndarray  # (n, 2) the markers' positions in the current reference mesh
+    j0: np.ndarray  # (E, Q) volume ratio of the current reference mesh to the original body
+    die_force: dict  # die name -> (2,) force on the die at the last row
+    die_disp: dict  # die name -> (2,) the die's displacement at the last row
+    stats: Stats = field(default_factory=Stats)
+    controller: Controller = field(default_factory=Controller)
+    remesh_log: list = field(default_factory=list)  # one dict per remesh (summary.json)
+    reduction: float = 0.0  # of the last committed increment
+    external: float = 0.0  # work done by the dies
+    plastic: float = 0.0  # plastic dissipation
+    friction: float = 0.0  # friction work
+    exponent: dict = field(default_factory=dict)  # die name -> p of F ~ s^p (first_exponent)
+    min_angle: float = 180.0  # smallest element angle of any row, deg
+    max_penetration_ratio: float = 0.0  # largest penetration / contact size of any row
+    max_penetration: float = 0.0  # largest penetration of any row, m
+    jacobian_ratio_min: float = 1.0  # smallest element Jacobian ratio of any row
+    last_remesh_increment: int = -1  # stats.increments at the last remesh
+    contact_time: float = 0.0  # contact evaluation time of the models remeshes replaced
+    fallbacks: int = 0  # SuperLU redos of PARDISO solves of the models remeshes replaced
 
-    def time_at(r):
-        return r * h0 / vc
 
-    def load_at(r):
-        from .model import Loads
-        t = time_at(r)
-        return Loads(die_displacement={k: v * t for k, v in velocity.items()})
+class Transfer(NamedTuple):
+    """A remesh attempt that re-equilibrated: the new model and what the log reports."""
 
-    stats = Stats()
-    acc = dict(external=0.0, plastic=0.0, friction=0.0, die_force={k: np.zeros(2)
-                                                                    for k in velocity},
-               die_disp={k: np.zeros(2) for k in velocity}, min_angle=180.0, pen=0.0,
-               reduction=0.0, last_remesh_increment=-1, contact_time=0.0, exponent={})
+    model: Model
+    j0: np.ndarray
+    area_change: float
+    outside_share: float
+    laps: list
+    u: np.ndarray
+    out: dict
+    iterations: int
+    jacobian_ratio: float
+    min_angle: float
 
-    def first_exponent(r, out):
+
+class FormingRun:
+    """A workpiece pressed between rigid dies to the target reduction.
+
+    The algorithm, step by step: solver.advance predicts each increment from the last one,
+    solves it by Newton and cuts it back on failure; `screen` checks the quality of a
+    converged increment before it is committed, `on_increment` checks it after the commit,
+    accounts its energy and records it; a worn mesh (RemeshNeeded) or a Newton stall is
+    `remesh`ed and the run goes on from the same reduction."""
+
+    def __init__(self, problem: dict, writer):
+        self.started = time.perf_counter()
+        check(problem)
+        self.problem, self.writer = problem, writer
+        self.p = p = settings(problem)
+        load = problem["loading"]
+        self.h0, self.target, self.closing_speed = (load["h0"], load["reduction"],
+                                                    load["closing_speed"])
+        t_build = time.perf_counter()
+        model = build_model(problem)
+        self.t_build = time.perf_counter() - t_build
+        self.initial = (model.u.copy(), model.state.copy())
+        self.material = problem["workpiece"]["material"]
+        self.h_c = contact_size(problem)
+        self.velocity = {d["name"]: np.asarray(d["velocity"], float) for d in problem["dies"]}
+        self.sides = {d["name"]: d["side"] for d in problem["dies"]}
+        self.force_die = load["force_die"]
+        self.snaps = [float(s) for s in load["snapshots"]] + [self.target]
+        # markers are material points: their position in the current reference mesh, and the
+        # interpolation of the displacement there
+        markers = np.asarray(load["markers"], float).reshape(-1, 2)
+        self.s = RunState(model=model, probe=marker_map(model, markers), marker_base=markers,
+                          j0=np.ones((model.ne, model.nq)),
+                          die_force={k: np.zeros(2) for k in self.velocity},
+                          die_disp={k: np.zeros(2) for k in self.velocity})
+        writer.log(f"fem: {model.ne} P2 elements, {model.nn} nodes, {model.nq} quadrature "
+                   f"points per element, volumetric = {p['volumetric']}, contact penalty "
+                   f"{model.contact.kn:.3g} N/m^3, mu = {model.contact.mu:g}")
+
+    # ------------------------------------------------------------------------ the run
+    def run(self) -> dict:
+        start = self.begin()
+        while True:
+            reason = self.advance(start)
+            if reason is None:
+                break
+            start = self.s.reduction
+            self.remesh(start, reason)
+            self.checkpoint_if_due(start)
+        return self.summary()
+
+    def begin(self) -> float:
+        """The reduction to start from: a checkpoint's, or 0 with the first row written."""
+        writer = self.writer
+        resumed = writer.resume_state() if hasattr(writer, "resume_state") else None
+        if resumed is not None:
+            start = self.restore(resumed)
+            writer.log(f"fem: resumed at reduction {start:.5f}, increment "
+                       f"{self.s.stats.increments}")
+            return start
+        self.record(0.0, None)
+        self.snapshot(0.0)
+        return 0.0
+
+    def advance(self, start: float):
+        """Increments from `start` to the target; None when it is reached, else the reason the
+        committed state must be remeshed first."""
+        s, p = self.s, self.p
+        try:
+            advance(s.model, start, self.target, self.load_at, p, s.stats, self.on_increment,
+                    stops=self.snaps + ([p["remesh_at"]] if p["remesh_at"] > 0 else []),
+                    controller=s.controller, screen=self.screen)
+            return None
+        except RemeshNeeded as exc:
+            return exc.reason
+        except NotConverged as exc:
+            el = f", element {exc.element}" if exc.element is not None else ""
+            r = s.reduction
+            # a stall right after a remesh (no increment since) would loop: fail instead
+            if not (self.can_remesh(r) and r > 0
+                    and s.stats.increments > s.last_remesh_increment):
+                raise PhysicalFailure(
+                    f"fem: {exc.args[0]}{el} (reduction {getattr(exc, 'lam', 0):.5f}; "
+                    f"{len(s.remesh_log)} of fem.max_remeshes = {p['max_remeshes']} remeshes "
+                    "used)") from None
+            return f"Newton stall after the last cutback: {exc.args[0]}{el}"
+
+    def time_at(self, r):
+        return r * self.h0 / self.closing_speed
+
+    def load_at(self, r):
+        t = self.time_at(r)
+        return Loads(die_displacement={k: v * t for k, v in self.velocity.items()})
+
+    def can_remesh(self, r):
+        return len(self.s.remesh_log) < self.p["max_remeshes"] and r < self.target - 1e-12
+
+    # --------------------------------------------------------------- one increment
+    def screen(self, r, u, out):
+        """A converged increment that leaves an element past the hard limits (fem.min_angle,
+        fem.min_jacobian_ratio) is not committed while a remesh is possible: no row is
+        written from a nearly folded element and no state is moved off it. The last committed
+        state is remeshed instead, or, right after a remesh (remeshing it again changes
+        nothing), the increment is cut back."""
+        s, p = self.s, self.p
+        if s.reduction <= 0.0 or not self.can_remesh(s.reduction):
+            # nothing committed yet (a remesh of the undeformed mesh changes nothing), or no
+            # remesh left: on_increment judges the increment
+            return
+        q = s.model.quality(u)
+        ratio = jacobian_ratio(s.model, u)
+        e, ej = int(np.argmin(q)), int(np.argmin(ratio))
+        if q[e] >= p["min_angle"] and ratio[ej] >= p["min_jacobian_ratio"]:
+            return
+        what = (f"element {e}: smallest angle {q[e]:.2f} deg < fem.min_angle = "
+                f"{p['min_angle']:g}" if q[e] < p["min_angle"] else
+                f"element {ej}: Jacobian ratio {ratio[ej]:.3g} < fem.min_jacobian_ratio = "
+                f"{p['min_jacobian_ratio']:g}")
+        if s.stats.increments > s.last_remesh_increment:
+            raise RemeshNeeded(f"the increment to {r:.5f} would leave {what}: the state at "
+                               f"{s.reduction:.5f} remeshed instead")
+        raise NotConverged(f"the increment to {r:.5f} would leave {what} (just remeshed)", ej)
+
+    def on_increment(self, r, out, it):
+        """After solver.advance committed an increment: its quality checked, its energy
+        accounted, its row recorded; then a remesh (RemeshNeeded) or a checkpoint if due."""
+        remesh_reason = self.check_quality(r, out)
+        self.account(r, out)
+        self.record(r, out)
+        s = self.s
+        self.writer.log(f"fem: increment {s.stats.increments} reduction {r:.5f}: {it} Newton "
+                        "iterations, relative residuals "
+                        + " ".join(f"{h:.2e}" for h in s.stats.residuals[-1]))
+        self.writer.progress(r, f"inc {s.stats.increments} it {it} cut {s.stats.cutbacks}"
+                             + (f" remesh {len(s.remesh_log)}" if s.remesh_log else ""))
+        if any(abs(r - snap) < 1e-9 for snap in self.snaps):
+            self.snapshot(r)
+        if remesh_reason is not None:
+            raise RemeshNeeded(remesh_reason)
+        self.checkpoint_if_due(r)
+
+    def check_quality(self, r, out):
+        """The committed mesh against the limits: PhysicalFailure past a hard limit with no
+        remesh to take, or a die penetrated too far; the reason to remesh when a remesh
+        trigger is met, else None."""
+        s, p = self.s, self.p
+        q = s.model.quality()
+        e = int(np.argmin(q))
+        ratio = jacobian_ratio(s.model)
+        ej = int(np.argmin(ratio))
+        forced = p["remesh_at"] > 0 and abs(r - p["remesh_at"]) < 1e-9
+        worn = angle_remesh_element(s.model, q, p["remesh_min_angle"])
+        remesh_now = self.can_remesh(r) and (worn is not None or forced
+                                             or ratio[ej] < p["remesh_min_jacobian_ratio"])
+        if not remesh_now:
+            self.fail_past_hard_limits(r, q, e, ratio, ej)
+        self.fail_on_penetration(r, out.get("contact"))
+        if not remesh_now:
+            return None
+        if forced:
+            return f"forced at fem.remesh_at = {p['remesh_at']:g}"
+        if worn is not None:
+            return (f"element {worn[0]}: smallest angle {worn[1]:.2f} deg ({worn[2]:.2f} deg "
+                    f"when meshed) < fem.remesh_min_angle = {p['remesh_min_angle']:g}")
+        return (f"element {ej}: Jacobian ratio {ratio[ej]:.3g} < "
+                f"fem.remesh_min_jacobian_ratio = {p['remesh_min_jacobian_ratio']:g}")
+
+    def fail_past_hard_limits(self, r, q, e, ratio, ej):
+        s, p = self.s, self.p
+        used = f"{len(s.remesh_log)} of fem.max_remeshes = {p['max_remeshes']} remeshes used"
+        if q[e] < p["min_angle"]:
+            raise PhysicalFailure(
+                f"fem: increment {s.stats.increments}, reduction {r:.4f}: element {e} has a "
+                f"smallest angle of {q[e]:.2f} deg < fem.min_angle = {p['min_angle']:g} deg "
+                f"(mesh too distorted; {used})")
+        if ratio[ej] < p["min_jacobian_ratio"]:
+            c = s.model.positions()[s.model.enodes[ej, :3]].mean(0)
+            raise PhysicalFailure(
+                f"fem: increment {s.stats.increments}, reduction {r:.4f}: element {ej} at "
+                f"({c[0]:.4g}, {c[1]:.4g}) m has a Jacobian ratio min/mean J = "
+                f"{ratio[ej]:.3g} < fem.min_jacobian_ratio = {p['min_jacobian_ratio']:g} "
+                f"(element folding; {used})")
+
+    def fail_on_penetration(self, r, info):
+        if info is not None and info["penetration"] > self.p["max_penetration"] * self.h_c:
+            k = int(np.argmax(np.where(info["active"], -info["gap"], 0.0)))
+            raise PhysicalFailure(
+                f"fem: increment {self.s.stats.increments}, reduction {r:.4f}: node "
+                f"{self.s.model.contact.nodes[k]} penetrates a die by "
+                f"{info['penetration']:.3g} m = {info['penetration'] / self.h_c:.3g} element "
+                "sizes > fem.max_penetration")
+
+    def account(self, r, out):
+        """Dissipation and friction work of the committed increment; the die force exponent
+        after the first one."""
+        s = self.s
+        info = out.get("contact")
+        self.add_dissipation(out)
+        if info is not None and s.model.contact.mu > 0:
+            s.friction += info.get("slip_work", 0.0)
+        s.reduction = r
+        if s.stats.increments == 1 and info is not None:
+            s.exponent = self.first_exponent(r, out)
+
+    def add_dissipation(self, out, m=None):
+        m = self.s.model if m is None else m
+        if m.plastic:
+            self.s.plastic += float((m.w * plastic_dissipation(
+                self.material, out["eqps"] - out["dgamma"], out["eqps"])).sum())
+
+    def first_exponent(self, r, out):
         """Exponent p of the die forces F ~ s^p over the first increment, from a second
         (uncommitted) solution at half its stroke from the initial state: the work of that
         increment is F1 s1 / (1 + p) (die_work)."""
-        saved = (model.u, model.state, model.contact.ft, model.contact.die_of,
-                 dict(model.contact.die_disp))
-        model.u, model.state = initial[0].copy(), initial[1].copy()
+        model = self.s.model
         c = model.contact
+        saved = (model.u, model.state, c.ft, c.die_of, dict(c.die_disp))
+        model.u, model.state = self.initial[0].copy(), self.initial[1].copy()
         c.ft, c.die_of = np.zeros_like(c.ft), np.full_like(c.die_of, -1)
         c.die_disp = {k: np.zeros(2) for k in c.die_disp}
         try:
-            _, half, _, _ = newton(model, load_at(0.5 * r), p, Stats())
+            _, half, _, _ = newton(model, self.load_at(0.5 * r), self.p, Stats())
         except NotConverged:
             half = None
         finally:
             model.u, model.state, c.ft, c.die_of, c.die_disp = saved
         exponents = {}
         if half is not None:
-            for k in velocity:
-                step = load_at(r).die_displacement[k]
+            for k in self.velocity:
+                step = self.load_at(r).die_displacement[k]
                 e = step / max(float(np.hypot(*step)), 1e-300)
                 f1 = -float(out["contact"]["die_force"][k] @ e)
                 fh = -float(half["contact"]["die_force"][k] @ e)
@@ -257,183 +469,178 @@ def run(problem: dict, writer) -> dict:
                     exponents[k] = float(np.log(f1 / fh) / np.log(2.0))
         return exponents
 
-    def reaction(info):
+    # ---------------------------------------------------------------------- output
+    def reaction(self, info):
         """Force on force_die (N/m, positive in compression) from a contact evaluation."""
         if info is None:
             return 0.0
-        fy = info["die_force"][force_die][1]
-        return float(fy if sides[force_die] == "above" else -fy)
+        fy = info["die_force"][self.force_die][1]
+        return float(fy if self.sides[self.force_die] == "above" else -fy)
 
-    def width_of(m):
-        b = m.positions()[m.boundary_nodes]
-        return float(b[:, 0].max() - b[:, 0].min())
+    def add_die_work(self, info):
+        """The dies' work from the last row to this one (die_work), and their new state."""
+        s = self.s
+        fdie = info["die_force"] if info else {k: np.zeros(2) for k in self.velocity}
+        ddisp = info["die_disp"] if info else {k: np.zeros(2) for k in self.velocity}
+        for k in self.velocity:
+            s.external += die_work(s.die_force[k], fdie[k], s.die_disp[k], ddisp[k],
+                                   s.exponent.get(k))
+            s.die_force[k], s.die_disp[k] = fdie[k].copy(), ddisp[k].copy()
 
-    def record(r, out):
+    def contact_half_width(self, info) -> float:
+        """Half width of the force die's contact: 2 x the rms lever arm of its normal forces,
+        exactly a for a Hertzian p0 sqrt(1 - x^2 / a^2)."""
+        if info is None:
+            return 0.0
+        k = [d["name"] for d in self.s.model.contact.dies].index(self.force_die)
+        sel = info["active"] & (info["which"] == k)
+        fn = info["fn"][sel]
+        if not fn.sum() > 0:
+            return 0.0
+        xs = info["x"][sel, 0]
+        xc = (fn * xs).sum() / fn.sum()
+        return 2.0 * float(np.sqrt((fn * (xs - xc) ** 2).sum() / fn.sum()))
+
+    def record(self, r, out):
         """One history row (and marker row) for the committed state at reduction r."""
-        t = time_at(r)
-        x = model.positions()
-        b = x[model.boundary_nodes]
+        s = self.s
+        model, stats = s.model, s.stats
+        t = self.time_at(r)
+        b = model.positions()[model.boundary_nodes]
         info = out.get("contact") if out else None
-        fdie = info["die_force"] if info else {k: np.zeros(2) for k in velocity}
-        ddisp = info["die_disp"] if info else {k: np.zeros(2) for k in velocity}
-        for k in velocity:
-            acc["external"] += die_work(acc["die_force"][k], fdie[k], acc["die_disp"][k],
-                                        ddisp[k], acc["exponent"].get(k))
-            acc["die_force"][k], acc["die_disp"][k] = fdie[k].copy(), ddisp[k].copy()
-        half_width = 0.0
-        if info is not None:
-            k = [d["name"] for d in model.contact.dies].index(force_die)
-            sel = info["active"] & (info["which"] == k)
-            fn = info["fn"][sel]
-            if fn.sum() > 0:
-                xs = info["x"][sel, 0]
-                xc = (fn * xs).sum() / fn.sum()
-                # 2 x the rms lever arm: exactly a for a Hertzian p0 sqrt(1 - x^2 / a^2)
-                half_width = 2.0 * float(np.sqrt((fn * (xs - xc) ** 2).sum() / fn.sum()))
-        internal = float((model.w * mat.elastic_energy(material, model.state.be)).sum())
+        self.add_die_work(info)
+        half_width = self.contact_half_width(info)
+        internal = float((model.w * mat.elastic_energy(self.material, model.state.be)).sum())
         penalty = info["penalty_energy"] if info else 0.0
         quality = model.quality()
         jmin = float(jacobian_ratio(model).min())
-        row = dict(time=t, stroke=r * h0, reduction=r, force=reaction(info),
+        residual = s.external - internal - s.plastic - s.friction - penalty
+        row = dict(time=t, stroke=r * self.h0, reduction=r, force=self.reaction(info),
                    width=float(b[:, 0].max() - b[:, 0].min()),
                    height=float(b[:, 1].max() - b[:, 1].min()),
                    area=model.area(),
                    eqps_max=float(model.state.eqps.max()), kinetic_energy=0.0,
-                   internal_energy=internal, plastic_work=acc["plastic"],
-                   external_work=acc["external"],
+                   internal_energy=internal, plastic_work=s.plastic, external_work=s.external,
                    # relative, dimensionless (the contract): (W_ext - stored - dissipated)
                    # / max(W_ext, tiny)
-                   energy_error=(acc["external"] - internal - acc["plastic"] - acc["friction"]
-                                 - penalty) / max(abs(acc["external"]), 1e-300),
-                   energy_residual=acc["external"] - internal - acc["plastic"]
-                   - acc["friction"] - penalty,
-                   friction_work=acc["friction"], contact_energy=penalty,
+                   energy_error=residual / max(abs(s.external), 1e-300),
+                   energy_residual=residual,
+                   friction_work=s.friction, contact_energy=penalty,
                    increments=stats.increments, newton_iterations=(stats.iterations[-1]
                                                                    if stats.iterations else 0),
                    cutbacks=stats.cutbacks, min_angle_deg=float(quality.min()),
-                   penetration_ratio=(info["penetration"] / h_c if info else 0.0),
+                   penetration_ratio=(info["penetration"] / self.h_c if info else 0.0),
                    contact_half_width=half_width, jacobian_ratio_min=jmin,
-                   remeshes=len(remesh_log))
-        acc["min_angle"] = min(acc["min_angle"], row["min_angle_deg"])
-        acc["jratio"] = min(acc.get("jratio", 1.0), jmin)
-        acc["pen"] = max(acc["pen"], row["penetration_ratio"])
-        acc["pen_m"] = max(acc.get("pen_m", 0.0), info["penetration"] if info else 0.0)
-        if remesh_log and "history_jump" not in remesh_log[-1]:
-            # the first row after a remesh against the force history before it, extrapolated:
-            # whether the force the history shows is continuous across the remesh
-            e = remesh_log[-1]
-            expected = float(np.polyval(e["force_fit_before"], r))
-            e["force_next_row"], e["reduction_next_row"] = row["force"], r
-            e["history_jump"] = (row["force"] - expected) / max(abs(expected), 1e-300)
-        writer.history(row)
-        if probe is not None:
-            writer.markers(t, r, marker_base + (probe @ model.u.reshape(-1, 2)))
+                   remeshes=len(s.remesh_log))
+        s.min_angle = min(s.min_angle, row["min_angle_deg"])
+        s.jacobian_ratio_min = min(s.jacobian_ratio_min, jmin)
+        s.max_penetration_ratio = max(s.max_penetration_ratio, row["penetration_ratio"])
+        s.max_penetration = max(s.max_penetration, info["penetration"] if info else 0.0)
+        if s.remesh_log and "history_jump" not in s.remesh_log[-1]:
+            self.note_history_jump(s.remesh_log[-1], r, row["force"])
+        self.writer.history(row)
+        if s.probe is not None:
+            self.writer.markers(t, r, s.marker_base + (s.probe @ model.u.reshape(-1, 2)))
         return row
 
-    def snapshot(r):
+    @staticmethod
+    def note_history_jump(entry, r, force):
+        """The first row after a remesh against the force history before it, extrapolated:
+        whether the force the history shows is continuous across the remesh."""
+        expected = float(np.polyval(entry["force_fit_before"], r))
+        entry["force_next_row"], entry["reduction_next_row"] = force, r
+        entry["history_jump"] = (force - expected) / max(abs(expected), 1e-300)
+
+    def snapshot(self, r):
+        model = self.s.model
         # sigma = tau / (volume ratio to the original body); Model.cauchy divides by the
         # ratio to the current reference mesh only
-        sig = model.cauchy() / j0[..., None]
+        sig = model.cauchy() / self.s.j0[..., None]
         nodal_s = model.nodal_average(sig)
         nodal_e = model.nodal_average(model.state.eqps[..., None])[:, 0]
         data = dict(eqps=np.maximum(nodal_e, 0.0), stress_xx=nodal_s[:, 0],
                     stress_yy=nodal_s[:, 1], stress_xy=nodal_s[:, 2], stress_zz=nodal_s[:, 3],
                     stress_mises=mat.mises(nodal_s), displacement=model.u.reshape(-1, 2))
-        writer.snapshot(r, time_at(r), model.positions(), data, cells=("triangle6", model.enodes))
+        self.writer.snapshot(r, self.time_at(r), model.positions(), data,
+                             cells=("triangle6", model.enodes))
 
-    def can_remesh(r):
-        return len(remesh_log) < p["max_remeshes"] and r < target - 1e-12
+    def summary(self) -> dict:
+        s = self.s
+        model, stats = s.model, s.stats
+        wall = time.perf_counter() - self.started
+        tm = stats.timers
+        self.writer.log(f"fem: {stats.increments} increments, {sum(stats.iterations)} Newton "
+                        f"iterations, {stats.cutbacks} cutbacks, {len(s.remesh_log)} remeshes, "
+                        f"{wall:.1f} s")
+        contact = model.contact_time + s.contact_time
+        other = max(wall - tm.assembly - tm.solve - self.t_build, 0.0)
+        return dict(
+            n_nodes=model.nn, n_elements=model.ne, steps=stats.increments,
+            increments=stats.increments,
+            newton_iterations_mean=(float(np.mean(stats.iterations)) if stats.iterations
+                                    else 0.0),
+            cutbacks=stats.cutbacks, remeshes=len(s.remesh_log), remesh_log=s.remesh_log,
+            linear_solver=model.linear_solver,
+            threads=model.threads,  # of the compiled element passes (model.choose_threads)
+            # PARDISO solutions whose residual was above linear.PARDISO_RESIDUAL, redone by
+            # SuperLU
+            linear_solver_fallbacks=s.fallbacks + model.solve_fallbacks,
+            max_penetration_ratio=s.max_penetration_ratio,
+            max_penetration=s.max_penetration,
+            min_angle_deg=s.min_angle, jacobian_ratio_min=s.jacobian_ratio_min,
+            physics_steps=dict(mesh=self.t_build / wall,
+                               assembly=max(tm.assembly - contact, 0) / wall,
+                               contact=contact / wall, linear_solve=tm.solve / wall,
+                               line_search_and_output=other / wall),
+            formulation="TL P2 + element-mean dilatation (F-bar), Hencky J2 exponential map, "
+                        "penalty rigid contact; remeshing with total Lagrangian from the last "
+                        "mesh",
+        )
 
-    def add_dissipation(out, m=None):
-        m = model if m is None else m
-        if m.plastic:
-            acc["plastic"] += float((m.w * plastic_dissipation(
-                material, out["eqps"] - out["dgamma"], out["eqps"])).sum())
-
-    def on_converged(r, out, it):
-        info = out.get("contact")
-        q = model.quality()
-        e = int(np.argmin(q))
-        ratio = jacobian_ratio(model)
-        ej = int(np.argmin(ratio))
-        forced = p["remesh_at"] > 0 and abs(r - p["remesh_at"]) < 1e-9
-        worn = angle_remesh_element(model, q, p["remesh_min_angle"])
-        remesh_now = can_remesh(r) and (worn is not None or forced
-                                        or ratio[ej] < p["remesh_min_jacobian_ratio"])
-        if q[e] < p["min_angle"] and not remesh_now:
-            raise PhysicalFailure(
-                f"fem: increment {stats.increments}, reduction {r:.4f}: element {e} has a "
-                f"smallest angle of {q[e]:.2f} deg < fem.min_angle = {p['min_angle']:g} deg "
-                f"(mesh too distorted; {len(remesh_log)} of fem.max_remeshes = "
-                f"{p['max_remeshes']} remeshes used)")
-        if ratio[ej] < p["min_jacobian_ratio"] and not remesh_now:
-            c = model.positions()[model.enodes[ej, :3]].mean(0)
-            raise PhysicalFailure(
-                f"fem: increment {stats.increments}, reduction {r:.4f}: element {ej} at "
-                f"({c[0]:.4g}, {c[1]:.4g}) m has a Jacobian ratio min/mean J = "
-                f"{ratio[ej]:.3g} < fem.min_jacobian_ratio = {p['min_jacobian_ratio']:g} "
-                f"(element folding; {len(remesh_log)} of fem.max_remeshes = "
-                f"{p['max_remeshes']} remeshes used)")
-        if info is not None and info["penetration"] > p["max_penetration"] * h_c:
-            k = int(np.argmax(np.where(info["active"], -info["gap"], 0.0)))
-            raise PhysicalFailure(
-                f"fem: increment {stats.increments}, reduction {r:.4f}: node "
-                f"{model.contact.nodes[k]} penetrates a die by {info['penetration']:.3g} m = "
-                f"{info['penetration'] / h_c:.3g} element sizes > fem.max_penetration")
-        add_dissipation(out)
-        if info is not None and model.contact.mu > 0:
-            slip = info.get("slip_work", 0.0)
-            acc["friction"] += slip
-        acc["reduction"] = r
-        if stats.increments == 1 and info is not None:
-            acc["exponent"] = first_exponent(r, out)
-        record(r, out)
-        writer.log(f"fem: increment {stats.increments} reduction {r:.5f}: {it} Newton "
-                   "iterations, relative residuals "
-                   + " ".join(f"{h:.2e}" for h in stats.residuals[-1]))
-        writer.progress(r, f"inc {stats.increments} it {it} cut {stats.cutbacks}"
-                        + (f" remesh {len(remesh_log)}" if remesh_log else ""))
-        if any(abs(r - s) < 1e-9 for s in snaps):
-            snapshot(r)
-        if remesh_now:
-            if forced:
-                raise RemeshNeeded(f"forced at fem.remesh_at = {p['remesh_at']:g}")
-            if worn is not None:
-                raise RemeshNeeded(f"element {worn[0]}: smallest angle {worn[1]:.2f} deg "
-                                   f"({worn[2]:.2f} deg when meshed) < fem.remesh_min_angle = "
-                                   f"{p['remesh_min_angle']:g}")
-            raise RemeshNeeded(f"element {ej}: Jacobian ratio {ratio[ej]:.3g} < "
-                               f"fem.remesh_min_jacobian_ratio = "
-                               f"{p['remesh_min_jacobian_ratio']:g}")
-
-    def re_equilibrate(new, loads, stages, number):
-        """Equilibrium of the transferred state on the new mesh at fixed dies: Newton from
-        it at once, else the out-of-balance force released in `stages` steps."""
-        backup = new.state.copy()
-        try:
-            return newton(new, loads, p, stats)
-        except NotConverged:
-            writer.log(f"fem: remesh {number}: direct re-equilibration failed, releasing "
-                       f"the out-of-balance force in {stages} steps")
-            new.state = backup.copy()
-            new.u = np.zeros(new.ndof)
-            return remesh.relaxed_equilibrium(new, loads, p, stats, stages,
-                                              on_commit=lambda o: add_dissipation(o, new))
-
-    def do_remesh(r, reason):
+    # ---------------------------------------------------------------------- remesh
+    def remesh(self, r, reason):
         """New mesh of the current outline, state moved onto it, equilibrium restored at the
         same die positions; one entry of the remesh log."""
-        nonlocal model, probe, marker_base, j0
+        s = self.s
         t0 = time.perf_counter()
-        old = model
-        loads = load_at(r)
-        last = writer.rows[-1]
-        size = remesh_size(problem, loads.die_displacement)
-        current_markers = marker_base + (probe @ old.u.reshape(-1, 2) if probe is not None
-                                         else 0.0)
+        old = s.model
+        last = self.writer.rows[-1]
+        markers = s.marker_base + (s.probe @ old.u.reshape(-1, 2) if s.probe is not None
+                                   else 0.0)
+        done = self.transfer(old, self.load_at(r), r, reason)
+        s.contact_time += old.contact_time
+        s.fallbacks += old.solve_fallbacks
+        s.model, s.j0 = done.model, done.j0
+        self.add_dissipation(done.out)
+        s.model.commit(done.u, done.out)
+        s.marker_base = markers
+        s.probe = marker_map(s.model, markers)
+        info = done.out.get("contact")
+        for k in self.velocity:
+            # the dies do not move during the re-equilibration: no external work, only the
+            # force the next increment's work starts from
+            s.die_force[k] = info["die_force"][k].copy()
+        entry = self.remesh_entry(r, reason, old, done, last, self.reaction(info), t0)
+        s.remesh_log.append(entry)
+        s.last_remesh_increment = s.stats.increments
+        if s.controller.last_du is not None:
+            # the last increment's displacement field, moved to the new nodes: the next
+            # increment's predictor (without it Newton from the bare committed state on
+            # penalty contact is slow, or fails)
+            nodes, _ = remesh.probes(old.positions(), old.enodes, old.mesh.t.T, s.model.X,
+                                     old.boundary_edges)
+            s.controller.last_du = (nodes @ s.controller.last_du.reshape(-1, 2)).ravel()
+        self.log_remesh(r, reason, old, entry, done.laps)
+
+    def transfer(self, old, loads, r, reason) -> Transfer:
+        """The state of `old` on a new mesh, re-equilibrated at `loads`: the REMESH_ATTEMPTS
+        in turn until one re-equilibrates; PhysicalFailure when none does."""
+        s = self.s
+        size = remesh_size(self.problem, loads.die_displacement)
+        number = len(s.remesh_log) + 1
         failure = None
         for attempt, (algorithm, stages, factor) in enumerate(REMESH_ATTEMPTS):
-            plastic_before = acc["plastic"]
+            plastic_before = s.plastic
             try:
                 mesh_new, darea, laps = remesh.remesh_mesh(
                     old, (lambda x, f=factor: f * size(x)) if factor != 1.0 else size,
@@ -442,64 +649,76 @@ def run(problem: dict, writer) -> dict:
                 # e.g. an outline pinched into two bodies (resolve_laps refuses it)
                 failure = f"the deformed outline could not be meshed: {exc}"
                 continue
-            new = build_model(problem, mesh_new)
+            new = build_model(self.problem, mesh_new)
             j0_new, outside = remesh.transfer_state(old, new)
             remesh.transfer_contact(old, new)
             try:
-                u, out, hist, it = re_equilibrate(new, loads, stages, len(remesh_log) + 1)
-                # a remesh must hand on a mesh that can go on: a re-equilibration that
-                # folds an element past the hard limits failed. Past the remesh triggers
-                # only, the next increment remeshes again.
-                j_new = float(jacobian_ratio(new, u).min())
-                angle_new = float(new.quality(u).min())
-                if j_new < p["min_jacobian_ratio"] or angle_new < p["min_angle"]:
-                    raise NotConverged(
-                        f"its equilibrium distorts the new mesh (Jacobian ratio {j_new:.3g},"
-                        f" fem.min_jacobian_ratio = {p['min_jacobian_ratio']:g}; smallest "
-                        f"angle {angle_new:.3g} deg, fem.min_angle = {p['min_angle']:g})")
-                break
+                u, out, _, it = self.re_equilibrate(new, loads, stages, number)
+                j_new, angle_new = self.check_handed_on(new, u)
+                return Transfer(new, j0_new, darea, outside, laps, u, out, it, j_new,
+                                angle_new)
             except NotConverged as exc:
-                acc["plastic"] = plastic_before  # the failed attempt's stages do not count
+                s.plastic = plastic_before  # the failed attempt's stages do not count
                 failure = (f"the re-equilibration on the new mesh ({new.ne} elements) "
                            f"failed: {exc.args[0]}")
                 if attempt + 1 < len(REMESH_ATTEMPTS):
-                    a, _, s = REMESH_ATTEMPTS[attempt + 1]
-                    writer.log(f"fem: remesh {len(remesh_log) + 1}: {failure}; meshing "
-                               f"again with gmsh algorithm {a}, {s:g} x the element size")
-        else:
-            raise PhysicalFailure(
-                f"fem: remesh {len(remesh_log) + 1} at reduction {r:.4f} ({reason}): "
-                f"{failure}")
-        lap_share = sum(e["area_added"] for e in laps) / old.area()
+                    a, _, f = REMESH_ATTEMPTS[attempt + 1]
+                    self.writer.log(f"fem: remesh {number}: {failure}; meshing again with "
+                                    f"gmsh algorithm {a}, {f:g} x the element size")
+        raise PhysicalFailure(f"fem: remesh {number} at reduction {r:.4f} ({reason}): "
+                              f"{failure}")
+
+    def check_handed_on(self, new, u):
+        """(Jacobian ratio, smallest angle) of the re-equilibrated new mesh. A remesh must hand
+        on a mesh that can go on: a re-equilibration that folds an element past the hard
+        limits failed (NotConverged). Past the remesh triggers only, the next increment
+        remeshes again."""
+        p = self.p
+        j_new = float(jacobian_ratio(new, u).min())
+        angle_new = float(new.quality(u).min())
+        if j_new < p["min_jacobian_ratio"] or angle_new < p["min_angle"]:
+            raise NotConverged(
+                f"its equilibrium distorts the new mesh (Jacobian ratio {j_new:.3g},"
+                f" fem.min_jacobian_ratio = {p['min_jacobian_ratio']:g}; smallest "
+                f"angle {angle_new:.3g} deg, fem.min_angle = {p['min_angle']:g})")
+        return j_new, angle_new
+
+    def re_equilibrate(self, new, loads, stages, number):
+        """Equilibrium of the transferred state on the new mesh at fixed dies: Newton from
+        it at once, else the out-of-balance force released in `stages` steps."""
+        backup = new.state.copy()
+        try:
+            return newton(new, loads, self.p, self.s.stats)
+        except NotConverged:
+            self.writer.log(f"fem: remesh {number}: direct re-equilibration failed, releasing "
+                            f"the out-of-balance force in {stages} steps")
+            new.state = backup.copy()
+            new.u = np.zeros(new.ndof)
+            return remesh.relaxed_equilibrium(new, loads, self.p, self.s.stats, stages,
+                                              on_commit=lambda o: self.add_dissipation(o, new))
+
+    def remesh_entry(self, r, reason, old, done: Transfer, last, force_after, t0) -> dict:
+        """The remesh log's entry: the meshes, the area change and where it went, and the
+        jumps of force, eqps and width across the remesh (started at perf_counter t0)."""
+        model, p = self.s.model, self.p
+        lap_share = sum(e["area_added"] for e in done.laps) / old.area()
         poly = remesh.outline(old)
         perimeter = float(np.hypot(*(np.roll(poly, -1, axis=0) - poly).T).sum())
-        acc["contact_time"] += old.contact_time
-        acc["fallbacks"] = acc.get("fallbacks", 0) + old.solve_fallbacks
-        model, j0 = new, j0_new
-        add_dissipation(out)
-        model.commit(u, out)
-        marker_base = current_markers
-        probe = marker_map(model, marker_base)
-        info = out.get("contact")
-        force_after = reaction(info)
-        for k in velocity:
-            # the dies do not move during the re-equilibration: no external work, only the
-            # force the next increment's work starts from
-            acc["die_force"][k] = info["die_force"][k].copy()
         # the force history before the remesh: a quadratic fit over its last 10 % of
         # reduction (single rows scatter on coarse meshes, and a convex force curve is
         # missed by a straight line)
-        recent = [w for w in writer.rows if w["reduction"] >= r - 0.1]
+        recent = [w for w in self.writer.rows if w["reduction"] >= r - 0.1]
         degree = min(2, len(recent) - 1)
         fit = (np.polyfit([w["reduction"] for w in recent], [w["force"] for w in recent],
                           degree) if degree >= 1 else np.array([last["force"]]))
-        entry = dict(reduction=r, increment=stats.increments, reason=reason,
+        darea = done.area_change
+        entry = dict(reduction=r, increment=self.s.stats.increments, reason=reason,
                      force_fit_before=[float(c) for c in fit],
                      elements_old=old.ne, elements_new=model.ne, nodes_old=old.nn,
-                     nodes_new=model.nn, area_change=darea, outside_share=outside,
+                     nodes_new=model.nn, area_change=darea, outside_share=done.outside_share,
                      # folds closed before meshing: their count, the area they changed
                      # (+ a void filled, - material covered twice) as a share of the area
-                     laps=len(laps), lap_area_change=lap_share, lap_events=laps,
+                     laps=len(done.laps), lap_area_change=lap_share, lap_events=done.laps,
                      # the rest of the area change as a mean normal offset of the outline,
                      # in elements
                      outline_offset_over_h=abs(darea - lap_share) * old.area()
@@ -510,81 +729,81 @@ def run(problem: dict, writer) -> dict:
                      eqps_max_before=last["eqps_max"],
                      eqps_max_after=float(model.state.eqps.max()),
                      width_before=last["width"], width_after=width_of(model),
-                     jacobian_ratio_after=j_new, min_angle_after=angle_new,
-                     newton_iterations=it, wall_s=time.perf_counter() - t0)
+                     jacobian_ratio_after=done.jacobian_ratio,
+                     min_angle_after=done.min_angle, newton_iterations=done.iterations,
+                     wall_s=time.perf_counter() - t0)
         entry["eqps_max_jump"] = entry["eqps_max_after"] - entry["eqps_max_before"]
-        entry["width_jump_over_h0"] = (entry["width_after"] - entry["width_before"]) / h0
-        remesh_log.append(entry)
-        acc["last_remesh_increment"] = stats.increments
-        if controller.get("last_du") is not None:
-            # the last increment's displacement field, moved to the new nodes: the next
-            # increment's predictor (without it Newton from the bare committed state on
-            # penalty contact is slow, or fails)
-            nodes, _ = remesh.probes(old.positions(), old.enodes, old.mesh.t.T, model.X,
-                                     old.boundary_edges)
-            controller["last_du"] = (nodes @ controller["last_du"].reshape(-1, 2)).ravel()
+        entry["width_jump_over_h0"] = (entry["width_after"] - entry["width_before"]) / self.h0
+        return entry
+
+    def log_remesh(self, r, reason, old, entry, laps):
+        number = len(self.s.remesh_log)
         for e in laps:
-            writer.log(f"fem: remesh {len(remesh_log)}: outline lap ({e['kind']}) closed at "
-                       f"({e['x']:.4g}, {e['y']:.4g}) m, area {e['area_added']:+.3g} m^2")
-        writer.log(f"fem: remesh {len(remesh_log)} at reduction {r:.5f} ({reason}): "
-                   f"{old.ne} -> {model.ne} elements, area change {darea:.3g}, force jump "
-                   f"{entry['force_jump']:.3g}, eqps_max {entry['eqps_max_before']:.4g} -> "
-                   f"{entry['eqps_max_after']:.4g}, width jump "
-                   f"{entry['width_jump_over_h0']:.3g} h0, {it} Newton iterations")
+            self.writer.log(f"fem: remesh {number}: outline lap ({e['kind']}) closed at "
+                            f"({e['x']:.4g}, {e['y']:.4g}) m, area {e['area_added']:+.3g} m^2")
+        self.writer.log(
+            f"fem: remesh {number} at reduction {r:.5f} ({reason}): {old.ne} -> "
+            f"{self.s.model.ne} elements, area change {entry['area_change']:.3g}, force jump "
+            f"{entry['force_jump']:.3g}, eqps_max {entry['eqps_max_before']:.4g} -> "
+            f"{entry['eqps_max_after']:.4g}, width jump {entry['width_jump_over_h0']:.3g} h0, "
+            f"{entry['newton_iterations']} Newton iterations")
 
-    controller = {}
-    start = 0.0
+    # ------------------------------------------------------------------ checkpoints
+    def checkpoint_if_due(self, r):
+        writer = self.writer
+        if hasattr(writer, "checkpoint_due") and writer.checkpoint_due() and r < self.target:
+            self.save_checkpoint(r)
 
-    def save_checkpoint(r):
+    def save_checkpoint(self, r):
         import json
 
-        c = model.contact
+        s = self.s
+        model, stats, ctl = s.model, s.stats, s.controller
         st = model.state
         state = dict(reduction=r, X=model.X, u=model.u, be=st.be, eqps=st.eqps,
-                     fbar_inv=st.fbar_inv, tau=st.tau, jbar=st.jbar,
-                     step=controller["step"],
-                     last_step=(controller["last_step"] if controller.get("last_step")
-                                is not None else np.nan),
-                     last_du=(controller["last_du"] if controller.get("last_du") is not None
-                              else np.zeros(0)),
+                     fbar_inv=st.fbar_inv, tau=st.tau, jbar=st.jbar, step=ctl.step,
+                     last_step=ctl.last_step if ctl.last_step is not None else np.nan,
+                     last_du=ctl.last_du if ctl.last_du is not None else np.zeros(0),
                      increments=stats.increments,
                      iterations=np.asarray(stats.iterations, dtype=np.int64),
-                     cutbacks=stats.cutbacks, external=acc["external"],
-                     plastic=acc["plastic"], friction=acc["friction"],
-                     min_angle=acc["min_angle"], pen=acc["pen"], pen_m=acc.get("pen_m", 0.0),
-                     jratio=acc.get("jratio", 1.0), reduction_now=acc["reduction"],
-                     fallbacks=acc.get("fallbacks", 0) + model.solve_fallbacks,
-                     last_remesh_increment=acc["last_remesh_increment"],
-                     remesh_log=json.dumps(remesh_log),
+                     cutbacks=stats.cutbacks, external=s.external, plastic=s.plastic,
+                     friction=s.friction, min_angle=s.min_angle, pen=s.max_penetration_ratio,
+                     pen_m=s.max_penetration, jratio=s.jacobian_ratio_min,
+                     reduction_now=s.reduction, fallbacks=s.fallbacks + model.solve_fallbacks,
+                     last_remesh_increment=s.last_remesh_increment,
+                     remesh_log=json.dumps(s.remesh_log),
                      # the current mesh (a remesh replaces the generated one), its weights
                      # (original-body volumes) and the markers' reference positions
-                     mesh_doflocs=model.mesh.doflocs, mesh_t=model.mesh.t, w=model.w, j0=j0,
-                     marker_base=marker_base)
-        for k in velocity:
-            state[f"die_force_{k}"] = acc["die_force"][k]
-            state[f"die_disp_{k}"] = acc["die_disp"][k]
+                     mesh_doflocs=model.mesh.doflocs, mesh_t=model.mesh.t, w=model.w, j0=s.j0,
+                     marker_base=s.marker_base)
+        for k in self.velocity:
+            state[f"die_force_{k}"] = s.die_force[k]
+            state[f"die_disp_{k}"] = s.die_disp[k]
+        c = model.contact
         if c is not None:
             state.update(contact_ft=c.ft, contact_die_of=c.die_of, contact_weights=c.weights)
             for k, v in c.die_disp.items():
                 state[f"contact_die_disp_{k}"] = v
-        writer.save_checkpoint(state)
+        self.writer.save_checkpoint(state)
 
-    def restore(state):
+    def restore(self, state) -> float:
+        """The run state of a checkpoint (save_checkpoint); returns its reduction."""
         import json
 
         from skfem import MeshTri2
 
-        nonlocal model, probe, marker_base, j0
-        remesh_log[:] = json.loads(str(state["remesh_log"]))
-        if remesh_log:
+        s = self.s
+        s.remesh_log[:] = json.loads(str(state["remesh_log"]))
+        if s.remesh_log:
             mesh_new = MeshTri2(np.array(state["mesh_doflocs"], float),
                                 np.array(state["mesh_t"]))
-            model = build_model(problem, mesh_new)
-            model.w = np.array(state["w"], float)
-            model.volume = model.w.sum(1)
-            j0 = np.array(state["j0"], float)
-            marker_base = np.array(state["marker_base"], float).reshape(-1, 2)
-            probe = marker_map(model, marker_base)
+            s.model = build_model(self.problem, mesh_new)
+            s.model.w = np.array(state["w"], float)
+            s.model.volume = s.model.w.sum(1)
+            s.j0 = np.array(state["j0"], float)
+            s.marker_base = np.array(state["marker_base"], float).reshape(-1, 2)
+            s.probe = marker_map(s.model, s.marker_base)
+        model = s.model
         if not np.array_equal(np.asarray(state["X"]), model.X):
             raise RuntimeError("fem: the checkpoint's mesh differs from the regenerated mesh")
         st = model.state
@@ -593,21 +812,24 @@ def run(problem: dict, writer) -> dict:
         st.fbar_inv, st.tau = np.array(state["fbar_inv"]), np.array(state["tau"])
         st.jbar = np.array(state["jbar"])
         last_du = np.array(state["last_du"], float)
-        controller.update(step=float(state["step"]),
-                          last_step=(None if np.isnan(float(state["last_step"]))
-                                     else float(state["last_step"])),
-                          last_du=last_du if last_du.size else None)
-        stats.increments = int(state["increments"])
-        stats.iterations = [int(i) for i in np.asarray(state["iterations"])]
-        stats.cutbacks = int(state["cutbacks"])
-        for k in ("external", "plastic", "friction", "min_angle", "pen", "pen_m", "jratio"):
-            acc[k] = float(state[k])
-        acc["reduction"] = float(state["reduction_now"])
-        acc["last_remesh_increment"] = int(state["last_remesh_increment"])
-        acc["fallbacks"] = int(state["fallbacks"]) if "fallbacks" in state else 0
-        for k in velocity:
-            acc["die_force"][k] = np.array(state[f"die_force_{k}"], float)
-            acc["die_disp"][k] = np.array(state[f"die_disp_{k}"], float)
+        s.controller = Controller(step=float(state["step"]),
+                                  last_step=(None if np.isnan(float(state["last_step"]))
+                                             else float(state["last_step"])),
+                                  last_du=last_du if last_du.size else None)
+        s.stats.increments = int(state["increments"])
+        s.stats.iterations = [int(i) for i in np.asarray(state["iterations"])]
+        s.stats.cutbacks = int(state["cutbacks"])
+        s.external, s.plastic = float(state["external"]), float(state["plastic"])
+        s.friction, s.min_angle = float(state["friction"]), float(state["min_angle"])
+        s.max_penetration_ratio, s.max_penetration = (float(state["pen"]),
+                                                      float(state["pen_m"]))
+        s.jacobian_ratio_min = float(state["jratio"])
+        s.reduction = float(state["reduction_now"])
+        s.last_remesh_increment = int(state["last_remesh_increment"])
+        s.fallbacks = int(state["fallbacks"]) if "fallbacks" in state else 0
+        for k in self.velocity:
+            s.die_force[k] = np.array(state[f"die_force_{k}"], float)
+            s.die_disp[k] = np.array(state[f"die_disp_{k}"], float)
         c = model.contact
         if c is not None:
             c.weights = np.array(state["contact_weights"], float)
@@ -617,89 +839,13 @@ def run(problem: dict, writer) -> dict:
                 c.die_disp[k] = np.array(state[f"contact_die_disp_{k}"], float)
         return float(state["reduction"])
 
-    snaps = [float(s) for s in load["snapshots"]] + [target]
-    resumed = writer.resume_state() if hasattr(writer, "resume_state") else None
-    if resumed is not None:
-        start = restore(resumed)
-        writer.log(f"fem: resumed at reduction {start:.5f}, increment {stats.increments}")
-    else:
-        record(0.0, None)
-        snapshot(0.0)
 
-    def screen(r, u, out):
-        """A converged increment that leaves an element past the hard limits (fem.min_angle,
-        fem.min_jacobian_ratio) is not committed while a remesh is possible: no row is
-        written from a nearly folded element and no state is moved off it. The last committed
-        state is remeshed instead, or, right after a remesh (remeshing it again changes
-        nothing), the increment is cut back."""
-        if acc["reduction"] <= 0.0 or not can_remesh(acc["reduction"]):
-            # nothing committed yet (a remesh of the undeformed mesh changes nothing), or no
-            # remesh left: on_converged judges the increment
-            return
-        q = model.quality(u)
-        ratio = jacobian_ratio(model, u)
-        e, ej = int(np.argmin(q)), int(np.argmin(ratio))
-        if q[e] >= p["min_angle"] and ratio[ej] >= p["min_jacobian_ratio"]:
-            return
-        what = (f"element {e}: smallest angle {q[e]:.2f} deg < fem.min_angle = "
-                f"{p['min_angle']:g}" if q[e] < p["min_angle"] else
-                f"element {ej}: Jacobian ratio {ratio[ej]:.3g} < fem.min_jacobian_ratio = "
-                f"{p['min_jacobian_ratio']:g}")
-        if stats.increments > acc["last_remesh_increment"]:
-            raise RemeshNeeded(f"the increment to {r:.5f} would leave {what}: the state at "
-                               f"{acc['reduction']:.5f} remeshed instead")
-        raise NotConverged(f"the increment to {r:.5f} would leave {what} (just remeshed)", ej)
+def width_of(model: Model) -> float:
+    b = model.positions()[model.boundary_nodes]
+    return float(b[:, 0].max() - b[:, 0].min())
 
-    def on_converged_and_checkpoint(r, out, it):
-        on_converged(r, out, it)
-        if hasattr(writer, "checkpoint_due") and writer.checkpoint_due() and r < target:
-            save_checkpoint(r)
 
-    while True:
-        try:
-            advance(model, start, target, load_at, p, stats, on_converged_and_checkpoint,
-                    stops=snaps + ([p["remesh_at"]] if p["remesh_at"] > 0 else []),
-                    controller=controller, screen=screen)
-            break
-        except RemeshNeeded as exc:
-            reason = exc.reason
-        except NotConverged as exc:
-            el = f", element {exc.element}" if exc.element is not None else ""
-            r = acc["reduction"]
-            # a stall right after a remesh (no increment since) would loop: fail instead
-            if not (can_remesh(r) and r > 0 and stats.increments > acc["last_remesh_increment"]):
-                raise PhysicalFailure(
-                    f"fem: {exc.args[0]}{el} (reduction {getattr(exc, 'lam', 0):.5f}; "
-                    f"{len(remesh_log)} of fem.max_remeshes = {p['max_remeshes']} remeshes "
-                    "used)") from None
-            reason = f"Newton stall after the last cutback: {exc.args[0]}{el}"
-        start = acc["reduction"]
-        do_remesh(start, reason)
-        if hasattr(writer, "checkpoint_due") and writer.checkpoint_due() and start < target:
-            save_checkpoint(start)
-    wall = time.perf_counter() - started
-    tm = stats.timers
-    writer.log(f"fem: {stats.increments} increments, {sum(stats.iterations)} Newton "
-               f"iterations, {stats.cutbacks} cutbacks, {len(remesh_log)} remeshes, "
-               f"{wall:.1f} s")
-    contact = model.contact_time + acc["contact_time"]
-    other = max(wall - tm.assembly - tm.solve - t_build, 0.0)
-    return dict(
-        n_nodes=model.nn, n_elements=model.ne, steps=stats.increments,
-        increments=stats.increments,
-        newton_iterations_mean=float(np.mean(stats.iterations)) if stats.iterations else 0.0,
-        cutbacks=stats.cutbacks, remeshes=len(remesh_log), remesh_log=remesh_log,
-        linear_solver=model.linear_solver,
-        threads=model.threads,  # of the compiled element passes (model.choose_threads)
-        # PARDISO solutions whose residual was above linear.PARDISO_RESIDUAL, redone by SuperLU
-        linear_solver_fallbacks=acc.get("fallbacks", 0) + model.solve_fallbacks,
-        max_penetration_ratio=acc["pen"],
-        max_penetration=acc.get("pen_m", 0.0),
-        min_angle_deg=acc["min_angle"], jacobian_ratio_min=acc.get("jratio", 1.0),
-        physics_steps=dict(mesh=t_build / wall, assembly=max(tm.assembly - contact, 0) / wall,
-                           contact=contact / wall, linear_solve=tm.solve / wall,
-                           line_search_and_output=other / wall),
-        formulation="TL P2 + element-mean dilatation (F-bar), Hencky J2 exponential map, "
-                    "penalty rigid contact; remeshing with total Lagrangian from the last "
-                    "mesh",
-    )
+def run(problem: dict, writer) -> dict:
+    """Run the forming problem (verification's resolved case) into the run writer; returns
+    the summary's solver extras."""
+    return FormingRun(problem, writer).run()

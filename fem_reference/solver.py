@@ -25,6 +25,17 @@ class Timers:
 
 
 @dataclass
+class Controller:
+    """The increment controller between calls of advance (a remesh, a resumed run): the next
+    step, and the last converged increment's displacement and step, the predictor of the
+    next one. step None: nothing converged yet."""
+
+    step: float | None = None
+    last_du: np.ndarray | None = None
+    last_step: float | None = None
+
+
+@dataclass
 class Stats:
     increments: int = 0
     iterations: list = field(default_factory=list)
@@ -294,8 +305,8 @@ def advance(model: Model, start: float, stop: float, load_at, params: dict, stat
     halvings in a row. Every value in `stops` is hit exactly. on_converged(lam, out, it)
     is called after each commit. Returns the step size to use next.
 
-    controller: an optional dict holding the controller state (step, last_du, last_step), read
-    at the start (a resumed run) and updated before each on_converged call (a checkpoint).
+    controller: an optional Controller, read at the start (a resumed run, a remesh) and
+    updated before each on_converged call (a checkpoint).
 
     screen(lam, u, out): an optional check of a converged increment before it is committed; it
     may raise NotConverged (the increment is cut back) or any other exception (propagated,
@@ -305,9 +316,9 @@ def advance(model: Model, start: float, stop: float, load_at, params: dict, stat
     step = step or params["increment"]
     stops = sorted([s for s in stops if start < s < stop]) + [stop]
     last_du, last_step = None, None
-    if controller:
-        step = controller.get("step", step)
-        last_du, last_step = controller.get("last_du"), controller.get("last_step")
+    if controller is not None and controller.step is not None:
+        step = controller.step
+        last_du, last_step = controller.last_du, controller.last_step
     cuts = 0
     while lam < stop - 1e-12 * max(1.0, abs(stop)):
         target = min(s for s in stops if s > lam + 1e-12 * max(1.0, abs(stop)))
@@ -346,7 +357,7 @@ def advance(model: Model, start: float, stop: float, load_at, params: dict, stat
         stats.residuals.append(hist)
         step = _next_step(step, trial_step, it, params)
         if controller is not None:
-            controller.update(step=step, last_du=last_du, last_step=last_step)
+            controller.step, controller.last_du, controller.last_step = step, last_du, last_step
         if on_converged is not None:
             on_converged(lam, out, it)
     return step
