@@ -13,6 +13,8 @@ non-symmetric). Without friction no tangential work is done at all.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import scipy.sparse as sp
 from numba import njit
@@ -25,7 +27,27 @@ from .quadrature import edge_shape, gauss3
 SMOOTH_KINK_DEG = 15.0
 
 
-def _segments(surface, side):
+class DieSegments(NamedTuple):
+    """A die surface polyline of m segments, as the compiled gap pass reads it."""
+
+    t: np.ndarray  # (m, 2) segment vectors
+    length: np.ndarray  # (m,) their lengths
+    nrm: np.ndarray  # (m, 2) unit normals, out of the die
+    vertex_normal: np.ndarray  # (m + 1, 2) unit mean normals at the vertices
+    blend: np.ndarray  # (m + 1,) lengths over which the normal blends into the vertex normal
+
+
+class NearestDie(NamedTuple):
+    """Per contact point: the nearest die so far, updated die by die by _die_gaps."""
+
+    distance: np.ndarray  # (n,) distance to the nearest die surface
+    gap: np.ndarray  # (n,) signed gap to it (positive outside)
+    normal: np.ndarray  # (n, 2) its blended normal
+    tangent: np.ndarray  # (n, 2) and tangent
+    which: np.ndarray  # (n,) int: its index, -1 for none
+
+
+def _segments(surface, side) -> DieSegments:
     """Segment vectors, lengths, normals (out of the die), vertex normals and blend lengths of
     a die surface polyline (translation-invariant: computed once per die)."""
     t = surface[1:] - surface[:-1]
@@ -40,7 +62,7 @@ def _segments(surface, side):
     blend = np.zeros(len(length) + 1)  # 0: no blending (the ends, sharp corners, straight joints)
     smooth = (kink > 0.0) & (kink < SMOOTH_KINK_DEG)
     blend[1:-1] = np.where(smooth, 0.5 * np.minimum(length[:-1], length[1:]), 0.0)
-    return t, length, nrm, vertex_normal, blend
+    return DieSegments(t, length, nrm, vertex_normal, blend)
 
 
 @njit(cache=True)
@@ -79,20 +101,20 @@ def _nearest_segments(x, p0, t, length2, segment, along, offset, dist2):
 
 
 @njit(cache=True)
-def _die_gaps(x, surface, t, length, nrm, vertex_normal, blend, sign, k, best, gap, normal,
-              tangent, which):
+def _die_gaps(x, surface, segments, sign, k, nearest):
     """RigidContact.gaps for die k (its surface polyline translated to `surface`): the points x
     whose nearest die so far is k take its gap, blended normal and tangent (one compiled
     pass instead of a few dozen small array operations per die and call).
 
     Parameters
     ----------
-    x : (n, 2) points; surface : (m + 1, 2) die vertices; t, nrm : (m, 2) segment vectors and
-    normals; length : (m,); vertex_normal : (m + 1, 2); blend : (m + 1,) blend lengths
+    x : (n, 2) points; surface : (m + 1, 2) die vertices
+    segments : DieSegments of the die
     sign : +1 (die above) or -1 (below); k : the die's index
-    best, gap : (n,) nearest distance and gap so far; normal, tangent : (n, 2); which : (n,)
-    int; updated where die k is nearer
+    nearest : NearestDie so far, updated where die k is nearer
     """
+    t, length, nrm, vertex_normal, blend = segments
+    best, gap, normal, tangent, which = nearest
     n = x.shape[0]
     m = t.shape[0]
     segment = np.empty(n, dtype=np.int64)
@@ -158,18 +180,15 @@ class RigidContact:
         and Newton cycles between the two). Sharp corners keep their jump; a straight die is
         unchanged."""
         n = len(x)
-        best = np.full(n, np.inf)
-        gap = np.full(n, np.inf)
-        normal = np.zeros((n, 2))
-        tangent = np.zeros((n, 2))
-        which = np.full(n, -1)
+        nearest = NearestDie(np.full(n, np.inf), np.full(n, np.inf), np.zeros((n, 2)),
+                             np.zeros((n, 2)), np.full(n, -1))
         x = np.ascontiguousarray(x, dtype=float)
         for k, die in enumerate(self.dies):
             surface = die["surface"] + np.asarray(die_disp.get(die["name"], (0.0, 0.0)))
             # the blend weights fall off over the blend lengths from each smoothed vertex
-            _die_gaps(x, surface, *die["segments"], 1.0 if die["side"] != "below" else -1.0,
-                      k, best, gap, normal, tangent, which)
-        return gap, normal, tangent, which
+            _die_gaps(x, surface, die["segments"], 1.0 if die["side"] != "below" else -1.0,
+                      k, nearest)
+        return nearest.gap, nearest.normal, nearest.tangent, nearest.which
 
     def evaluate(self, x_nodes, x_committed, die_disp, tangent=True, as_blocks=False):
         """Contact forces on the workpiece (ndof) and K_c = -d f_c / d u, at positions x.

@@ -273,6 +273,7 @@ class FormingRun:
 
     # ------------------------------------------------------------------------ the run
     def run(self) -> dict:
+        """Increments to the target, remeshing as the mesh wears; the summary's extras."""
         start = self.begin()
         while True:
             reason = self.advance(start)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -153,32 +154,53 @@ INADMISSIBLE = 1e-12
 CHUNK = 256
 
 
+class PiolaInputs(NamedTuple):
+    """What the compiled stress pass reads at each of n quadrature points."""
+
+    F: np.ndarray  # (n, 2, 2) deformation gradients
+    jbar: np.ndarray  # (n,) J of the stress (the element mean with F-bar)
+    be_n: np.ndarray  # (n, 4) committed elastic left Cauchy-Green tensor
+    eqps_n: np.ndarray  # (n,) committed equivalent plastic strain
+    fbar_inv: np.ndarray  # (n, 2, 2) inverse of the committed F_bar
+
+
+class PiolaOutputs(NamedTuple):
+    """What the compiled stress pass writes: P always, L and Nj with the tangent (else one
+    dummy point), the trial state tau .. Fb with trial_state (else one dummy point)."""
+
+    P: np.ndarray  # (n, 2, 2) first Piola stress
+    L: np.ndarray  # (n, 2, 2, 2, 2) dP/dF
+    Nj: np.ndarray  # (n, 2, 2) dP/dJ_bar
+    tau: np.ndarray  # (n, 4) Kirchhoff stress
+    be: np.ndarray  # (n, 4) updated elastic left Cauchy-Green tensor
+    eqps: np.ndarray  # (n,)
+    dgamma: np.ndarray  # (n,) plastic multiplier of the increment
+    plastic: np.ndarray  # (n,) bool: the return map yielded
+    Fb: np.ndarray  # (n, 2, 2) F_bar
+
+
 @njit(cache=True, parallel=True)
-def _piola_kernel(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, trial_state, P, L, Nj,
-                  tau, be, eqps, dgamma, plastic, Fb):
+def _piola_kernel(mp, points, fbar, tangent, trial_state, out):
     """first_piola / first_piola_tangent at every point, compiled and threaded over chunks of
     points (each point's result is independent of the thread count).
 
     Parameters
     ----------
     mp : (9,) material.kernel_parameters
-    F : (n, 2, 2) deformation gradients; jbar : (n,) J of the stress (element mean)
-    be_n, eqps_n, fbar_inv : committed state, (n, 4), (n,), (n, 2, 2)
+    points : PiolaInputs
     fbar, tangent, trial_state : bool
-    P, L, Nj, tau, be, eqps, dgamma, plastic, Fb : outputs, (n, 2, 2), (n, 2, 2, 2, 2),
-        (n, 2, 2), (n, 4), (n, 4), (n,), (n,), (n,) bool, (n, 2, 2); L and Nj only when
-        tangent, tau to Fb only when trial_state (a residual alone needs P only).
+    out : PiolaOutputs; L and Nj written only when tangent, tau to Fb only when trial_state
+        (a residual alone needs P only)
 
     Returns -2 - i for the first point i whose trial state is inadmissible (a singular trial
     be), else the last point whose return map did not converge, else -1.
     """
-    n = F.shape[0]
+    n = points.F.shape[0]
     chunks = (n + CHUNK - 1) // CHUNK
     status = np.full(chunks, -1, dtype=np.int64)
     for c in prange(chunks):
-        status[c] = _piola_points(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent,
-                                  trial_state, P, L, Nj, tau, be, eqps, dgamma, plastic, Fb,
-                                  c * CHUNK, min(n, (c + 1) * CHUNK))
+        status[c] = _piola_points(mp, points, fbar, tangent, trial_state, out, c * CHUNK,
+                                  min(n, (c + 1) * CHUNK))
     for c in range(chunks):
         if status[c] <= -2:
             return status[c]
@@ -189,10 +211,11 @@ def _piola_kernel(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, trial_stat
 
 
 @njit(cache=True)
-def _piola_points(mp, F, jbar, be_n, eqps_n, fbar_inv, fbar, tangent, trial_state, P, L, Nj,
-                  tau, be, eqps, dgamma, plastic, Fb, start, stop):
+def _piola_points(mp, points, fbar, tangent, trial_state, out, start, stop):
     """_piola_kernel on the points start..stop-1 (one pass per point); returns that range's
     status as _piola_kernel defines it."""
+    F, jbar, be_n, eqps_n, fbar_inv = points
+    P, L, Nj, tau, be, eqps, dgamma, plastic, Fb = out
     bad = -1
     dtau = np.zeros((4, 3))
     dlog = np.empty((3, 3))
@@ -450,10 +473,11 @@ def piola_compiled(material: dict, F, jbar, state: State, fbar: bool, tangent: b
     Fb = np.empty((m, 2, 2))
     Fr = np.ascontiguousarray(F, dtype=float).reshape(n, 2, 2)
     jr = np.ascontiguousarray(np.broadcast_to(jbar, shape), dtype=float).reshape(n)
-    bad = _piola_kernel(mp, Fr, jr, np.ascontiguousarray(state.be).reshape(n, 4),
-                        np.ascontiguousarray(np.broadcast_to(state.eqps, shape)).reshape(n),
-                        np.ascontiguousarray(state.fbar_inv).reshape(n, 2, 2), fbar, tangent,
-                        trial_state, P, L, Nj, tau, be, eqps, dg, plastic, Fb)
+    points = PiolaInputs(Fr, jr, np.ascontiguousarray(state.be).reshape(n, 4),
+                         np.ascontiguousarray(np.broadcast_to(state.eqps, shape)).reshape(n),
+                         np.ascontiguousarray(state.fbar_inv).reshape(n, 2, 2))
+    bad = _piola_kernel(mp, points, fbar, tangent, trial_state,
+                        PiolaOutputs(P, L, Nj, tau, be, eqps, dg, plastic, Fb))
     if bad <= -2:
         point = -2 - bad
         element = int(np.unravel_index(point, shape)[0]) if len(shape) > 1 else point
