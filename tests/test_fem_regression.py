@@ -36,9 +36,10 @@ DATA = Path(__file__).resolve().parent / "regression"
 RUNS = {"disk": ("disk_compression", "2e-3", "fem_disk_2mm"),
         "forging": ("die_forging", "0.002", "fem_forging_2mm")}
 
-# summary keys that are wall time, host or code identity, not results
+# summary keys that are wall time, host, code identity or the harness's, not results (a
+# check compares the keys the stored summary has)
 VOLATILE = {"wall_time_s", "git_commit", "pid", "host", "heartbeat", "code_version",
-            "physics_steps", "versions", "snapshots"}
+            "physics_steps", "versions", "snapshots", "compile_s", "overrides"}
 
 
 def run_case(name: str, out: Path) -> Path:
@@ -62,10 +63,12 @@ def stable_summary(directory: Path) -> dict:
 
 
 def stable_log(directory: Path) -> list:
-    """The run log's lines without their time stamps and the closing wall time."""
+    """The solver's lines of the run log ("fem: ..."), without their time stamps and the
+    closing wall time (the harness's own lines, e.g. about compilation, are left out)."""
     lines = (directory / "log.txt").read_text().splitlines()
     lines = [re.sub(r"^\[ *[0-9.]+ s\] ", "", line) for line in lines]
-    return [re.sub(r"(remeshes), [0-9.]+ s$", r"\1", line) for line in lines]
+    return [re.sub(r"(remeshes), [0-9.]+ s$", r"\1", line) for line in lines
+            if line.startswith("fem: ")]
 
 
 def read_columns(path: Path) -> dict:
@@ -95,7 +98,7 @@ def assert_bitwise(new: Path, stored: Path):
                                 f"{relative_difference(a[column], b[column]):.3g}")
     summary = stable_summary(new)
     expected = json.loads((stored / "summary.json").read_text())
-    for key in sorted(set(summary) | set(expected)):
+    for key in sorted(expected):
         if summary.get(key) != expected.get(key):
             failures.append(f"summary.json:{key}: {summary.get(key)!r:.200} != stored "
                             f"{expected.get(key)!r:.200}")
