@@ -118,6 +118,7 @@ class Runner:
         return row
 
     def point_data(self) -> dict:
+        """The snapshot fields of the workpiece, named as in docs/contracts.md."""
         b = self.sim.workpiece
         from .material import von_mises
 
@@ -126,7 +127,7 @@ class Runner:
             eqps=b.eqps.copy(), stress_xx=s[:, 0].copy(), stress_yy=s[:, 1].copy(),
             stress_xy=s[:, 2].copy(), stress_zz=s[:, 3].copy(), displacement=b.x - b.X0,
             velocity=b.v.copy(), density=b.rho.copy(), pressure=-(s[:, 0] + s[:, 1] + s[:, 3]) / 3,
-            von_mises=von_mises(s), contact_distance=self.sim.dcon.copy(),
+            stress_mises=von_mises(s), contact_distance=self.sim.dcon.copy(),
         )
 
     def output(self, reduction: float) -> None:
