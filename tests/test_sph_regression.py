@@ -14,6 +14,11 @@ The runs cover each compiled path of the solver: rigid dies with mirror images (
 homogeneous case and the coarse disk, to completion), elastic particle dies with friction
 and the Prandtl-Reuss update, the exact volume projection with hourglass control and the
 Wendland kernel, and the Shao-Lo projection without correction, ghosts or artificial stress.
+
+Each run is a fresh process that loads its kernels from the numba cache, which a warm-up
+process fills first: with hourglass control on, a `passes.momentum` compiled in the running
+process gave results a few ulps off those of the same kernel loaded from the cache, so
+a run's last bits depend on whether the cache was warm, and the data are those of a warm one.
 """
 
 from __future__ import annotations
@@ -21,7 +26,9 @@ from __future__ import annotations
 import csv
 import math
 import os
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -50,15 +57,36 @@ RUNS = {
 }
 
 
-def run_sph(name: str, out: Path) -> Path:
-    """Run one regression case with the SPH solver on one thread into `out`."""
+WARM_UP = ["loading.reduction=0.01", "loading.snapshots=[0.01]"]
+
+
+def run_in_process(name: str, out: Path, extra=()) -> None:
     from verification.case import load_case
     from verification.harness import run_case
 
     case, sets = RUNS[name]
-    code, summary = run_case(load_case(case, sets), "sph", out, quiet=True)
+    code, summary = run_case(load_case(case, [*sets, *extra]), "sph", out, quiet=True)
     if code != 0:
         raise RuntimeError(f"{name}: run failed ({summary.get('reason')})")
+
+
+def subprocess_env() -> dict:
+    env = dict(os.environ, SPH_NUM_THREADS="1")
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    return env
+
+
+def warm_cache() -> None:
+    """Compile every kernel the runs use into the numba cache (a short run of each)."""
+    subprocess.run([sys.executable, __file__, "--warm"], check=True, env=subprocess_env(),
+                   cwd=ROOT)
+
+
+def run_sph(name: str, out: Path) -> Path:
+    """Run one regression case with the SPH solver on one thread into `out`, in a fresh
+    process whose kernels come from the (warm) numba cache."""
+    subprocess.run([sys.executable, __file__, "--run", name, str(out)], check=True,
+                   env=subprocess_env(), cwd=ROOT)
     return out
 
 
@@ -93,14 +121,13 @@ def differences(stored: Path, fresh: Path) -> list[str]:
     return out
 
 
-@pytest.fixture(autouse=True)
-def one_thread(monkeypatch):
-    """The parallel energy and power sums depend on the thread count: pin it to one."""
-    monkeypatch.setenv("SPH_NUM_THREADS", "1")
+@pytest.fixture(scope="module")
+def warm():
+    warm_cache()
 
 
 @pytest.mark.parametrize("name", list(RUNS))
-def test_sph_reproduces_stored_run_bitwise(name, tmp_path):
+def test_sph_reproduces_stored_run_bitwise(name, tmp_path, warm):
     """Every column of history.csv and markers.csv equals the stored run to the bit."""
     out = run_sph(name, tmp_path / name)
     problems = []
@@ -112,9 +139,8 @@ def test_sph_reproduces_stored_run_bitwise(name, tmp_path):
 def write() -> None:
     """Regenerate the stored data from the current code (see the module docstring)."""
     import shutil
-    import tempfile
 
-    os.environ["SPH_NUM_THREADS"] = "1"
+    warm_cache()
     with tempfile.TemporaryDirectory() as tmp:
         for name in RUNS:
             out = run_sph(name, Path(tmp) / name)
@@ -124,8 +150,21 @@ def write() -> None:
             print(f"wrote {DATA / name}")
 
 
-if __name__ == "__main__":
-    if "--write" not in sys.argv[1:]:
-        raise SystemExit("usage: python tests/test_sph_regression.py --write")
+def main(args: list[str]) -> None:
+    """--write: regenerate the data; --warm and --run NAME OUT: the test's subprocesses."""
     sys.path.insert(0, str(ROOT))
-    write()
+    os.environ["SPH_NUM_THREADS"] = "1"
+    if args[:1] == ["--write"]:
+        write()
+    elif args[:1] == ["--warm"]:
+        with tempfile.TemporaryDirectory() as tmp:
+            for name in RUNS:
+                run_in_process(name, Path(tmp) / name, WARM_UP)
+    elif args[:1] == ["--run"] and len(args) == 3:
+        run_in_process(args[1], Path(args[2]))
+    else:
+        raise SystemExit("usage: python tests/test_sph_regression.py --write")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
