@@ -36,8 +36,9 @@ def _bounded_inverse(a, b, d, lam_min):
     if rad < 1e-300:
         l1 = max(l1, lam_min)
         return 1.0 / l1, 0.0, 1.0 / l1
-    # eigenvector of l1: (b, l1 - a) or (l1 - d, b)
-    if abs(df) >= 0.0 and (l1 - d) * (l1 - d) + b * b > 0.0:
+    # eigenvector of l1: (l1 - d, b) or (b, l1 - a), the same direction; take the one whose
+    # large entry has no cancellation: l1 - d = rad + df for df >= 0, l1 - a = rad - df else
+    if df >= 0.0:
         ex, ey = l1 - d, b
     else:
         ex, ey = b, l1 - a

@@ -138,3 +138,19 @@ def test_kernels_normalised_and_derivative_consistent():
         assert abs(integral - 1.0) < 1e-6
         fd = np.gradient(w, r)
         assert np.max(np.abs(fd[1:-1] - dw[1:-1])) < 1e-4 * np.abs(dw).max()
+
+
+@pytest.mark.parametrize("a, b, d", [(0.1, 1e-6, 2.0), (2.0, 1e-6, 0.1), (0.1, 1e-3, 1.0),
+                                     (1.0, -1e-4, 0.05), (0.05, 0.02, 0.08)])
+def test_bounded_inverse_matches_the_clipped_eigen_decomposition(a, b, d):
+    """The moment matrix inverse with eigenvalues clipped at lam_min, against numpy's eigen
+    decomposition, every entry to 1e-12 relative or 1e-14 of the largest (numpy's rounding
+    where the exact entry is 0); the small off-diagonal entry too: that is where an
+    eigenvector taken from the cancelling form l1 - d, for a < d, was 1e-4 off."""
+    lam = 0.15
+    w, V = np.linalg.eigh(np.array([[a, b], [b, d]]))
+    exact = V @ np.diag(1.0 / np.maximum(w, lam)) @ V.T
+    got = passes._bounded_inverse(a, b, d, lam)
+    floor = 1e-14 * np.abs(exact).max()
+    for g, e in zip(got, (exact[0, 0], exact[0, 1], exact[1, 1]), strict=True):
+        assert g == pytest.approx(e, rel=1e-12, abs=floor)
