@@ -190,12 +190,9 @@ def die_geometry(x, F, dcon, seg, normal, origin, cell, nx, ny, start, items, xl
         A particle farther than this outside the surface is not found (the solver passes
         2h + twice the contact distance: every particle that can get a mirror image). The
         grid's cells start at its lower-left corner, so how far beyond its `SegmentGrid`
-        reach a segment's bucket covers depends on where the die lies: without this cut (and
-        with the old grid reach of 1.5 spacings) the lower die of the homogeneous case at
-        2 mm found particles up to 2.5 spacings away and the upper die 1.5, the mirror images
-        were chosen up/down asymmetrically, and the block sheared into a trapezoid (bottom
-        wider than top; mid-side marker 4.5 % of h0 off the exact path at 10 particles
-        across, 0.05 % with the cut).
+        reach a segment's bucket covers depends on where the die lies: without this cut an
+        upper and a lower die find particles to different depths, the mirror images are
+        chosen asymmetrically and a compressed block shears into a trapezoid.
     found : (N,) bool array, out
         The die is within reach.
     gap : (N,) float array, out
@@ -245,23 +242,17 @@ def select_ghosts(x, F, spacing, nbr, count, found, gap, nrm, deff, vdie, reach,
     thinning, J = 1). The columns above the touching particles get images (their kernel support
     is completed next to a loaded die); the particles beside the contact edge do not: an
     image there would push them off the die across an open gap, widening the contact by up
-    to 2h (measured: disk at 2.28 mm, force +8 % and the equator 1.7 mm farther out at 50 %
-    with the old "a neighbour touches" rule). The nearest such die wins.
+    to 2h (on the coarse disk the force rose 8 % and the equator moved 1.7 mm out at 50 %).
+    The nearest such die wins.
 
     The image's weight (its volume fraction, `gw`) follows the touching particle's approach:
     1 at gap <= d_j, 0 at gap >= GHOST_APPROACH d_j, a smoothstep between, so a particle
     rolling onto the die (the contact patch growing by one particle at a time) brings its
-    images in over a distance instead of at once (at once, the disk's force jumped by +-15 %
-    at 2.28 mm). The ramp spans the last GHOST_APPROACH - 1 = 0.75 contact distances of the
-    approach. Its length is a regularisation, chosen by measurement on the disk at 2.28 mm
-    (17 across), which is what it affects: the edge particle approaches the die steadily
-    (~0.15 mm per 1 % reduction) while a new column lands only every ~10 %, so over a short
-    ramp its images come in within ~1 % and the force rises in steps (+13 % in 1 %), dipping
-    below the FEM between them. Worst force gap to the 2 mm FEM beyond 10 % reduction, and
-    bulge (max_abs / h0): ramp to 1.5 d: 11.0 %, 2.4 %; 1.75 d: 8.0 %, 2.2 %; 2 d: 9.6 %,
-    2.3 % (overshoot as a pair lands); 2.25 d: 10.5 %, 2.7 %. A longer ramp brings images in
-    beside the contact edge and widens the contact; the steps themselves stay (the patch
-    still grows one column at a time).
+    images in over a distance instead of at once (at once, the disk's force jumps by +-15 %
+    as each column lands). The ramp length is a regularisation: a shorter one lets the force
+    rise in steps as columns land, a longer one brings images in beside the contact edge and
+    widens the contact; 0.75 contact distances gave the disk's force and bulge closest to
+    the FEM's.
 
     Parameters
     ----------
@@ -321,8 +312,8 @@ def select_ghosts(x, F, spacing, nbr, count, found, gap, nrm, deff, vdie, reach,
 
 @njit(cache=True)
 def total_force(f):
-    """Sum over particles of an (N, 2) force array, N/m (numpy's sum along axis 0 of so narrow
-    an array costs ten times this loop)."""
+    """Sum over particles of an (N, 2) force array, N/m (a plain loop: numpy's reduction
+    along the long axis of so narrow an array is the slower one)."""
     sx = 0.0
     sy = 0.0
     for i in range(f.shape[0]):

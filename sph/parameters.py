@@ -7,7 +7,7 @@ none), unit, doc, and optionally min / max / min_exclusive / max_exclusive / cho
 
 Defaults, and why:
 
-* ``smoothing_ratio = 1.5`` (the paper: 1.2-1.5; issue default 1.3): under 50 % plane-strain
+* ``smoothing_ratio = 1.5`` (the paper: 1.2-1.5): under 50 % plane-strain
   compression the lattice stretches 2:1 laterally, and with h = 1.3 dx the lateral support
   keeps one neighbour per side; the 20 x 20 homogeneous case then goes unstable at 46 %
   (force -40 %), while h = 1.5 dx stays within 2 % of the exact force to 50 %.
@@ -27,18 +27,17 @@ Defaults, and why:
 * ``correction_min_eigenvalue = 0.15``: the bound must not bind on an undisturbed body, or
   the correction is not exact where it matters most. The smallest eigenvalue of the moment
   matrix is at a corner particle: 0.236 on the square lattice at h = 1.5 dx, 0.205 and 0.184
-  with 10 % and 15 % jitter (measured), so the former bound 0.25 clipped the four corners
-  (first moment off by 2.7e-2 there). With 0.15 the homogeneous and disk runs are unchanged
-  (their corners carry die images) and forging reaches 70 % at both rungs (default: energy
-  error 0.27 %).
+  with 10 % and 15 % jitter, so a bound of 0.25 would clip the four corners (first moment
+  off by 2.7e-2 there); 0.15 stays below them and still bounds the inverse where the support
+  is cut.
 * ``hourglass_control = 0`` (off): the pair force resists any departure of x_ij from the
   mean F_i, F_j applied to the reference pair with the elastic modulus E, far above the flow
   stress, so under large plastic flow it stiffens the body (measured, coefficient 10:
   frictionless block at 2 mm, force +11.8 % at 50 %; coarse disk, force +53 % and bulge
   31 % of h0 against the FEM; coefficient 1: +37 %, 10 % of h0). It is for small-strain
   elastic dynamics: the oscillating plate meets its 6 % period only with it
-  (tests/test_sph_waves.py sets 10). Its cost is small (N = 1e4 block: 0.047 s of CPU per
-  step with and without, within the noise of this shared 2-core machine).
+  (tests/test_sph_waves.py sets 10). Its cost is small: a few operations per pair in the
+  momentum pass, on pairs the pass visits anyway.
 * ``contact_stiffness = 2`` P-wave moduli: the penalty penetration under a 300 MPa die
   pressure is 0.15 % of a spacing, and the contact oscillation stays within the step bound.
 """

@@ -320,9 +320,9 @@ def _unknowns(yielded, free):
 
 
 # A kept incomplete LU is refactored once a solve with it takes more than this many times the
-# BiCGSTAB iterations of the solve it was made for (plus 2). The factorisation was 24 s of the
-# 54 s that the exact projection's homogeneous compression at 1 mm took to 10 %, made afresh
-# on every one of 4490 steps.
+# BiCGSTAB iterations of the solve it was made for (plus 2): made afresh every step, the
+# factorisation was the larger part of the projection's cost, and the matrix moves little in
+# a step.
 REFACTOR_RATIO = 2.0
 
 

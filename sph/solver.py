@@ -5,8 +5,8 @@ it needs (no plasticity step for an elastic body, no artificial-stress step when
 a frictionless contact step when mu = 0), and each step's wall time is measured, so
 `summary.json` lists the steps that ran and their shares. Bodies are never summed together in
 SPH sums: each body has its own neighbour table and pair passes, and bodies meet only through
-contact steps (rigid dies now; particle dies of the paper-method issue plug in as further
-bodies and a body-body contact step).
+contact steps: `RigidContactStep` against the rigid dies, `BodyContactStep` against the
+elastic particle dies (each a body of its own, `ElasticDie`).
 
 Time stepping (leapfrog, velocities at half steps): at t^n the kinematics pass takes the
 velocity gradient of v^{n-1/2} on x^n, the material step advances stress and density over the
@@ -37,8 +37,8 @@ def choose_threads(n_particles: int) -> int:
     numbers: the parallel energy and power sums depend on the thread count):
     SPH_NUM_THREADS if set, else 1 below PARALLEL_FROM particles (fork/join cost per pass),
     else numba's thread count (NUMBA_NUM_THREADS, the machine's cores by default). Machine
-    load does not enter (it used to, via the load average, which broke reproducibility);
-    the thread count used is written into the summary as `threads`."""
+    load does not enter: the numbers would then depend on what else runs. The thread count
+    used is written into the summary as `threads`."""
     import os
 
     import numba
@@ -143,7 +143,7 @@ class RigidDie:
 
 
 class ElasticDie:
-    """An elastic particle die (`model = "elastic"`, issue 5): a particle body of its own
+    """An elastic particle die (`model = "elastic"`): a particle body of its own
     material on the contracts lattice of `dies[i].body`, elastic only, with its own neighbour
     table. Its back rows (particles farther than thickness - spacing from the surface) are
     driven at the die velocity with the solver's ramp; its surface rows (within one spacing of
