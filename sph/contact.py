@@ -170,20 +170,19 @@ def closest_on_surface(px, py, seg, normal, origin, cell, nx, ny, start, items, 
 
 
 @njit(cache=True, parallel=True)
-def die_geometry(x, F, dcon, seg, normal, origin, cell, nx, ny, start, items, xlo, xhi,
-                 ux, uy, reach, found, gap, nrm, deff, candidates):
+def die_geometry(body, dcon, grid, ux, uy, reach, prox, candidates):
     """Closest-point geometry of every particle against one rigid die.
 
     Parameters
     ----------
-    x : (N, 2) float array
-        Particle positions.
-    F : (N, 4) float array
-        Deformation gradient [xx, xy, yx, yy]: the contact distance is a material layer, so
-        it is scaled by |F^T n| (the thickness ratio of a layer with current normal n).
+    body : records.Particles
+        Reads the positions x and deformation gradients F: the contact distance is a
+        material layer, so it is scaled by |F^T n| (the thickness ratio of a layer with
+        current normal n).
     dcon : (N,) float array
         Contact distance of each particle in the reference configuration, m.
-    seg, normal, origin, cell, nx, ny, start, items, xlo, xhi : the die's `SegmentGrid`.
+    grid : records.DieGrid
+        The die's segment grid.
     ux, uy : float
         Die displacement since t = 0, m.
     reach : float
@@ -193,17 +192,27 @@ def die_geometry(x, F, dcon, seg, normal, origin, cell, nx, ny, start, items, xl
         reach a segment's bucket covers depends on where the die lies: without this cut an
         upper and a lower die find particles to different depths, the mirror images are
         chosen asymmetrically and a compressed block shears into a trapezoid.
-    found : (N,) bool array, out
-        The die is within reach.
-    gap : (N,) float array, out
-        Signed distance to the surface (> 0 outside the die), m.
-    nrm : (N, 2) float array, out
-        Unit normal out of the die at the closest point.
-    deff : (N,) float array, out
-        Current contact distance d_i0 |F^T n|, m.
+    prox : records.Proximity, out
+        found (the die is within reach), gap, nrm and deff (d_i0 |F^T n|) of each particle.
     candidates : (C,) int array
         The particles that can be within reach (`SegmentGrid` box); the others are not found.
     """
+    x = body.x
+    F = body.F
+    found = prox.found
+    gap = prox.gap
+    nrm = prox.nrm
+    deff = prox.deff
+    seg = grid.seg
+    normal = grid.normal
+    origin = grid.origin
+    cell = grid.cell
+    nx = grid.nx
+    ny = grid.ny
+    start = grid.start
+    items = grid.items
+    xlo = grid.xlo
+    xhi = grid.xhi
     found[:] = False
     for c in prange(candidates.shape[0]):  # candidates are distinct: no write conflicts
         i = candidates[c]
@@ -229,8 +238,7 @@ GHOST_APPROACH = 1.75
 
 
 @njit(cache=True, parallel=True)
-def select_ghosts(x, F, spacing, nbr, count, found, gap, nrm, deff, vdie, reach, gdie, gn,
-                  ggap, gvd, gw):
+def select_ghosts(body, nb, spacing, found, gap, nrm, deff, vdie, reach, im):
     """Which particles get a mirror image behind a die, and of which die.
 
     The image is the die's reaction written as a symmetry plane, so it may only stand where
@@ -256,14 +264,27 @@ def select_ghosts(x, F, spacing, nbr, count, found, gap, nrm, deff, vdie, reach,
 
     Parameters
     ----------
-    x : (N, 2) positions; F : (N, 4) deformation gradients; spacing : initial spacing, m.
-    nbr, count : neighbour table.
+    body : records.Particles
+        Reads the positions x and deformation gradients F.
+    nb : records.Neighbours
+    spacing : float
+        Initial spacing, m.
     found, gap, deff : (D, N) arrays; nrm : (D, N, 2) — from `die_geometry` per die.
     vdie : (D, 2) float array
         Die velocities.
     reach : float
-    gdie, gn, ggap, gvd, gw : out, see `passes.velocity_gradient`.
+    im : records.Images, out
+        gdie, gn, ggap, gvd and gw of each particle (see `passes.velocity_gradient`).
     """
+    x = body.x
+    F = body.F
+    nbr = nb.nbr
+    count = nb.count
+    gdie = im.gdie
+    gn = im.gn
+    ggap = im.ggap
+    gvd = im.gvd
+    gw = im.gw
     nd = found.shape[0]
     n = nbr.shape[0]
     for i in prange(n):
@@ -343,35 +364,24 @@ def coulomb_return(ftx, fty, rvx, rvy, vn, nxv, nyv, kt, dt, cap):
 
 
 @njit(cache=True)
-def penalty_contact(v, m, found, gap, nrm, deff, vx, vy, k, zeta, mu, kt, dt, friction, ft,
-                    fc, fg):
-    """Penalty contact of one body with one rigid die; adds the contact forces into fc.
+def penalty_contact(body, prox, vx, vy, law, dt, ft, fg):
+    """Penalty contact of one body with one rigid die; adds the contact forces into body.fc.
 
     Parameters
     ----------
-    v : (N, 2) float array
-        Particle velocities.
-    m : (N,) float array
-        Masses, kg/m.
-    found, gap, nrm, deff : this die's geometry from `die_geometry`.
+    body : records.Particles
+        Reads the velocities v and masses m; adds this die's part of the contact force on
+        each particle into fc (N/m).
+    prox : records.Proximity
+        This die's geometry from `die_geometry`.
     vx, vy : float
         Die velocity, m/s.
-    k : float
-        Normal penalty stiffness, N/m per m of thickness.
-    zeta : float
-        Damping, fraction of critical.
-    mu : float
-        Coulomb coefficient.
-    kt : float
-        Tangential stick stiffness.
+    law : records.ContactLaw
+        Penalty stiffness, damping, Coulomb coefficient, stick stiffness, friction on/off.
     dt : float
         Time step (stick-spring increment).
-    friction : bool
-        False: frictionless (no tangential state).
     ft : (N, 2) float array, in/out
         Tangential force state of each particle against this die.
-    fc : (N, 2) float array, in/out
-        Contact force on each particle (this die's part is added).
     fg : (N, 2) float array
         Force of this die's mirror images on each particle (zeros without images). The images
         carry most of the die's normal load, spread over the particles within 2h of it, so
@@ -386,6 +396,18 @@ def penalty_contact(v, m, found, gap, nrm, deff, vx, vy, k, zeta, mu, kt, dt, fr
         the particle body's face is pressed past the die surface), index of a particle
         inside the die (-1 if none), its gap (m).
     """
+    v = body.v
+    m = body.m
+    fc = body.fc
+    found = prox.found
+    gap = prox.gap
+    nrm = prox.nrm
+    deff = prox.deff
+    k = law.k
+    zeta = law.zeta
+    mu = law.mu
+    kt = law.kt
+    friction = law.friction
     n = v.shape[0]
     fx_tot = 0.0
     fy_tot = 0.0
@@ -444,8 +466,19 @@ def penalty_contact(v, m, found, gap, nrm, deff, vx, vy, k, zeta, mu, kt, dt, fr
 
 
 @njit(cache=True)
-def inside_any(x, dcon, seg, normal, origin, cell, nx, ny, start, items, xlo, xhi, ux, uy):
-    """Signed gaps of all particles to one die (diagnostics, tests): nan where out of reach."""
+def inside_any(x, grid, ux, uy):
+    """Signed gaps of the points x (N, 2) to one die (`records.DieGrid`) displaced by
+    (ux, uy), for diagnostics and tests: nan where out of reach."""
+    seg = grid.seg
+    normal = grid.normal
+    origin = grid.origin
+    cell = grid.cell
+    nx = grid.nx
+    ny = grid.ny
+    start = grid.start
+    items = grid.items
+    xlo = grid.xlo
+    xhi = grid.xhi
     n = x.shape[0]
     out = np.full(n, np.nan)
     for i in range(n):
@@ -457,8 +490,7 @@ def inside_any(x, dcon, seg, normal, origin, cell, nx, ny, start, items, xlo, xh
 
 
 @njit(cache=True)
-def body_contact(xw, vw, mw, Fw, dw, xs, vs, Fs, sidx, n0, ds, k, zeta, mu, kt, dt, friction,
-                 ft, fcw, fcs, reach):
+def body_contact(work, dw, die, surf, law, dt, ft, reach):
     """Penalty contact of the workpiece with a particle die body (same laws as a rigid die).
 
     Each workpiece particle i meets its nearest surface particle j of the die body (within
@@ -467,6 +499,24 @@ def body_contact(xw, vw, mw, Fw, dw, xs, vs, Fs, sidx, n0, ds, k, zeta, mu, kt, 
     Normal force f_n = max(0, k (d_i - g) - 2 zeta sqrt(k m_i) v_n) with v_n the relative normal
     velocity, Coulomb stick spring capped at mu f_n; f on i, -f on j (momentum conserved).
 
+    Parameters
+    ----------
+    work : records.Particles
+        The workpiece: reads x, v, m, F; adds the contact forces into fc.
+    dw : (N,) float array
+        The workpiece particles' reference contact distances, m.
+    die : records.Particles
+        The die body: reads x, v, F; adds the reactions into fc.
+    surf : records.Surface
+        The die body's surface particles (idx, n0, dcon).
+    law : records.ContactLaw
+    dt : float
+        Time step (stick-spring increment).
+    ft : (N, 2) float array, in/out
+        Tangential force state of each workpiece particle against this die.
+    reach : float
+        A surface particle farther than this is not a partner, m.
+
     Returns
     -------
     tuple
@@ -474,6 +524,23 @@ def body_contact(xw, vw, mw, Fw, dw, xs, vs, Fs, sidx, n0, ds, k, zeta, mu, kt, 
         largest penetration d_i - g (m), a workpiece particle whose centre crossed the die
         surface (-1 if none), its gap (m).
     """
+    xw = work.x
+    vw = work.v
+    mw = work.m
+    Fw = work.F
+    fcw = work.fc
+    xs = die.x
+    vs = die.v
+    Fs = die.F
+    fcs = die.fc
+    sidx = surf.idx
+    n0 = surf.n0
+    ds = surf.dcon
+    k = law.k
+    zeta = law.zeta
+    mu = law.mu
+    kt = law.kt
+    friction = law.friction
     n = xw.shape[0]
     ns = sidx.shape[0]
     nrm = np.empty((ns, 2))
@@ -570,10 +637,22 @@ def body_contact(xw, vw, mw, Fw, dw, xs, vs, Fs, sidx, n0, ds, k, zeta, mu, kt, 
 
 
 @njit(cache=True)
-def body_geometry(xw, Fw, dw, xs, Fs, sidx, n0, ds, reach, found, gap, nrm, deff, partner):
+def body_geometry(work, dw, die, surf, reach, prox, partner):
     """Gaps, normals and contact distances of the workpiece particles to a particle die body
     (the surface of `body_contact`: the nearest surface particle's plane), for the mirror
-    images (`select_ghosts`); `partner` is that surface particle (-1 when none in reach)."""
+    images (`select_ghosts`): arguments as `body_contact`, the result in `prox`
+    (records.Proximity); `partner` is that surface particle (-1 when none in reach)."""
+    xw = work.x
+    Fw = work.F
+    xs = die.x
+    Fs = die.F
+    sidx = surf.idx
+    n0 = surf.n0
+    ds = surf.dcon
+    found = prox.found
+    gap = prox.gap
+    nrm = prox.nrm
+    deff = prox.deff
     n = xw.shape[0]
     ns = sidx.shape[0]
     r2 = reach * reach

@@ -118,7 +118,7 @@ def rotate_stress(sxx, syy, sxy, phi):
 
 
 @njit(cache=True)
-def point_update(stress, eqps, L, dt, G, K, plastic, y0, law, hmod, sk, sn, se0):
+def point_update(stress, eqps, L, dt, mat, plastic):
     """One material-point update (tests): Jaumann rotation, elastic predictor, radial return.
 
     Parameters
@@ -128,16 +128,23 @@ def point_update(stress, eqps, L, dt, G, K, plastic, y0, law, hmod, sk, sn, se0)
     L : (4,) float array
         Velocity gradient [dvx/dx, dvx/dy, dvy/dx, dvy/dy].
     dt : float
-    G, K : float
-        Shear and bulk moduli, Pa.
+    mat : records.MaterialParameters
+        Moduli G, K and the hardening.
     plastic : bool
-    y0, law, hmod, sk, sn, se0 : hardening.
 
     Returns
     -------
     (float, float)
         New eqps and dgamma.
     """
+    G = mat.G
+    K = mat.K
+    y0 = mat.y0
+    law = mat.law
+    hmod = mat.hmod
+    sk = mat.sk
+    sn = mat.sn
+    se0 = mat.se0
     lam = K - 2.0 * G / 3.0
     exx = L[0] * dt
     eyy = L[3] * dt
@@ -162,7 +169,7 @@ def point_update(stress, eqps, L, dt, G, K, plastic, y0, law, hmod, sk, sn, se0)
 
 
 @njit(cache=True, parallel=True)
-def stress_update(stress, eqps, rho, m, L, F, dt, G, K, plastic, y0, law, hmod, sk, sn, se0):
+def stress_update(body, dt, mat, plastic):
     """Material step of every particle of a body over dt; density by continuity.
 
     rho <- rho exp(-tr(D) dt); deformation gradient F <- (I + L dt) F (rows [xx, xy, yx,
@@ -172,18 +179,28 @@ def stress_update(stress, eqps, rho, m, L, F, dt, G, K, plastic, y0, law, hmod, 
 
     Parameters
     ----------
-    stress : (N, 4) float array, in/out
-    eqps : (N,) float array, in/out
-    rho : (N,) float array, in/out
-    m : (N,) float array
-    L : (N, 4) float array
-    F : (N, 4) float array, in/out
+    body : records.Particles
+        One body: reads m, L; updates stress, eqps, rho and F.
     dt : float
-    G, K : float
+    mat : records.MaterialParameters
+        Moduli G, K and the hardening.
     plastic : bool
         False: elastic only, no return map.
-    y0, law, hmod, sk, sn, se0 : hardening.
     """
+    stress = body.stress
+    eqps = body.eqps
+    rho = body.rho
+    m = body.m
+    L = body.L
+    F = body.F
+    G = mat.G
+    K = mat.K
+    y0 = mat.y0
+    law = mat.law
+    hmod = mat.hmod
+    sk = mat.sk
+    sn = mat.sn
+    se0 = mat.se0
     n = stress.shape[0]
     lam = K - 2.0 * G / 3.0
     e_el = 0.0
@@ -244,8 +261,7 @@ def von_mises(stress):
 
 
 @njit(cache=True, parallel=True)
-def stress_update_prandtl_reuss(stress, eqps, rho, m, L, F, dt, G, K, plastic, y0, law, hmod,
-                                sk, sn, se0, do_return, drift):
+def stress_update_prandtl_reuss(body, dt, mat, plastic, do_return, drift):
     """The paper's "Dp matrix" update (method.md §3): forward-Euler Prandtl-Reuss tangent.
 
     After the Jaumann rotation, with the strain increment de = D dt (d_zz = 0) and the full
@@ -263,8 +279,23 @@ def stress_update_prandtl_reuss(stress, eqps, rho, m, L, F, dt, G, K, plastic, y
     The forward tangent drifts off the yield surface; `drift[i]` is set to q/sigma_y(eqps) - 1
     after the step for yielded particles (0 otherwise). With `do_return` the stress deviator
     is scaled back onto the surface after the step (a radial correction; the drift is still
-    measured before it). Density, F, energies as `stress_update`.
+    measured before it). Density, F, energies and the arguments as `stress_update`;
+    `drift` is an (N,) float array, out.
     """
+    stress = body.stress
+    eqps = body.eqps
+    rho = body.rho
+    m = body.m
+    L = body.L
+    F = body.F
+    G = mat.G
+    K = mat.K
+    y0 = mat.y0
+    law = mat.law
+    hmod = mat.hmod
+    sk = mat.sk
+    sn = mat.sn
+    se0 = mat.se0
     n = stress.shape[0]
     lam = K - 2.0 * G / 3.0
     e_el = 0.0

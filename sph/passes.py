@@ -52,9 +52,8 @@ def _bounded_inverse(a, b, d, lam_min):
 
 
 @njit(cache=True, parallel=True, fastmath=FAST)
-def velocity_gradient(x, v, m, rho, nbr, count, h, kind, correct, lam_min, grad,
-                      art_factor, want_art, w_spacing, art_n, L, B,
-                      use_ghosts, gdie, gn, ggap, gvd, Lg, gw):
+def velocity_gradient(body, nb, im, h, kind, correct, lam_min, want_art, w_spacing, art_n,
+                      use_ghosts):
     """Pass 1: kernel gradients and the (optionally renormalised) velocity gradient.
 
     L_i = [sum_j V_j (v_j - v_i) (x) grad_i W_ij] . B_i, with B_i = I (no correction) or the
@@ -64,11 +63,18 @@ def velocity_gradient(x, v, m, rho, nbr, count, h, kind, correct, lam_min, grad,
 
     Parameters
     ----------
-    x, v : (N, 2) float arrays
-        Positions (m) and velocities (m/s) of one body.
-    m, rho : (N,) float arrays
-        Masses (kg/m) and densities (kg/m^3).
-    nbr, count : neighbour table and counts from `kernels.build_neighbours`.
+    body : records.Particles
+        One body: reads x, v, m, rho; writes L (velocity gradient) and B (the correction
+        matrix [xx, xy, yy], identity without correction, for the momentum pass).
+    nb : records.Neighbours
+        Its neighbour table; writes grad (g_ij = W'(r_ij)/r_ij per entry, 0 outside the
+        support) and, when `want_art`, art_factor ((W(r_ij)/W(spacing))^n).
+    im : records.Images
+        Mirror images (`contact.select_ghosts`): the image of particle j (gdie[j] >= 0) sits
+        at x_j - 2 ggap_j gn_j with velocity v_die + Q (v_j - v_die), Q = I - 2 n n^T
+        (free-slip symmetry), weighted by gw_j (its volume fraction: images switch on
+        smoothly as the particle comes into contact). Writes Lg, the images' part of L (for
+        the energy bookkeeping: it feeds internal energy without a particle force).
     h : float
         Smoothing length, m.
     kind : int
@@ -77,32 +83,31 @@ def velocity_gradient(x, v, m, rho, nbr, count, h, kind, correct, lam_min, grad,
         Apply the renormalisation.
     lam_min : float
         Lower bound of the moment matrix eigenvalues.
-    grad : (N, K) float array, out
-        g_ij = W'(r_ij)/r_ij per neighbour entry (0 outside the support).
-    art_factor : (N, K) float array, out
-        (W(r_ij)/W(spacing))^n per entry, written when `want_art`.
     want_art : bool
+        Write the artificial-stress factors.
     w_spacing : float
         W at the initial spacing.
     art_n : float
         Artificial stress exponent.
-    L : (N, 4) float array, out
-        Velocity gradient [dvx/dx, dvx/dy, dvy/dx, dvy/dy], 1/s.
-    B : (N, 3) float array, out
-        Correction matrix [xx, xy, yy] (identity without correction), for the momentum pass.
     use_ghosts : bool
-        Add the mirror images of the particles that have one (gdie >= 0).
-    gdie, gn, ggap, gvd : (N,) int, (N, 2), (N,), (N, 2) arrays
-        Mirror die of each particle (-1 none), the die normal at its closest point, its gap
-        and the die velocity (`contact.select_ghosts`). The image sits at x - 2 gap n with
-        velocity v_die + Q (v - v_die), Q = I - 2 n n^T (free-slip symmetry).
-    Lg : (N, 4) float array, out
-        The images' part of L (for the energy bookkeeping: it feeds internal energy without
-        a particle force).
-    gw : (N,) float array
-        Weight of each particle's image (its volume fraction, 0..1): images switch on
-        smoothly as the particle comes into contact (`contact.select_ghosts`).
+        Add the mirror images of the particles that have one.
     """
+    x = body.x
+    v = body.v
+    m = body.m
+    rho = body.rho
+    L = body.L
+    B = body.B
+    nbr = nb.nbr
+    count = nb.count
+    grad = nb.grad
+    art_factor = nb.art_factor
+    gdie = im.gdie
+    gn = im.gn
+    ggap = im.ggap
+    gvd = im.gvd
+    gw = im.gw
+    Lg = im.Lg
     n = x.shape[0]
     supp2 = 4.0 * h * h
     for i in prange(n):
@@ -189,7 +194,9 @@ def velocity_gradient(x, v, m, rho, nbr, count, h, kind, correct, lam_min, grad,
         if correct:
             bxx, bxy, byy = _bounded_inverse(mxx, mxy, myy, lam_min)
         else:
-            bxx, bxy, byy = 1.0, 0.0, 1.0
+            bxx = 1.0
+            bxy = 0.0
+            byy = 1.0
         B[i, 0] = bxx
         B[i, 1] = bxy
         B[i, 2] = byy
@@ -267,9 +274,8 @@ def stress_flux(stress, B, rho, T):
 
 
 @njit(cache=True, parallel=True, fastmath=FAST)
-def momentum(x, v, m, rho, T, L, nbr, count, grad, art_factor, R, want_art,
-             alpha, beta, c, h, reconstruct, a_phys, a_num, kind, use_ghosts, gdie, gn, ggap,
-             fg, hourglass, X0, F, young, gw):
+def momentum(body, nb, im, mat, h, kind, alpha, beta, reconstruct, want_art, use_ghosts,
+             hourglass):
     """Pass 2: momentum equation, Monaghan viscosity and artificial stress.
 
     dv_i/dt = (1/rho_i) sum_j m_j (T_i + T_j) . grad_i W_ij                       (a_phys)
@@ -286,36 +292,57 @@ def momentum(x, v, m, rho, T, L, nbr, count, grad, art_factor, R, want_art,
 
     Parameters
     ----------
-    x, v, m, rho, L : particle arrays of one body (see module doc).
-    T : (N, 4) float array
-        From `stress_flux`.
-    nbr, count, grad, art_factor : neighbour table and the pass-1 per-entry factors.
-    R : (N, 3) float array
-        Artificial stress of each particle (ignored unless `want_art`).
-    alpha, beta : float
-        Viscosity coefficients.
-    c : float
-        Sound speed, m/s.
+    body : records.Particles
+        One body: reads x, v, m, rho, L, T (from `stress_flux`), R (the artificial stress,
+        ignored unless `want_art`), and X0, F for the hourglass control; writes a_phys and
+        a_num (accelerations from the stress and from the numerical terms, m/s^2).
+    nb : records.Neighbours
+        Its neighbour table with the pass-1 factors grad and art_factor.
+    im : records.Images
+        Mirror images (see `velocity_gradient`; ghost pairs are evaluated here, not stored);
+        an image carries T' = Q T Q. Writes fg, the force on each particle from the images
+        of die d, N/m (part of the die's reaction).
+    mat : records.MaterialParameters
+        The body's material: sound speed c, Young's modulus E (hourglass control).
     h : float
         Smoothing length, m.
-    reconstruct : bool
-    a_phys, a_num : (N, 2) float arrays, out
-        Accelerations from the stress and from the numerical terms, m/s^2.
     kind : int
-        Kernel code (ghost pairs are evaluated here, not stored).
-    use_ghosts, gdie, gn, ggap : mirror images (see `velocity_gradient`); an image carries
-        T' = Q T Q.
-    fg : (D, N, 2) float array, out
-        Force on each particle from the images of die d, N/m (part of the die's reaction).
+        Kernel code.
+    alpha, beta : float
+        Viscosity coefficients.
+    reconstruct : bool
+        Viscosity on the velocity minus its linear part.
+    want_art : bool
+    use_ghosts : bool
     hourglass : float
         Stiffness-based hourglass control (Ganzenmueller 2015), 0 = off: for pairs that were
         neighbours in the reference configuration, the pair error
         delta = ((F_i + F_j)/2 X_ij - x_ij) . e_ij (e_ij = x_ij / |x_ij|) is resisted by
         f_i = hourglass E V_i V_j W(|X_ij|) delta / |X_ij|^2 e_ij (symmetric pair force, part
         of a_num). It removes the zero-energy modes the corrected collocation admits.
-    X0 : (N, 2) reference positions; F : (N, 4) deformation gradients; young : E, Pa.
-    gw : (N,) image weights (see `velocity_gradient`).
     """
+    x = body.x
+    v = body.v
+    m = body.m
+    rho = body.rho
+    T = body.T
+    L = body.L
+    R = body.R
+    a_phys = body.a_phys
+    a_num = body.a_num
+    X0 = body.X0
+    F = body.F
+    nbr = nb.nbr
+    count = nb.count
+    grad = nb.grad
+    art_factor = nb.art_factor
+    gdie = im.gdie
+    gn = im.gn
+    ggap = im.ggap
+    gw = im.gw
+    fg = im.fg
+    c = mat.c
+    young = mat.E
     n = x.shape[0]
     supp2 = 4.0 * h * h
     eta2 = 0.01 * h * h

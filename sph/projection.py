@@ -74,9 +74,22 @@ def free_surface(x, m, rho, nbr, count, h, kind):
 
 
 @njit(cache=True)
-def assemble(x, v, m, rho, nbr, count, h, kind, B, index, eta2, dt, gdie, gn, ggap, gvd, gw):
+def assemble(body, nb, im, h, kind, index, eta2, dt):
     """COO entries of -L (rows, cols, vals) over the unknowns and the right-hand side
-    -(1/dt) div u*. index[a] = unknown number of particle a or -1."""
+    -(1/dt) div u*. body (records.Particles: x, v, m, rho, B), nb (records.Neighbours) and
+    im (records.Images) of one body; index[a] = unknown number of particle a or -1."""
+    x = body.x
+    v = body.v
+    m = body.m
+    rho = body.rho
+    B = body.B
+    nbr = nb.nbr
+    count = nb.count
+    gdie = im.gdie
+    gn = im.gn
+    ggap = im.ggap
+    gvd = im.gvd
+    gw = im.gw
     n = x.shape[0]
     nu = 0
     for a in range(n):
@@ -170,8 +183,18 @@ def assemble(x, v, m, rho, nbr, count, h, kind, B, index, eta2, dt, gdie, gn, gg
 
 
 @njit(cache=True)
-def correct(x, v, m, rho, nbr, count, h, kind, P, index, dt, gdie, gn, ggap, gw):
-    """u_a -= dt grad P'_a / rho_a on the unknowns; returns the velocity change (N, 2)."""
+def correct(body, nb, im, h, kind, P, index, dt):
+    """u_a -= dt grad P'_a / rho_a on the unknowns; returns the velocity change (N, 2).
+    Arguments as `assemble`, P the pressure P' of every particle."""
+    x = body.x
+    m = body.m
+    rho = body.rho
+    nbr = nb.nbr
+    count = nb.count
+    gdie = im.gdie
+    gn = im.gn
+    ggap = im.ggap
+    gw = im.gw
     n = x.shape[0]
     dv = np.zeros((n, 2))
     supp2 = 4.0 * h * h
@@ -221,14 +244,27 @@ def _corrected(B, a, gx, gy):
 
 
 @njit(cache=True)
-def divergence_operator(x, v, m, rho, nbr, count, h, kind, B, index, gdie, gn, ggap, gvd, gw):
+def divergence_operator(body, nb, im, h, kind, index):
     """The velocity divergence of the unknowns as a linear map of the velocity change.
 
     div_a u = sum_b V_b (u_b - u_a) . B_a grad_a W_ab, the mirror image of b (if any) adding
     V_b w_b (v_die + Q_b (u_b - v_die) - u_a) . B_a grad_a W_ab', Q = I - 2 n n^T: the same
     divergence as the velocity-gradient pass. Returns the COO entries (rows = unknown number,
     cols = 2 b + component) of its linear part and div_a of the current velocity v.
+    Arguments as `assemble`.
     """
+    x = body.x
+    v = body.v
+    m = body.m
+    rho = body.rho
+    B = body.B
+    nbr = nb.nbr
+    count = nb.count
+    gdie = im.gdie
+    gn = im.gn
+    ggap = im.ggap
+    gvd = im.gvd
+    gw = im.gw
     n = x.shape[0]
     nu = 0
     for a in range(n):
@@ -416,9 +452,8 @@ def project_exact(body, kind, yielded, free, dt, tol, maxiter, kept=None):
     mask, index, nu = _unknowns(yielded, free)
     if nu == 0:
         return np.zeros((n, 2)), 0, 0.0, 0
-    r, c, v, div = divergence_operator(body.x, body.v, body.m, body.rho, body.nbr, body.count,
-                                       body.h, kind, body.B, index, body.gdie, body.gn,
-                                       body.ggap, body.gvd, body.gw)
+    r, c, v, div = divergence_operator(body.particles, body.neighbours, body.images, body.h,
+                                       kind, index)
     if float(np.linalg.norm(div)) == 0.0:
         return np.zeros((n, 2)), 0, 0.0, nu
     moved = np.repeat(yielded, 2)[c]
@@ -442,16 +477,14 @@ def project(body, kind, yielded, free, dt, eta_ratio, tol, maxiter, kept=None):
     if nu == 0:
         return np.zeros((n, 2)), 0, 0.0, 0
     h = body.h
-    rows, cols, vals, rhs = assemble(body.x, body.v, body.m, body.rho, body.nbr, body.count,
-                                     h, kind, body.B, index, (eta_ratio * h) ** 2, dt,
-                                     body.gdie, body.gn, body.ggap, body.gvd, body.gw)
+    rows, cols, vals, rhs = assemble(body.particles, body.neighbours, body.images, h, kind,
+                                     index, (eta_ratio * h) ** 2, dt)
     if float(np.linalg.norm(rhs)) == 0.0:
         return np.zeros((n, 2)), 0, 0.0, nu
     A = sp.csr_matrix((vals, (rows, cols)), shape=(nu, nu))
     sol, its, res = _krylov(A, rhs, tol, maxiter, mask, kept)
     P = np.zeros(n)
     P[mask] = sol
-    dv = correct(body.x, body.v, body.m, body.rho, body.nbr, body.count, h, kind, P, index,
-                 dt, body.gdie, body.gn, body.ggap, body.gw)
+    dv = correct(body.particles, body.neighbours, body.images, h, kind, P, index, dt)
     body.pressure_correction = P
     return dv, its, res, nu

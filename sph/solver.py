@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from . import contact, integrate, kernels, lattice, material, passes, projection
+from . import contact, integrate, kernels, lattice, material, passes, projection, records
 from .errors import InputError, PhysicalFailure
 from .parameters import COURANT_LIMIT
 
@@ -76,6 +76,9 @@ class Material:
             self.se0 = float(d.get("swift_eps0") or (self.y0 / self.sk) ** (1.0 / self.sn))
         else:
             self.se0 = 0.0
+        self.parameters = records.MaterialParameters(
+            G=self.G, K=self.K, E=self.E, c=self.c, y0=self.y0, law=int(self.law),
+            hmod=self.hmod, sk=self.sk, sn=self.sn, se0=self.se0)
 
     def hardening_args(self):
         return (self.y0, self.law, self.hmod, self.sk, self.sn, self.se0)
@@ -126,6 +129,7 @@ class RigidDie:
         self.V = np.asarray(d["velocity"], dtype=float)
         self.ramp = ramp
         self.grid = contact.SegmentGrid(d["surface"], d["side"], reach, cell)
+        self.grid_record = records.die_grid(self.grid)
         self.force = np.zeros(2)  # force on the workpiece particles at the last step
         self.n_contact = 0
         self.n_stick = 0
@@ -135,11 +139,6 @@ class RigidDie:
 
     def velocity(self, t):
         return self.V * self.ramp.factor(t)
-
-    def grid_args(self):
-        g = self.grid
-        return (g.seg, g.normal, g.origin, g.cell, g.nx, g.ny, g.start, g.items,
-                g.x_range[0], g.x_range[1])
 
 
 class ElasticDie:
@@ -174,6 +173,7 @@ class ElasticDie:
         self.n0 = np.ascontiguousarray(n0)
         self.dcon = np.minimum(0.5 * spacing,
                                lattice.outline_distance(pts[self.surface_idx], poly))
+        self.surface = records.surface(self.surface_idx, self.n0, self.dcon)
         self.force = np.zeros(2)
         self.n_contact = 0
         self.n_stick = 0
@@ -234,6 +234,20 @@ class Body:
         self.x_built = None
         self.rebuilds = 0
         self.neighbours_mean = 0.0
+        # the kernels' views of these arrays: the arrays are updated in place, never
+        # replaced, except the neighbour table (a new record at each rebuild) and fg
+        self.particles = records.particles(
+            self.x, self.v, self.m, self.rho, self.X0, self.stress, self.eqps, self.F,
+            self.L, self.B, self.T, self.R, self.a_phys, self.a_num, self.fc)
+        self.neighbours = None
+        self.images = None
+        self.set_image_dies(1)
+
+    def set_image_dies(self, dies: int) -> None:
+        """Room for the image forces of `dies` dies (fg), and the images record on it."""
+        self.fg = np.zeros((dies, len(self.x), 2))
+        self.images = records.images(self.gdie, self.gn, self.ggap, self.gvd, self.gw,
+                                     self.Lg, self.fg)
 
     def ensure_neighbours(self) -> None:
         if self.x_built is not None:
@@ -254,6 +268,7 @@ class Body:
         self.count = count
         self.grad = np.zeros((len(self.x), width))
         self.art_factor = np.zeros((len(self.x), width))
+        self.neighbours = records.neighbours(self.nbr, self.count, self.grad, self.art_factor)
         self.x_built = self.x.copy()
         self.rebuilds += 1
         self.neighbours_mean = float(count.mean())
@@ -293,12 +308,10 @@ class KinematicsStep(Step):
     def __call__(self, sim):
         p = sim.params
         for b in sim.bodies:
-            passes.velocity_gradient(b.x, b.v, b.m, b.rho, b.nbr, b.count, b.h, sim.kernel,
+            passes.velocity_gradient(b.particles, b.neighbours, b.images, b.h, sim.kernel,
                                      p["kernel_correction"], p["correction_min_eigenvalue"],
-                                     b.grad, b.art_factor, sim.want_art, sim.w_spacing,
-                                     p["artificial_stress_exponent"], b.L, b.B,
-                                     sim.use_ghosts, b.gdie, b.gn, b.ggap, b.gvd, b.Lg,
-                                     b.gw)
+                                     sim.want_art, sim.w_spacing,
+                                     p["artificial_stress_exponent"], sim.use_ghosts)
 
 
 class StressStep(Step):
@@ -325,16 +338,13 @@ class StressStep(Step):
                 if not hasattr(b, "drift"):
                     b.drift = np.zeros(len(b.x))
                 e, wp = material.stress_update_prandtl_reuss(
-                    b.stress, b.eqps, b.rho, b.m, b.L, b.F, sim.dt_prev, mt.G, mt.K, True,
-                    *mt.hardening_args(), self.pr_return, b.drift)
+                    b.particles, sim.dt_prev, mt.parameters, True, self.pr_return, b.drift)
                 dmax = float(np.max(np.abs(b.drift))) if len(b.drift) else 0.0
                 sim.drift_max = max(sim.drift_max, dmax)
                 sim.drift_max_run = max(sim.drift_max_run, dmax)
             else:
-                e, wp = material.stress_update(b.stress, b.eqps, b.rho, b.m, b.L, b.F,
-                                               sim.dt_prev, mt.G, mt.K,
-                                               self.plastic and mt.plastic,
-                                               *mt.hardening_args())
+                e, wp = material.stress_update(b.particles, sim.dt_prev, mt.parameters,
+                                               self.plastic and mt.plastic)
             e_el += e
             sim.plastic_work += wp
         sim.elastic_energy = e_el
@@ -361,12 +371,10 @@ class MomentumStep(Step):
         p = sim.params
         for b in sim.bodies:
             passes.stress_flux(b.stress, b.B, b.rho, b.T)
-            passes.momentum(b.x, b.v, b.m, b.rho, b.T, b.L, b.nbr, b.count, b.grad,
-                            b.art_factor, b.R, sim.want_art, p["viscosity_alpha"],
-                            p["viscosity_beta"], b.mat.c, b.h, p["viscosity_reconstruction"],
-                            b.a_phys, b.a_num, sim.kernel, sim.use_ghosts, b.gdie, b.gn,
-                            b.ggap, b.fg, p["hourglass_control"], b.X0, b.F, b.mat.E,
-                            b.gw)
+            passes.momentum(b.particles, b.neighbours, b.images, b.mat.parameters, b.h,
+                            sim.kernel, p["viscosity_alpha"], p["viscosity_beta"],
+                            p["viscosity_reconstruction"], sim.want_art, sim.use_ghosts,
+                            p["hourglass_control"])
             if sim.use_ghosts:
                 np.sum(b.fg, axis=0, out=b.fc)
             else:
@@ -387,7 +395,9 @@ class DieGeometryStep(Step):
         self.nrm = np.zeros((nd, n, 2))
         self.deff = np.zeros((nd, n))
         self.vdie = np.zeros((nd, 2))
-        sim.workpiece.fg = np.zeros((nd, n, 2))
+        self.proximity = [records.proximity(self.found[k], self.gap[k], self.nrm[k],
+                                            self.deff[k]) for k in range(nd)]
+        sim.workpiece.set_image_dies(nd)
         self.candidates = [None] * nd
         self.cand_u = [None] * nd
         self.cand_build = -1
@@ -429,21 +439,25 @@ class DieGeometryStep(Step):
                     2.0 * np.max(np.abs(u - self.cand_u[k])) >= b.skin:
                 self.update_candidates(sim, k, d, u)
             self.vdie[k] = d.velocity(sim.t)
-            contact.die_geometry(b.x, b.F, sim.dcon, *d.grid_args(), u[0], u[1],
-                                 sim.die_reach, self.found[k], self.gap[k], self.nrm[k],
-                                 self.deff[k], self.candidates[k])
+            contact.die_geometry(b.particles, sim.dcon, d.grid_record, u[0], u[1],
+                                 sim.die_reach, self.proximity[k], self.candidates[k])
         nr = len(sim.dies)
         for e, d in enumerate(sim.elastic_dies):
             k = nr + e
             db = d.body
             self.vdie[k] = db.v[d.surface_idx].mean(axis=0)
-            contact.body_geometry(b.x, b.F, sim.dcon, db.x, db.F, d.surface_idx, d.n0, d.dcon,
-                                  2.0 * sim.spacing, self.found[k], self.gap[k], self.nrm[k],
-                                  self.deff[k], self.partner[e])
+            contact.body_geometry(b.particles, sim.dcon, db.particles, d.surface,
+                                  2.0 * sim.spacing, self.proximity[k], self.partner[e])
         if sim.use_ghosts:
-            contact.select_ghosts(b.x, b.F, sim.spacing, b.nbr, b.count, self.found,
+            contact.select_ghosts(b.particles, b.neighbours, sim.spacing, self.found,
                                   self.gap, self.nrm, self.deff, self.vdie, 2.0 * sim.h,
-                                  b.gdie, b.gn, b.ggap, b.gvd, b.gw)
+                                  b.images)
+
+
+def contact_law(sim, mu: float) -> records.ContactLaw:
+    """The penalty law of a contact step: the run's stiffnesses and damping, this mu."""
+    return records.ContactLaw(k=sim.k_contact, zeta=sim.params["contact_damping"], mu=mu,
+                              kt=sim.k_tangent, friction=mu > 0.0)
 
 
 class FrictionStateMixin:
@@ -466,6 +480,7 @@ class RigidContactStep(FrictionStateMixin, Step):
         self.friction = self.mu > 0.0
         self.name = "contact_friction" if self.friction else "contact"
         self.geo = geometry
+        self.law = contact_law(sim, self.mu)
         b = sim.workpiece
         self.ft = {d.name: np.zeros((len(b.x), 2)) for d in sim.dies}
         self.no_ghost = np.zeros((len(b.x), 2))
@@ -477,9 +492,8 @@ class RigidContactStep(FrictionStateMixin, Step):
         for k, d in enumerate(sim.dies):
             vd = g.vdie[k]
             fx, fy, ncon, nstick, pen, bad, gap = contact.penalty_contact(
-                b.v, b.m, g.found[k], g.gap[k], g.nrm[k], g.deff[k], vd[0], vd[1],
-                sim.k_contact, sim.params["contact_damping"], self.mu, sim.k_tangent,
-                max(sim.dt_prev, sim.dt_estimate), self.friction, self.ft[d.name], b.fc,
+                b.particles, g.proximity[k], vd[0], vd[1], self.law,
+                max(sim.dt_prev, sim.dt_estimate), self.ft[d.name],
                 b.fg[k] if sim.use_ghosts else self.no_ghost)
             d.force[:] = (fx, fy)
             if sim.use_ghosts:
@@ -505,6 +519,7 @@ class BodyContactStep(FrictionStateMixin, Step):
         self.mu = float(friction)
         self.friction = self.mu > 0.0
         self.name = "body_contact_friction" if self.friction else "body_contact"
+        self.law = contact_law(sim, self.mu)
         n = len(sim.workpiece.x)
         self.ft = {d.name: np.zeros((n, 2)) for d in sim.elastic_dies}
 
@@ -514,10 +529,8 @@ class BodyContactStep(FrictionStateMixin, Step):
         for e, d in enumerate(sim.elastic_dies):
             b = d.body
             fx, fy, ncon, nstick, pen, bad, gap = contact.body_contact(
-                w.x, w.v, w.m, w.F, sim.dcon, b.x, b.v, b.F, d.surface_idx, d.n0, d.dcon,
-                sim.k_contact, sim.params["contact_damping"], self.mu, sim.k_tangent,
-                max(sim.dt_prev, sim.dt_estimate), self.friction, self.ft[d.name], w.fc,
-                b.fc, reach)
+                w.particles, sim.dcon, b.particles, d.surface, self.law,
+                max(sim.dt_prev, sim.dt_estimate), self.ft[d.name], reach)
             d.force[:] = (fx, fy)
             if sim.use_ghosts:
                 # the workpiece's mirror images against this die: their force on the

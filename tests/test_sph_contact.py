@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 import sph
-from sph import contact
+from sph import contact, records
 from verification.case import load_case
 from verification.rundir import RunWriter
 
@@ -56,10 +56,8 @@ def test_disk_coarse_energy_and_no_penetration(tmp_path):
 def test_forging_coarse_to_70_percent(tmp_path):
     """Forging between the filleted boss/recess dies at twice the default spacing (2.28 mm,
     above the 2 mm fillet radius) to the full 70 % without a particle entering a die (the run
-    would stop); |energy error| < 2 % after the ramp (measured 1.3 %). An earlier version
-    stopped past about 55 % here (energy fed in at the recess corners); measured at the
-    commit before the die-geometry reach fix (f88d8a5) it already reached 70 % (energy error
-    1.5 %), and the slow test runs the default spacing (energy error 0.27 %)."""
+    would stop); |energy error| < 2 % after the ramp (energy fed in at the recess corners
+    is what breaks it); the slow test runs the default spacing."""
     case, problem = problem_of("die_forging", ["sph.spacing=2.28e-3"])
     extras, h = run_problem(case, problem, tmp_path)
     late = h[h.time > problem["sph"]["ramp_time"]]
@@ -76,11 +74,18 @@ def single_particle_geometry(y, vx=0.0):
     F = np.array([[1.0, 0, 0, 1.0]])
     found = np.zeros(1, bool)
     gap, nrm, deff = np.zeros(1), np.zeros((1, 2)), np.zeros(1)
-    g = grid
-    contact.die_geometry(x, F, np.array([1e-3]), g.seg, g.normal, g.origin, g.cell, g.nx,
-                         g.ny, g.start, g.items, g.x_range[0], g.x_range[1], 0.0, 0.0, 2e-3,
-                         found, gap, nrm, deff, np.arange(1))
+    contact.die_geometry(records.particles(x, F=F), np.array([1e-3]), records.die_grid(grid),
+                         0.0, 0.0, 2e-3, records.proximity(found, gap, nrm, deff), np.arange(1))
     return found, gap, nrm, deff
+
+
+def penalty(v, m, geometry, k, zeta, mu, kt, dt, friction, ft, fc):
+    """contact.penalty_contact of particles with velocities v, masses m and contact forces
+    fc against one die of the given (found, gap, nrm, deff), no images."""
+    body = records.particles(np.zeros_like(v), v=v, m=m, fc=fc)
+    law = records.ContactLaw(k=k, zeta=zeta, mu=mu, kt=kt, friction=friction)
+    return contact.penalty_contact(body, records.proximity(*geometry), 0.0, 0.0, law, dt, ft,
+                                   np.zeros((len(v), 2)))
 
 
 def test_coulomb_friction_stick_and_slip():
@@ -93,25 +98,22 @@ def test_coulomb_friction_stick_and_slip():
     ft = np.zeros((1, 2))
     fc = np.zeros((1, 2))
     v = np.array([[1e-3, 0.0]])  # slow sliding: stick
-    fx, fy, ncon, nstick, _, bad, _ = contact.penalty_contact(v, np.array([m]), found, gap, nrm,
-                                                           deff, 0.0, 0.0, k, 0.0, mu, kt, dt,
-                                                           True, ft, fc, np.zeros((1, 2)))
+    geometry = (found, gap, nrm, deff)
+    fx, fy, ncon, nstick, _, bad, _ = penalty(v, np.array([m]), geometry, k, 0.0, mu, kt, dt,
+                                              True, ft, fc)
     fn = k * 0.2e-3
     assert fy == pytest.approx(fn, rel=1e-12) and ncon == 1 and nstick == 1 and bad == -1
     assert fx == pytest.approx(-kt * 1e-3 * dt, rel=1e-12)
     v = np.array([[1e3, 0.0]])  # fast sliding: slip at the Coulomb cap
     for _ in range(3):
         fc[:] = 0.0
-        fx, fy, ncon, nstick, _, bad, _ = contact.penalty_contact(v, np.array([m]), found, gap,
-                                                               nrm, deff, 0.0, 0.0, k, 0.0,
-                                                               mu, kt, dt, True, ft, fc,
-                                                               np.zeros((1, 2)))
+        fx, fy, ncon, nstick, _, bad, _ = penalty(v, np.array([m]), geometry, k, 0.0, mu, kt,
+                                                  dt, True, ft, fc)
     assert nstick == 0
     assert fx == pytest.approx(-mu * fn, rel=1e-12)
     # frictionless: no tangential force at all
     fc[:] = 0.0
-    fx, fy, *_ = contact.penalty_contact(v, np.array([m]), found, gap, nrm, deff, 0.0, 0.0,
-                                         k, 0.0, 0.0, kt, dt, False, ft, fc, np.zeros((1, 2)))
+    fx, fy, *_ = penalty(v, np.array([m]), geometry, k, 0.0, 0.0, kt, dt, False, ft, fc)
     assert fx == 0.0
 
 
@@ -119,9 +121,8 @@ def test_particle_inside_die_is_reported():
     found, gap, nrm, deff = single_particle_geometry(-0.1e-3)
     assert gap[0] == pytest.approx(-0.1e-3)
     fc = np.zeros((1, 2))
-    *_, bad, bad_gap = contact.penalty_contact(np.zeros((1, 2)), np.array([1e-3]), found, gap,
-                                               nrm, deff, 0.0, 0.0, 1e9, 0.0, 0.0, 1e9, 1e-7,
-                                               False, np.zeros((1, 2)), fc, np.zeros((1, 2)))
+    *_, bad, bad_gap = penalty(np.zeros((1, 2)), np.array([1e-3]), (found, gap, nrm, deff),
+                               1e9, 0.0, 0.0, 1e9, 1e-7, False, np.zeros((1, 2)), fc)
     assert bad == 0 and bad_gap == pytest.approx(-0.1e-3)
 
 
@@ -196,15 +197,15 @@ def test_mirror_images_only_on_the_contact_patch():
     found = np.zeros((1, n), bool)
     gap, deff = np.zeros((1, n)), np.zeros((1, n))
     nrm = np.zeros((1, n, 2))
-    g = grid
-    contact.die_geometry(x, F, np.full(n, 0.5e-3), g.seg, g.normal, g.origin, g.cell, g.nx,
-                         g.ny, g.start, g.items, g.x_range[0], g.x_range[1], 0.0, 0.0,
-                         1e-2, found[0], gap[0], nrm[0], deff[0], np.arange(n))
+    body = records.particles(x, F=F)
+    contact.die_geometry(body, np.full(n, 0.5e-3), records.die_grid(grid), 0.0, 0.0, 1e-2,
+                         records.proximity(found[0], gap[0], nrm[0], deff[0]), np.arange(n))
     nbr, count = kernels.build_neighbours(x, 3e-3, 64)
     gdie = np.full(n, -1, np.int64)
     gn, ggap, gvd, gw = np.zeros((n, 2)), np.zeros(n), np.zeros((n, 2)), np.zeros(n)
-    contact.select_ghosts(x, F, dx, nbr, count, found, gap, nrm, deff, np.zeros((1, 2)),
-                          3e-3, gdie, gn, ggap, gvd, gw)
+    images = records.images(gdie, gn, ggap, gvd, gw, np.zeros((n, 4)), np.zeros((1, n, 2)))
+    contact.select_ghosts(body, records.neighbours(nbr, count), dx, found, gap, nrm, deff,
+                          np.zeros((1, 2)), 3e-3, images)
     low = x[:, 1] < 3e-3 + 0.5e-3  # within reach of the die
     on_patch = np.abs(x[:, 0]) < 1.5 * dx
     assert (gdie[low & on_patch] == 0).all()

@@ -1,4 +1,4 @@
-"""Elastic particle dies (issue 5, items 3-4): two elastic blocks pressed together against the
+"""Elastic particle dies: two elastic blocks pressed together against the
 1D elastic answer; the disk between elastic steel plates at the coarse spacing."""
 
 from __future__ import annotations
@@ -133,7 +133,7 @@ def test_body_contact_law_and_crossing_detection():
     force is k (d_i - g) (relative 1e-12, no relative velocity), equal and opposite on the
     die's nearest surface particle (momentum, abs 1e-6 N/m), and a particle whose centre is
     past the die surface is reported (its index), as the run then stops."""
-    from sph import contact
+    from sph import contact, records
 
     dx, k = 1e-3, 1e11
     xs = np.column_stack([np.arange(-3, 4) * dx, np.full(7, 1e-3)])
@@ -144,9 +144,12 @@ def test_body_contact_law_and_crossing_detection():
     for y, crossed in ((0.1e-3, False), (0.6e-3, True)):
         xw = np.array([[0.2 * dx, y]])
         fcw, fcs = np.zeros((1, 2)), np.zeros((7, 2))
-        out = contact.body_contact(xw, np.zeros((1, 2)), np.ones(1), eye[:1], np.full(1, 0.5 * dx),
-                                   xs, np.zeros((7, 2)), eye, sidx, n0, ds, k, 0.3, 0.0, 0.0,
-                                   1e-8, False, np.zeros((1, 2)), fcw, fcs, 2 * dx)
+        work = records.particles(xw, F=eye[:1], fc=fcw)
+        die = records.particles(xs, F=eye, fc=fcs)
+        law = records.ContactLaw(k=k, zeta=0.3, mu=0.0, kt=0.0, friction=False)
+        out = contact.body_contact(work, np.full(1, 0.5 * dx), die,
+                                   records.surface(sidx, n0, ds), law, 1e-8, np.zeros((1, 2)),
+                                   2 * dx)
         g = (xs[3, 1] - y) - 0.5 * dx
         assert out[1] == pytest.approx(-k * (0.5 * dx - g), rel=1e-12)
         assert np.abs(fcs.sum(axis=0) + fcw[0]).max() < 1e-6

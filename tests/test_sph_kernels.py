@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sph import kernels, lattice, passes
+from sph import kernels, lattice, passes, records
 from sph.parameters import PARAMETERS
 
 DX = 1.0e-3
@@ -89,13 +89,10 @@ def velocity_gradient(x, v, h, correct):
     nbr, count = kernels.build_neighbours(x, 2 * h, 80)
     m = np.full(n, 2700.0 * DX * DX)
     rho = np.full(n, 2700.0)
-    grad = np.zeros(nbr.shape)
     L = np.zeros((n, 4))
-    B = np.zeros((n, 3))
-    gdie = np.full(n, -1, np.int64)
-    passes.velocity_gradient(x, v, m, rho, nbr, count, h, 0, correct, LAM_MIN, grad, grad, False,
-                             1.0, 4.0, L, B, False, gdie, np.zeros((n, 2)), np.zeros(n),
-                             np.zeros((n, 2)), np.zeros((n, 4)), np.zeros(n))
+    body = records.particles(x, v=v, m=m, rho=rho, L=L)
+    passes.velocity_gradient(body, records.neighbours(nbr, count), records.no_images(n), h, 0,
+                             correct, LAM_MIN, False, 1.0, 4.0, False)
     return L
 
 

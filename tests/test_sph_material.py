@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sph import kernels, lattice, material, passes
+from sph import kernels, lattice, material, passes, records
 from sph.solver import Material
 
 BASE = dict(name="al", youngs_modulus=70e9, poisson_ratio=0.3, density=2710.0,
@@ -40,9 +40,9 @@ def test_return_mapping_lands_on_the_yield_surface(law):
     for _ in range(60):
         L = rng.normal(size=4) * 2e-3
         trial = stress.copy()
-        material.point_update(trial, eqps, L, 1.0, mat.G, mat.K, False, *args)
+        material.point_update(trial, eqps, L, 1.0, mat.parameters, False)
         new = stress.copy()
-        eqps_new, dg = material.point_update(new, eqps, L, 1.0, mat.G, mat.K, True, *args)
+        eqps_new, dg = material.point_update(new, eqps, L, 1.0, mat.parameters, True)
         sy, _ = material.flow_stress(eqps_new, *args)
         if dg > 0:
             plastic_steps += 1
@@ -66,19 +66,18 @@ def test_plane_strain_elastic_zz_and_uniaxial_yield_includes_szz():
     yields where the full deviator (with s_zz) says, not the paper's eq. 10 with s_zz dropped."""
     mat = Material({**BASE, **LAWS["none"]})
     s = np.zeros(4)
-    material.point_update(s, 0.0, np.array([1e-5, 0.0, 0.0, -3e-5]), 1.0, mat.G, mat.K,
-                          False, *mat.hardening_args())
+    material.point_update(s, 0.0, np.array([1e-5, 0.0, 0.0, -3e-5]), 1.0, mat.parameters,
+                          False)
     assert abs(s[3] - mat.nu * (s[0] + s[1])) < 1e-12 * abs(s[1])
     # confined compression: sigma_xx = sigma_zz = lambda e, sigma_yy = (lambda + 2G) e
     lam = mat.K - 2 * mat.G / 3
     e_y = -mat.y0 / (2 * mat.G) * 1.0000001  # just past first yield: |syy - sxx| = 2 G |e|
     s = np.zeros(4)
-    _, dg = material.point_update(s, 0.0, np.array([0, 0, 0, e_y]), 1.0, mat.G, mat.K, True,
-                                  *mat.hardening_args())
+    _, dg = material.point_update(s, 0.0, np.array([0, 0, 0, e_y]), 1.0, mat.parameters, True)
     assert dg > 0
     s = np.zeros(4)
-    _, dg = material.point_update(s, 0.0, np.array([0, 0, 0, 0.999 * e_y]), 1.0, mat.G, mat.K,
-                                  True, *mat.hardening_args())
+    _, dg = material.point_update(s, 0.0, np.array([0, 0, 0, 0.999 * e_y]), 1.0,
+                                  mat.parameters, True)
     assert dg == 0.0
     assert abs(s[0] - lam * 0.999 * e_y) < 1e-6 * abs(s[1])
 
@@ -114,21 +113,19 @@ def test_prestressed_block_rotated_rigidly_corotates():
     t_end = 0.5 * math.pi / omega
     dt = t_end / steps
     nbr, count = kernels.build_neighbours(X, 2 * h, 64)  # rigid motion: neighbours unchanged
-    grad = np.zeros(nbr.shape)
+    neighbours = records.neighbours(nbr, count)
+    none = records.no_images(n)
     L = np.zeros((n, 4))
-    B = np.zeros((n, 3))
-    none = np.full(n, -1, np.int64)
     checked = {}
     for k in range(steps):
         t_mid = (k + 0.5) * dt  # midpoint rule: the spin of the step at its middle
         c, sn = math.cos(omega * t_mid), math.sin(omega * t_mid)
         x = X @ np.array([[c, -sn], [sn, c]]).T
         v = omega * np.column_stack([-x[:, 1], x[:, 0]])
-        passes.velocity_gradient(x, v, m, rho, nbr, count, h, 0, True, 0.25, grad, grad,
-                                 False, 1.0, 4.0, L, B, False, none, np.zeros((n, 2)),
-                                 np.zeros(n), np.zeros((n, 2)), np.zeros((n, 4)), np.zeros(n))
-        material.stress_update(stress, eqps, rho, m, L, F, dt, mat.G, mat.K, True,
-                               *mat.hardening_args())
+        body = records.particles(x, v=v, m=m, rho=rho, stress=stress, eqps=eqps, F=F, L=L)
+        passes.velocity_gradient(body, neighbours, none, h, 0, True, 0.25, False, 1.0, 4.0,
+                                 False)
+        material.stress_update(body, dt, mat.parameters, True)
         if k + 1 in (steps // 2, steps):
             checked[k + 1] = stress.copy()
     scale = np.abs(s0).max()

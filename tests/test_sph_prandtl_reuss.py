@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sph import material
+from sph import material, records
 from sph.solver import Material
 from tests.exact import homogeneous_compression
 from tests.test_sph_compression import run_case
@@ -25,11 +25,11 @@ def drift_of_a_point(steps: int):
     F = np.array([[1.0, 0.0, 0.0, 1.0]])
     L = np.array([[1.0, 0.3, -0.3, -1.0]])  # with spin: the rotation is part of the update
     drift = np.zeros(1)
+    body = records.particles(np.zeros((1, 2)), m=m, rho=rho, stress=stress, eqps=eqps, F=F, L=L)
     dt = 0.2 / steps
     worst = 0.0
     for _ in range(steps):
-        material.stress_update_prandtl_reuss(stress, eqps, rho, m, L, F, dt, mat.G, mat.K,
-                                             True, *mat.hardening_args(), False, drift)
+        material.stress_update_prandtl_reuss(body, dt, mat.parameters, True, False, drift)
         worst = max(worst, abs(drift[0]))
     return worst, eqps[0]
 
@@ -57,9 +57,9 @@ def test_return_to_the_surface_removes_the_drift():
     F = np.array([[1.0, 0.0, 0.0, 1.0]])
     L = np.array([[1.0, 0.0, 0.0, -1.0]])
     drift = np.zeros(1)
+    body = records.particles(np.zeros((1, 2)), m=m, rho=rho, stress=stress, eqps=eqps, F=F, L=L)
     for _ in range(50):
-        material.stress_update_prandtl_reuss(stress, eqps, rho, m, L, F, 1e-3, mat.G, mat.K,
-                                             True, *mat.hardening_args(), True, drift)
+        material.stress_update_prandtl_reuss(body, 1e-3, mat.parameters, True, True, drift)
     sy, _ = material.flow_stress(eqps[0], *mat.hardening_args())
     q = material.von_mises(stress)[0]
     assert eqps[0] > 0.02 and abs(drift[0]) > 0

@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 import sph
-from sph import kernels, passes, projection
+from sph import kernels, passes, projection, records
 from tests.exact import homogeneous_compression
 from tests.side_by_side import side_by_side
 
@@ -27,22 +27,22 @@ class Lattice:
         self.rho = np.full(n, 2710.0)
         self.nbr, self.count = kernels.build_neighbours(self.x, 2 * H, 80)
         self.h = H
-        self.v = v_of_x(self.x)
-        self.gdie = np.full(n, -1, np.int64)
-        self.gn, self.ggap = np.zeros((n, 2)), np.zeros(n)
-        self.gvd, self.gw = np.zeros((n, 2)), np.zeros(n)
+        self.v = np.ascontiguousarray(v_of_x(self.x), dtype=float)
         self.B = np.zeros((n, 3))
+        self.particles = self.state(self.v)
+        self.neighbours = records.neighbours(self.nbr, self.count)
+        self.images = records.no_images(n)
         self.divergence()  # fills B
+
+    def state(self, v, L=None):
+        return records.particles(self.x, v=v, m=self.m, rho=self.rho, B=self.B, L=L)
 
     def divergence(self, v=None):
         n = len(self.x)
         v = self.v if v is None else v
-        grad = np.zeros(self.nbr.shape)
         L = np.zeros((n, 4))
-        passes.velocity_gradient(self.x, v, self.m, self.rho, self.nbr, self.count, H, 0, True,
-                                 0.25, grad, grad, False, 1.0, 4.0, L, self.B, False,
-                                 self.gdie, self.gn, self.ggap, self.gvd, np.zeros((n, 4)),
-                                 self.gw)
+        passes.velocity_gradient(self.state(v, L), self.neighbours, self.images, H, 0, True,
+                                 0.25, False, 1.0, 4.0, False)
         return L[:, 0] + L[:, 3]
 
     def project(self):

@@ -80,14 +80,20 @@ def test_speed_limit_stops_the_run(tmp_path, monkeypatch):
 def test_non_finite_stress_stops_the_run(tmp_path, monkeypatch):
     """A NaN put into one particle's stress at step 2000 (after 6 history rows): exit 3, the
     diagnosis names the first non-finite particle and its values; no row at or after it."""
+    from numba import njit
+
     real = material.stress_update
     calls = {"n": 0}
 
-    def poisoned(stress, *args):
-        out = real(stress, *args)
+    @njit
+    def poison(body):
+        body.stress[7, 1] = np.nan
+
+    def poisoned(body, *args):
+        out = real(body, *args)
         calls["n"] += 1
         if calls["n"] >= 2000:
-            stress[7, 1] = np.nan
+            poison(body)
         return out
 
     monkeypatch.setattr(material, "stress_update", poisoned)
