@@ -170,43 +170,49 @@ def closest_on_surface(px, py, seg, normal, origin, cell, nx, ny, start, items, 
 
 
 @njit(cache=True, parallel=True)
-def die_geometry(x, F, dcon, seg, normal, origin, cell, nx, ny, start, items, xlo, xhi,
-                 ux, uy, reach, found, gap, nrm, deff, candidates):
+def die_geometry(body, dcon, grid, ux, uy, reach, prox, candidates):
     """Closest-point geometry of every particle against one rigid die.
 
     Parameters
     ----------
-    x : (N, 2) float array
-        Particle positions.
-    F : (N, 4) float array
-        Deformation gradient [xx, xy, yx, yy]: the contact distance is a material layer, so
-        it is scaled by |F^T n| (the thickness ratio of a layer with current normal n).
+    body : records.Particles
+        Reads the positions x and deformation gradients F: the contact distance is a
+        material layer, so it is scaled by |F^T n| (the thickness ratio of a layer with
+        current normal n).
     dcon : (N,) float array
         Contact distance of each particle in the reference configuration, m.
-    seg, normal, origin, cell, nx, ny, start, items, xlo, xhi : the die's `SegmentGrid`.
+    grid : records.DieGrid
+        The die's segment grid.
     ux, uy : float
         Die displacement since t = 0, m.
     reach : float
         A particle farther than this outside the surface is not found (the solver passes
         2h + twice the contact distance: every particle that can get a mirror image). The
         grid's cells start at its lower-left corner, so how far beyond its `SegmentGrid`
-        reach a segment's bucket covers depends on where the die lies: without this cut (and
-        with the old grid reach of 1.5 spacings) the lower die of the homogeneous case at
-        2 mm found particles up to 2.5 spacings away and the upper die 1.5, the mirror images
-        were chosen up/down asymmetrically, and the block sheared into a trapezoid (bottom
-        wider than top; mid-side marker 4.5 % of h0 off the exact path at 10 particles
-        across, 0.05 % with the cut).
-    found : (N,) bool array, out
-        The die is within reach.
-    gap : (N,) float array, out
-        Signed distance to the surface (> 0 outside the die), m.
-    nrm : (N, 2) float array, out
-        Unit normal out of the die at the closest point.
-    deff : (N,) float array, out
-        Current contact distance d_i0 |F^T n|, m.
+        reach a segment's bucket covers depends on where the die lies: without this cut an
+        upper and a lower die find particles to different depths, the mirror images are
+        chosen asymmetrically and a compressed block shears into a trapezoid.
+    prox : records.Proximity, out
+        found (the die is within reach), gap, nrm and deff (d_i0 |F^T n|) of each particle.
     candidates : (C,) int array
         The particles that can be within reach (`SegmentGrid` box); the others are not found.
     """
+    x = body.x
+    F = body.F
+    found = prox.found
+    gap = prox.gap
+    nrm = prox.nrm
+    deff = prox.deff
+    seg = grid.seg
+    normal = grid.normal
+    origin = grid.origin
+    cell = grid.cell
+    nx = grid.nx
+    ny = grid.ny
+    start = grid.start
+    items = grid.items
+    xlo = grid.xlo
+    xhi = grid.xhi
     found[:] = False
     for c in prange(candidates.shape[0]):  # candidates are distinct: no write conflicts
         i = candidates[c]
@@ -232,8 +238,7 @@ GHOST_APPROACH = 1.75
 
 
 @njit(cache=True, parallel=True)
-def select_ghosts(x, F, spacing, nbr, count, found, gap, nrm, deff, vdie, reach, gdie, gn,
-                  ggap, gvd, gw):
+def select_ghosts(body, nb, spacing, found, gap, nrm, deff, vdie, reach, im):
     """Which particles get a mirror image behind a die, and of which die.
 
     The image is the die's reaction written as a symmetry plane, so it may only stand where
@@ -245,34 +250,41 @@ def select_ghosts(x, F, spacing, nbr, count, found, gap, nrm, deff, vdie, reach,
     thinning, J = 1). The columns above the touching particles get images (their kernel support
     is completed next to a loaded die); the particles beside the contact edge do not: an
     image there would push them off the die across an open gap, widening the contact by up
-    to 2h (measured: disk at 2.28 mm, force +8 % and the equator 1.7 mm farther out at 50 %
-    with the old "a neighbour touches" rule). The nearest such die wins.
+    to 2h (on the coarse disk the force rose 8 % and the equator moved 1.7 mm out at 50 %).
+    The nearest such die wins.
 
     The image's weight (its volume fraction, `gw`) follows the touching particle's approach:
     1 at gap <= d_j, 0 at gap >= GHOST_APPROACH d_j, a smoothstep between, so a particle
     rolling onto the die (the contact patch growing by one particle at a time) brings its
-    images in over a distance instead of at once (at once, the disk's force jumped by +-15 %
-    at 2.28 mm). The ramp spans the last GHOST_APPROACH - 1 = 0.75 contact distances of the
-    approach. Its length is a regularisation, chosen by measurement on the disk at 2.28 mm
-    (17 across), which is what it affects: the edge particle approaches the die steadily
-    (~0.15 mm per 1 % reduction) while a new column lands only every ~10 %, so over a short
-    ramp its images come in within ~1 % and the force rises in steps (+13 % in 1 %), dipping
-    below the FEM between them. Worst force gap to the 2 mm FEM beyond 10 % reduction, and
-    bulge (max_abs / h0): ramp to 1.5 d: 11.0 %, 2.4 %; 1.75 d: 8.0 %, 2.2 %; 2 d: 9.6 %,
-    2.3 % (overshoot as a pair lands); 2.25 d: 10.5 %, 2.7 %. A longer ramp brings images in
-    beside the contact edge and widens the contact; the steps themselves stay (the patch
-    still grows one column at a time).
+    images in over a distance instead of at once (at once, the disk's force jumps by +-15 %
+    as each column lands). The ramp length is a regularisation: a shorter one lets the force
+    rise in steps as columns land, a longer one brings images in beside the contact edge and
+    widens the contact; 0.75 contact distances gave the disk's force and bulge closest to
+    the FEM's.
 
     Parameters
     ----------
-    x : (N, 2) positions; F : (N, 4) deformation gradients; spacing : initial spacing, m.
-    nbr, count : neighbour table.
+    body : records.Particles
+        Reads the positions x and deformation gradients F.
+    nb : records.Neighbours
+    spacing : float
+        Initial spacing, m.
     found, gap, deff : (D, N) arrays; nrm : (D, N, 2) — from `die_geometry` per die.
     vdie : (D, 2) float array
         Die velocities.
     reach : float
-    gdie, gn, ggap, gvd, gw : out, see `passes.velocity_gradient`.
+    im : records.Images, out
+        gdie, gn, ggap, gvd and gw of each particle (see `passes.velocity_gradient`).
     """
+    x = body.x
+    F = body.F
+    nbr = nb.nbr
+    count = nb.count
+    gdie = im.gdie
+    gn = im.gn
+    ggap = im.ggap
+    gvd = im.gvd
+    gw = im.gw
     nd = found.shape[0]
     n = nbr.shape[0]
     for i in prange(n):
@@ -321,8 +333,8 @@ def select_ghosts(x, F, spacing, nbr, count, found, gap, nrm, deff, vdie, reach,
 
 @njit(cache=True)
 def total_force(f):
-    """Sum over particles of an (N, 2) force array, N/m (numpy's sum along axis 0 of so narrow
-    an array costs ten times this loop)."""
+    """Sum over particles of an (N, 2) force array, N/m (a plain loop: numpy's reduction
+    along the long axis of so narrow an array is the slower one)."""
     sx = 0.0
     sy = 0.0
     for i in range(f.shape[0]):
@@ -352,35 +364,24 @@ def coulomb_return(ftx, fty, rvx, rvy, vn, nxv, nyv, kt, dt, cap):
 
 
 @njit(cache=True)
-def penalty_contact(v, m, found, gap, nrm, deff, vx, vy, k, zeta, mu, kt, dt, friction, ft,
-                    fc, fg):
-    """Penalty contact of one body with one rigid die; adds the contact forces into fc.
+def penalty_contact(body, prox, vx, vy, law, dt, ft, fg):
+    """Penalty contact of one body with one rigid die; adds the contact forces into body.fc.
 
     Parameters
     ----------
-    v : (N, 2) float array
-        Particle velocities.
-    m : (N,) float array
-        Masses, kg/m.
-    found, gap, nrm, deff : this die's geometry from `die_geometry`.
+    body : records.Particles
+        Reads the velocities v and masses m; adds this die's part of the contact force on
+        each particle into fc (N/m).
+    prox : records.Proximity
+        This die's geometry from `die_geometry`.
     vx, vy : float
         Die velocity, m/s.
-    k : float
-        Normal penalty stiffness, N/m per m of thickness.
-    zeta : float
-        Damping, fraction of critical.
-    mu : float
-        Coulomb coefficient.
-    kt : float
-        Tangential stick stiffness.
+    law : records.ContactLaw
+        Penalty stiffness, damping, Coulomb coefficient, stick stiffness, friction on/off.
     dt : float
         Time step (stick-spring increment).
-    friction : bool
-        False: frictionless (no tangential state).
     ft : (N, 2) float array, in/out
         Tangential force state of each particle against this die.
-    fc : (N, 2) float array, in/out
-        Contact force on each particle (this die's part is added).
     fg : (N, 2) float array
         Force of this die's mirror images on each particle (zeros without images). The images
         carry most of the die's normal load, spread over the particles within 2h of it, so
@@ -395,6 +396,18 @@ def penalty_contact(v, m, found, gap, nrm, deff, vx, vy, k, zeta, mu, kt, dt, fr
         the particle body's face is pressed past the die surface), index of a particle
         inside the die (-1 if none), its gap (m).
     """
+    v = body.v
+    m = body.m
+    fc = body.fc
+    found = prox.found
+    gap = prox.gap
+    nrm = prox.nrm
+    deff = prox.deff
+    k = law.k
+    zeta = law.zeta
+    mu = law.mu
+    kt = law.kt
+    friction = law.friction
     n = v.shape[0]
     fx_tot = 0.0
     fy_tot = 0.0
@@ -453,8 +466,19 @@ def penalty_contact(v, m, found, gap, nrm, deff, vx, vy, k, zeta, mu, kt, dt, fr
 
 
 @njit(cache=True)
-def inside_any(x, dcon, seg, normal, origin, cell, nx, ny, start, items, xlo, xhi, ux, uy):
-    """Signed gaps of all particles to one die (diagnostics, tests): nan where out of reach."""
+def inside_any(x, grid, ux, uy):
+    """Signed gaps of the points x (N, 2) to one die (`records.DieGrid`) displaced by
+    (ux, uy), for diagnostics and tests: nan where out of reach."""
+    seg = grid.seg
+    normal = grid.normal
+    origin = grid.origin
+    cell = grid.cell
+    nx = grid.nx
+    ny = grid.ny
+    start = grid.start
+    items = grid.items
+    xlo = grid.xlo
+    xhi = grid.xhi
     n = x.shape[0]
     out = np.full(n, np.nan)
     for i in range(n):
@@ -466,8 +490,7 @@ def inside_any(x, dcon, seg, normal, origin, cell, nx, ny, start, items, xlo, xh
 
 
 @njit(cache=True)
-def body_contact(xw, vw, mw, Fw, dw, xs, vs, Fs, sidx, n0, ds, k, zeta, mu, kt, dt, friction,
-                 ft, fcw, fcs, reach):
+def body_contact(work, dw, die, surf, law, dt, ft, reach):
     """Penalty contact of the workpiece with a particle die body (same laws as a rigid die).
 
     Each workpiece particle i meets its nearest surface particle j of the die body (within
@@ -476,6 +499,24 @@ def body_contact(xw, vw, mw, Fw, dw, xs, vs, Fs, sidx, n0, ds, k, zeta, mu, kt, 
     Normal force f_n = max(0, k (d_i - g) - 2 zeta sqrt(k m_i) v_n) with v_n the relative normal
     velocity, Coulomb stick spring capped at mu f_n; f on i, -f on j (momentum conserved).
 
+    Parameters
+    ----------
+    work : records.Particles
+        The workpiece: reads x, v, m, F; adds the contact forces into fc.
+    dw : (N,) float array
+        The workpiece particles' reference contact distances, m.
+    die : records.Particles
+        The die body: reads x, v, F; adds the reactions into fc.
+    surf : records.Surface
+        The die body's surface particles (idx, n0, dcon).
+    law : records.ContactLaw
+    dt : float
+        Time step (stick-spring increment).
+    ft : (N, 2) float array, in/out
+        Tangential force state of each workpiece particle against this die.
+    reach : float
+        A surface particle farther than this is not a partner, m.
+
     Returns
     -------
     tuple
@@ -483,6 +524,23 @@ def body_contact(xw, vw, mw, Fw, dw, xs, vs, Fs, sidx, n0, ds, k, zeta, mu, kt, 
         largest penetration d_i - g (m), a workpiece particle whose centre crossed the die
         surface (-1 if none), its gap (m).
     """
+    xw = work.x
+    vw = work.v
+    mw = work.m
+    Fw = work.F
+    fcw = work.fc
+    xs = die.x
+    vs = die.v
+    Fs = die.F
+    fcs = die.fc
+    sidx = surf.idx
+    n0 = surf.n0
+    ds = surf.dcon
+    k = law.k
+    zeta = law.zeta
+    mu = law.mu
+    kt = law.kt
+    friction = law.friction
     n = xw.shape[0]
     ns = sidx.shape[0]
     nrm = np.empty((ns, 2))
@@ -579,10 +637,22 @@ def body_contact(xw, vw, mw, Fw, dw, xs, vs, Fs, sidx, n0, ds, k, zeta, mu, kt, 
 
 
 @njit(cache=True)
-def body_geometry(xw, Fw, dw, xs, Fs, sidx, n0, ds, reach, found, gap, nrm, deff, partner):
+def body_geometry(work, dw, die, surf, reach, prox, partner):
     """Gaps, normals and contact distances of the workpiece particles to a particle die body
     (the surface of `body_contact`: the nearest surface particle's plane), for the mirror
-    images (`select_ghosts`); `partner` is that surface particle (-1 when none in reach)."""
+    images (`select_ghosts`): arguments as `body_contact`, the result in `prox`
+    (records.Proximity); `partner` is that surface particle (-1 when none in reach)."""
+    xw = work.x
+    Fw = work.F
+    xs = die.x
+    Fs = die.F
+    sidx = surf.idx
+    n0 = surf.n0
+    ds = surf.dcon
+    found = prox.found
+    gap = prox.gap
+    nrm = prox.nrm
+    deff = prox.deff
     n = xw.shape[0]
     ns = sidx.shape[0]
     r2 = reach * reach

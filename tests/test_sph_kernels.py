@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sph import kernels, lattice, passes
+from sph import kernels, lattice, passes, records
 from sph.parameters import PARAMETERS
 
 DX = 1.0e-3
@@ -89,13 +89,10 @@ def velocity_gradient(x, v, h, correct):
     nbr, count = kernels.build_neighbours(x, 2 * h, 80)
     m = np.full(n, 2700.0 * DX * DX)
     rho = np.full(n, 2700.0)
-    grad = np.zeros(nbr.shape)
     L = np.zeros((n, 4))
-    B = np.zeros((n, 3))
-    gdie = np.full(n, -1, np.int64)
-    passes.velocity_gradient(x, v, m, rho, nbr, count, h, 0, correct, LAM_MIN, grad, grad, False,
-                             1.0, 4.0, L, B, False, gdie, np.zeros((n, 2)), np.zeros(n),
-                             np.zeros((n, 2)), np.zeros((n, 4)), np.zeros(n))
+    body = records.particles(x, v=v, m=m, rho=rho, L=L)
+    passes.velocity_gradient(body, records.neighbours(nbr, count), records.no_images(n), h, 0,
+                             correct, LAM_MIN, False, 1.0, 4.0, False)
     return L
 
 
@@ -138,3 +135,19 @@ def test_kernels_normalised_and_derivative_consistent():
         assert abs(integral - 1.0) < 1e-6
         fd = np.gradient(w, r)
         assert np.max(np.abs(fd[1:-1] - dw[1:-1])) < 1e-4 * np.abs(dw).max()
+
+
+@pytest.mark.parametrize("a, b, d", [(0.1, 1e-6, 2.0), (2.0, 1e-6, 0.1), (0.1, 1e-3, 1.0),
+                                     (1.0, -1e-4, 0.05), (0.05, 0.02, 0.08)])
+def test_bounded_inverse_matches_the_clipped_eigen_decomposition(a, b, d):
+    """The moment matrix inverse with eigenvalues clipped at lam_min, against numpy's eigen
+    decomposition, every entry to 1e-12 relative or 1e-14 of the largest (numpy's rounding
+    where the exact entry is 0); the small off-diagonal entry too: that is where an
+    eigenvector taken from the cancelling form l1 - d, for a < d, was 1e-4 off."""
+    lam = 0.15
+    w, V = np.linalg.eigh(np.array([[a, b], [b, d]]))
+    exact = V @ np.diag(1.0 / np.maximum(w, lam)) @ V.T
+    got = passes._bounded_inverse(a, b, d, lam)
+    floor = 1e-14 * np.abs(exact).max()
+    for g, e in zip(got, (exact[0, 0], exact[0, 1], exact[1, 1]), strict=True):
+        assert g == pytest.approx(e, rel=1e-12, abs=floor)
