@@ -295,6 +295,24 @@ def _next_step(step: float, taken: float, it: int, params: dict) -> float:
     return base
 
 
+@dataclass
+class Stepping:
+    """Where advance stands: the load reached, the next step, the predictor (the last
+    converged increment and its step) and the cutbacks in a row since it."""
+
+    lam: float
+    step: float
+    last_du: np.ndarray | None = None
+    last_step: float | None = None
+    cuts: int = 0
+
+    @classmethod
+    def begin(cls, start: float, step: float, controller: Controller | None) -> Stepping:
+        if controller is not None and controller.step is not None:
+            return cls(start, controller.step, controller.last_du, controller.last_step)
+        return cls(start, step)
+
+
 def advance(model: Model, start: float, stop: float, load_at, params: dict, stats: Stats,
             on_converged=None, step: float | None = None, stops=(), controller=None,
             screen=None):
@@ -312,52 +330,74 @@ def advance(model: Model, start: float, stop: float, load_at, params: dict, stat
     may raise NotConverged (the increment is cut back) or any other exception (propagated,
     nothing committed).
     """
-    lam = start
-    step = step or params["increment"]
+    at = Stepping.begin(start, step or params["increment"], controller)
     stops = sorted([s for s in stops if start < s < stop]) + [stop]
-    last_du, last_step = None, None
-    if controller is not None and controller.step is not None:
-        step = controller.step
-        last_du, last_step = controller.last_du, controller.last_step
-    cuts = 0
-    while lam < stop - 1e-12 * max(1.0, abs(stop)):
-        target = min(s for s in stops if s > lam + 1e-12 * max(1.0, abs(stop)))
-        trial_step = _step_towards(step, target - lam)
-        new = lam + trial_step
-        pred = None
-        if last_du is not None and params.get("predictor", True):
-            pred = last_du * (trial_step / last_step)
+    slack = 1e-12 * max(1.0, abs(stop))
+    while at.lam < stop - slack:
+        target = min(s for s in stops if s > at.lam + slack)
+        trial_step = _step_towards(at.step, target - at.lam)
+        new = at.lam + trial_step
         try:
-            u, out, hist, it = newton(model, load_at(new), params, stats, predictor=pred)
-            if screen is not None:
-                screen(new, u, out)
+            u, out, hist, it = solve_increment(model, load_at(new), params, stats,
+                                               predict(at, trial_step, params), screen, new)
         except NotConverged as exc:
-            stats.cutbacks += 1
-            cuts += 1
-            step = 0.5 * trial_step
-            if cuts >= params.get("predictor_cutbacks", 2):
-                # the last converged increment, scaled to the shorter step, stays the predictor
-                # for the first retries: without it every contact point starts a whole die
-                # increment deep, and Newton can fail where it converges with it
-                last_du = None
-            if cuts > params["max_cutbacks"] or step < params["min_increment"]:
-                exc.args = (f"increment {stats.increments + 1} ({start:g} -> {new:.6g}): "
-                            f"{exc.args[0]}; gave up after {cuts - 1} cutbacks "
-                            f"(step {trial_step:.3g})",)
-                exc.lam = new
-                raise exc
+            cut_back(at, exc, trial_step, params, stats, f"{start:g} -> {new:.6g}")
             continue
-        cuts = 0
-        last_du = u - model.u
-        last_step = trial_step
-        model.commit(u, out)
-        lam = new
-        stats.increments += 1
-        stats.iterations.append(it)
-        stats.residuals.append(hist)
-        step = _next_step(step, trial_step, it, params)
+        commit(model, at, u, out, trial_step, new, hist, it, params, stats)
         if controller is not None:
-            controller.step, controller.last_du, controller.last_step = step, last_du, last_step
+            controller.step, controller.last_du, controller.last_step = (
+                at.step, at.last_du, at.last_step)
         if on_converged is not None:
-            on_converged(lam, out, it)
-    return step
+            on_converged(at.lam, out, it)
+    return at.step
+
+
+def predict(at: Stepping, trial_step: float, params: dict) -> np.ndarray | None:
+    """The last converged increment scaled to this step: Newton's first iterate."""
+    if at.last_du is not None and params.get("predictor", True):
+        return at.last_du * (trial_step / at.last_step)
+    return None
+
+
+def solve_increment(model: Model, loads: Loads, params: dict, stats: Stats, predictor,
+                    screen, lam: float):
+    """Newton to equilibrium at `loads`, then the caller's quality check of the result
+    (NotConverged from either cuts the increment back)."""
+    u, out, hist, it = newton(model, loads, params, stats, predictor=predictor)
+    if screen is not None:
+        screen(lam, u, out)
+    return u, out, hist, it
+
+
+def cut_back(at: Stepping, exc: NotConverged, trial_step: float, params: dict, stats: Stats,
+             span: str) -> None:
+    """Halve the step after a failed increment, or give up (raise `exc`, naming the
+    increment) past max_cutbacks in a row or below min_increment."""
+    stats.cutbacks += 1
+    at.cuts += 1
+    at.step = 0.5 * trial_step
+    if at.cuts >= params.get("predictor_cutbacks", 2):
+        # the last converged increment, scaled to the shorter step, stays the predictor for
+        # the first retries: without it every contact point starts a whole die increment
+        # deep, and Newton can fail where it converges with it
+        at.last_du = None
+    if at.cuts > params["max_cutbacks"] or at.step < params["min_increment"]:
+        exc.args = (f"increment {stats.increments + 1} ({span}): {exc.args[0]}; gave up "
+                    f"after {at.cuts - 1} cutbacks (step {trial_step:.3g})",)
+        exc.lam = at.lam + trial_step
+        raise exc
+
+
+def commit(model: Model, at: Stepping, u, out, trial_step: float, lam: float, hist, it: int,
+           params: dict, stats: Stats) -> None:
+    """Take the converged increment: the model's state, the predictor of the next one and
+    the next step."""
+    at.cuts = 0
+    at.last_du = u - model.u
+    at.last_step = trial_step
+    model.commit(u, out)
+    at.lam = lam
+    stats.increments += 1
+    stats.iterations.append(it)
+    stats.residuals.append(hist)
+    at.step = _next_step(at.step, trial_step, it, params)
