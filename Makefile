@@ -34,8 +34,10 @@ paper: $(STAMP)
 	status=0; $(PY) -m verification verify disk_compression_paper || status=$$?; \
 	$(PY) -m pytest -q -m paper || status=$$?; exit $$status
 
+# The tests are spread over every core by file (pytest-xdist): most of them wait on one
+# single-threaded solver run, and a file's session fixtures are then made once.
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadfile
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_sph.py
