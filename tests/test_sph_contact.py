@@ -53,6 +53,7 @@ def test_disk_coarse_energy_and_no_penetration(tmp_path):
     assert (np.diff(h.force[h.reduction >= 0.05]) > -0.02 * h.force.max()).all()
 
 
+@pytest.mark.slow  # a 70 % forging run: in make verify, beside the default-rung forging checks
 def test_forging_coarse_to_70_percent(tmp_path):
     """Forging between the filleted boss/recess dies at twice the default spacing (2.28 mm,
     above the 2 mm fillet radius) to the full 70 % without a particle entering a die (the run

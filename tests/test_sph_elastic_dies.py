@@ -100,6 +100,7 @@ def test_stability_bound_uses_the_stiffest_body():
         sph.check(problem)
 
 
+@pytest.mark.slow  # a 50 % disk run: in make verify, make test keeps the 1D contact checks
 def test_disk_with_elastic_plates_reaches_50_percent_coarse():
     """The disk between elastic steel plates (both plates `model = "elastic"`) at the coarse
     spacing (2.28 mm) runs to 50 % without a stop; each plate is a particle body of its own

@@ -113,6 +113,7 @@ def plate_period(n_thick: int, **sph) -> tuple[float, float]:
     return float(tc[-1]), period
 
 
+@pytest.mark.slow  # many wave periods: in make verify, make test keeps the shorter wave checks
 def test_oscillating_plate_period():
     """Gray, Monaghan & Swift (2001) plate: L 0.2 m, H 0.02 m, E 2e6 Pa, nu 0.3975,
     rho 1000, clamped over one end, V_f = 0.01, 8 particles across, with the hourglass
