@@ -140,11 +140,8 @@ def test_verify_through_a_real_scheduler_equals_a_local_verify(tmp_path):
 
 
 def test_make_verify_hands_scheduler_and_root_to_verify_and_the_slow_tests():
-    """`make verify SCHEDULER=... ROOT=...` (read with make -n: nothing is run)."""
-    import pytest
-
-    if shutil.which("make") is None:
-        pytest.skip("no make here")
+    """`make verify SCHEDULER=... ROOT=...` (read with make -n: nothing is run; make is what
+    runs this suite, so it is there)."""
     done = subprocess.run(["make", "-n", "-s", "verify", "SCHEDULER=tcp://node1:8786",
                            "ROOT=/shared/runs"], cwd=REPO, capture_output=True, text=True,
                           timeout=60, check=True)
