@@ -169,6 +169,13 @@ def closest_on_surface(px, py, seg, normal, origin, cell, nx, ny, start, items, 
     return True, 0.0, mx, my
 
 
+@njit(cache=True, inline="always")
+def closest_on_grid(px, py, grid):
+    """`closest_on_surface` against a die's `records.DieGrid`."""
+    return closest_on_surface(px, py, grid.seg, grid.normal, grid.origin, grid.cell, grid.nx,
+                              grid.ny, grid.start, grid.items, grid.xlo, grid.xhi)
+
+
 @njit(cache=True, parallel=True)
 def die_geometry(body, dcon, grid, ux, uy, reach, prox, candidates):
     """Closest-point geometry of every particle against one rigid die.
@@ -203,21 +210,10 @@ def die_geometry(body, dcon, grid, ux, uy, reach, prox, candidates):
     gap = prox.gap
     nrm = prox.nrm
     deff = prox.deff
-    seg = grid.seg
-    normal = grid.normal
-    origin = grid.origin
-    cell = grid.cell
-    nx = grid.nx
-    ny = grid.ny
-    start = grid.start
-    items = grid.items
-    xlo = grid.xlo
-    xhi = grid.xhi
     found[:] = False
     for c in prange(candidates.shape[0]):  # candidates are distinct: no write conflicts
         i = candidates[c]
-        f, g, a, b = closest_on_surface(x[i, 0] - ux, x[i, 1] - uy, seg, normal, origin,
-                                        cell, nx, ny, start, items, xlo, xhi)
+        f, g, a, b = closest_on_grid(x[i, 0] - ux, x[i, 1] - uy, grid)
         if f and g > reach:
             f = False
         found[i] = f
@@ -469,21 +465,10 @@ def penalty_contact(body, prox, vx, vy, law, dt, ft, fg):
 def inside_any(x, grid, ux, uy):
     """Signed gaps of the points x (N, 2) to one die (`records.DieGrid`) displaced by
     (ux, uy), for diagnostics and tests: nan where out of reach."""
-    seg = grid.seg
-    normal = grid.normal
-    origin = grid.origin
-    cell = grid.cell
-    nx = grid.nx
-    ny = grid.ny
-    start = grid.start
-    items = grid.items
-    xlo = grid.xlo
-    xhi = grid.xhi
     n = x.shape[0]
     out = np.full(n, np.nan)
     for i in range(n):
-        found, gap, a, b = closest_on_surface(x[i, 0] - ux, x[i, 1] - uy, seg, normal, origin,
-                                              cell, nx, ny, start, items, xlo, xhi)
+        found, gap, a, b = closest_on_grid(x[i, 0] - ux, x[i, 1] - uy, grid)
         if found:
             out[i] = gap
     return out
