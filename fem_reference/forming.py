@@ -11,6 +11,7 @@ import numpy as np
 from . import material as mat
 from . import remesh
 from .errors import InputError, PhysicalFailure
+from .landing import Landing, Outline, landing
 from .meshing import mesh_outline, size_function
 from .model import Loads, Model
 from .parameters import defaults
@@ -49,16 +50,12 @@ def check(problem: dict) -> None:
     h0 = problem["loading"]["h0"]
     if p["mesh_size"] > 0.5 * h0:
         raise InputError("fem.mesh_size", f"must be <= h0 / 2 = {0.5 * h0:.4g} m")
-    boundary = np.asarray(problem["workpiece"]["boundary"], float)
-    for die in problem["dies"]:
-        from .meshing import polyline_distance
-        surface = np.asarray(die["surface"], float)
-        gap = min(polyline_distance(boundary, surface).min(),
-                  polyline_distance(surface, np.vstack([boundary, boundary[:1]])).min())
-        if gap > 1e-6 * h0:
-            raise InputError(f"dies.{die['name']}.profile",
-                             f"the FEM reference needs every die touching the workpiece at "
-                             f"t = 0 (gap {gap:.3g} m): its body is held by the dies alone")
+    load = problem["loading"]
+    found = landing(Outline.polygon(problem["workpiece"]["boundary"]), problem["dies"], h0,
+                    load["closing_speed"], load["reduction"])
+    if found is None:
+        raise InputError("loading.reduction", f"the dies do not both reach the workpiece by "
+                         f"reduction {load['reduction']:g}: nothing would be loaded")
 
 
 def contact_size(problem: dict) -> float:
@@ -267,6 +264,7 @@ class FormingRun:
                           j0=np.ones((model.ne, model.nq)),
                           die_force={k: np.zeros(2) for k in self.velocity},
                           die_disp={k: np.zeros(2) for k in self.velocity})
+        self.landing = self.model_landing(model)
         writer.log(f"fem: {model.ne} P2 elements, {model.nn} nodes, {model.nq} quadrature "
                    f"points per element, volumetric = {p['volumetric']}, contact penalty "
                    f"{model.contact.kn:.3g} N/m^3, mu = {model.contact.mu:g}")
@@ -284,8 +282,21 @@ class FormingRun:
             self.checkpoint_if_due(start)
         return self.summary()
 
+    def model_landing(self, model: Model) -> Landing:
+        """Where both dies first touch the mesh's contact points (the points the penalty
+        contact sees, so that both dies hold the body from the first loaded increment)."""
+        c = model.contact
+        none = np.zeros((0, 2))
+        found = landing(Outline(c.points(model.X), none, none), self.problem["dies"], self.h0,
+                        self.closing_speed, self.target)
+        if found is None:
+            raise InputError("loading.reduction", "the dies do not both reach the meshed "
+                             f"workpiece by reduction {self.target:g}")
+        return found
+
     def begin(self) -> float:
-        """The reduction to start from: a checkpoint's, or 0 with the first row written."""
+        """The reduction to start from: a checkpoint's, or the landing's with the rows up to
+        it written."""
         writer = self.writer
         resumed = writer.resume_state() if hasattr(writer, "resume_state") else None
         if resumed is not None:
@@ -295,7 +306,37 @@ class FormingRun:
             return start
         self.record(0.0, None)
         self.snapshot(0.0)
-        return 0.0
+        self.approach()
+        return self.landing.reduction
+
+    def approach(self):
+        """The dies closing the start gap without load: rows at zero force in steps of at most
+        fem.increment (and at the snapshots on the way), the body carried along by the
+        rigid shift that lands it between both dies; the landed state is the start."""
+        land, s = self.landing, self.s
+        if land.reduction <= 0.0:
+            return
+        n = max(1, int(np.ceil(land.reduction / self.p["increment"] - 1e-9)))
+        stops = [land.reduction * k / n for k in range(1, n + 1)]
+        stops += [r for r in self.snaps if r < land.reduction - 1e-9
+                  and min(abs(r - x) for x in stops) > 1e-9]
+        shift = np.zeros(s.model.ndof)
+        shift[1::2] = land.shift
+        for r in sorted(stops):
+            s.model.u = shift * (r / land.reduction)
+            self.record(r, None)
+            if any(abs(r - snap) < 1e-9 for snap in self.snaps):
+                self.snapshot(r)
+        s.model.u = shift
+        s.reduction = land.reduction
+        for k in self.velocity:
+            # work and friction slip count from where the dies are at the landing
+            s.die_disp[k] = land.die_disp[k].copy()
+            s.model.contact.die_disp[k] = land.die_disp[k].copy()
+        self.initial = (s.model.u.copy(), s.model.state.copy())
+        self.writer.log(f"fem: the dies start apart; both touch at reduction "
+                        f"{land.reduction:.6g} (stroke {land.reduction * self.h0:.4g} m), "
+                        f"the body shifted by {land.shift:.4g} m: rows to there at zero force")
 
     def advance(self, start: float):
         """Increments from `start` to the target; None when it is reached, else the reason the
@@ -312,7 +353,7 @@ class FormingRun:
             el = f", element {exc.element}" if exc.element is not None else ""
             r = s.reduction
             # a stall right after a remesh (no increment since) would loop: fail instead
-            if not (self.can_remesh(r) and r > 0
+            if not (self.can_remesh(r) and r > self.landing.reduction
                     and s.stats.increments > s.last_remesh_increment):
                 raise PhysicalFailure(
                     f"fem: {exc.args[0]}{el} (reduction {getattr(exc, 'lam', 0):.5f}; "
@@ -338,7 +379,7 @@ class FormingRun:
         state is remeshed instead, or, right after a remesh (remeshing it again changes
         nothing), the increment is cut back."""
         s, p = self.s, self.p
-        if s.reduction <= 0.0 or not self.can_remesh(s.reduction):
+        if s.reduction <= self.landing.reduction or not self.can_remesh(s.reduction):
             # nothing committed yet (a remesh of the undeformed mesh changes nothing), or no
             # remesh left: on_increment judges the increment
             return
@@ -452,9 +493,11 @@ class FormingRun:
         saved = (model.u, model.state, c.ft, c.die_of, dict(c.die_disp))
         model.u, model.state = self.initial[0].copy(), self.initial[1].copy()
         c.ft, c.die_of = np.zeros_like(c.ft), np.full_like(c.die_of, -1)
-        c.die_disp = {k: np.zeros(2) for k in c.die_disp}
+        land = self.landing
+        c.die_disp = {k: land.die_disp[k].copy() for k in c.die_disp}
         try:
-            _, half, _, _ = newton(model, self.load_at(0.5 * r), self.p, Stats())
+            _, half, _, _ = newton(model, self.load_at(0.5 * (land.reduction + r)), self.p,
+                                   Stats())
         except NotConverged:
             half = None
         finally:
@@ -462,7 +505,7 @@ class FormingRun:
         exponents = {}
         if half is not None:
             for k in self.velocity:
-                step = self.load_at(r).die_displacement[k]
+                step = self.load_at(r).die_displacement[k] - land.die_disp[k]
                 e = step / max(float(np.hypot(*step)), 1e-300)
                 f1 = -float(out["contact"]["die_force"][k] @ e)
                 fh = -float(half["contact"]["die_force"][k] @ e)
@@ -483,9 +526,10 @@ class FormingRun:
         s = self.s
         fdie = info["die_force"] if info else {k: np.zeros(2) for k in self.velocity}
         ddisp = info["die_disp"] if info else {k: np.zeros(2) for k in self.velocity}
+        origin = self.landing.die_disp  # the force rises from the landing
         for k in self.velocity:
-            s.external += die_work(s.die_force[k], fdie[k], s.die_disp[k], ddisp[k],
-                                   s.exponent.get(k))
+            s.external += die_work(s.die_force[k], fdie[k], s.die_disp[k] - origin[k],
+                                   ddisp[k] - origin[k], s.exponent.get(k))
             s.die_force[k], s.die_disp[k] = fdie[k].copy(), ddisp[k].copy()
 
     def contact_half_width(self, info) -> float:
@@ -581,6 +625,9 @@ class FormingRun:
             newton_iterations_mean=(float(np.mean(stats.iterations)) if stats.iterations
                                     else 0.0),
             cutbacks=stats.cutbacks, remeshes=len(s.remesh_log), remesh_log=s.remesh_log,
+            # where both dies first touched (0: in contact from t = 0), and the body's rigid
+            # vertical shift to there
+            landing_reduction=self.landing.reduction, landing_shift=self.landing.shift,
             linear_solver=model.linear_solver,
             threads=model.threads,  # of the compiled element passes (model.choose_threads)
             # PARDISO solutions whose residual was above linear.PARDISO_RESIDUAL, redone by
