@@ -79,7 +79,8 @@ def build_model(problem: dict, m=None) -> Model:
                  fbar=p["volumetric"] == "mean_dilatation", dies=dies,
                  friction=problem["contact"]["friction"], contact_penalty=p["contact_penalty"],
                  friction_penalty=p["friction_penalty"], contact_size=contact_size(problem),
-                 gauge=p["gauge"], linear_solver=p["linear_solver"])
+                 gauge=p["gauge"], linear_solver=p["linear_solver"],
+                 self_contact=p["self_contact"])
 
 
 def marker_map(model: Model, markers: np.ndarray):
@@ -265,6 +266,9 @@ class FormingRun:
                           die_force={k: np.zeros(2) for k in self.velocity},
                           die_disp={k: np.zeros(2) for k in self.velocity})
         self.landing = self.model_landing(model)
+        # committed increments with fold faces in contact, their deepest penetration (in
+        # contact sizes) and most contact points
+        self.self_contact = dict(increments=0, max_penetration_ratio=0.0, max_pairs=0)
         writer.log(f"fem: {model.ne} P2 elements, {model.nn} nodes, {model.nq} quadrature "
                    f"points per element, volumetric = {p['volumetric']}, contact penalty "
                    f"{model.contact.kn:.3g} N/m^3, mu = {model.contact.mu:g}")
@@ -343,7 +347,7 @@ class FormingRun:
         committed state must be remeshed first."""
         s, p = self.s, self.p
         try:
-            advance(s.model, start, self.target, self.load_at, p, s.stats, self.on_increment,
+            advance(s.model, start, self.target, self.load_at, p, s.stats, self.on_committed,
                     stops=self.snaps + ([p["remesh_at"]] if p["remesh_at"] > 0 else []),
                     controller=s.controller, screen=self.screen)
             return None
@@ -360,6 +364,17 @@ class FormingRun:
                     f"{len(s.remesh_log)} of fem.max_remeshes = {p['max_remeshes']} remeshes "
                     "used)") from None
             return f"Newton stall after the last cutback: {exc.args[0]}{el}"
+
+    def on_committed(self, r, out, it):
+        """on_increment, after the self-contact of the committed increment is noted."""
+        info = out.get("self_contact")
+        if info is not None and info["pairs"]:
+            sc = self.self_contact
+            sc["increments"] += 1
+            sc["max_penetration_ratio"] = max(sc["max_penetration_ratio"],
+                                              info["penetration"] / self.h_c)
+            sc["max_pairs"] = max(sc["max_pairs"], int(info["pairs"]))
+        self.on_increment(r, out, it)
 
     def time_at(self, r):
         return r * self.h0 / self.closing_speed
@@ -628,6 +643,13 @@ class FormingRun:
             # where both dies first touched (0: in contact from t = 0), and the body's rigid
             # vertical shift to there
             landing_reduction=self.landing.reduction, landing_shift=self.landing.shift,
+            self_contact=dict(self.self_contact, on=bool(self.p["self_contact"])),
+            # folds closed at remeshes (remesh.resolve_laps), and of them those whose faces
+            # had run into each other (material covered twice, dropped): what self-contact
+            # did not keep apart
+            laps_closed=int(sum(e["laps"] for e in s.remesh_log)),
+            laps_crossing=int(sum(ev["kind"] == "crossing" for e in s.remesh_log
+                                  for ev in e["lap_events"])),
             linear_solver=model.linear_solver,
             threads=model.threads,  # of the compiled element passes (model.choose_threads)
             # PARDISO solutions whose residual was above linear.PARDISO_RESIDUAL, redone by

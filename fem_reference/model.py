@@ -36,6 +36,7 @@ from numba import njit, prange
 from . import material as mat
 from .contact import RigidContact
 from .quadrature import edge_shape, gauss3
+from .self_contact import SelfContact
 
 CSTEP = 1e-30  # complex-step size: no subtractive cancellation, so any tiny value works
 
@@ -533,7 +534,7 @@ class Model:
                  fixed_dofs=None, pressure_facets=None, dies=None, friction: float = 0.0,
                  contact_penalty: float = 10.0, friction_penalty: float = 1.0,
                  contact_size: float | None = None, gauge: bool = False,
-                 linear_solver: str = "auto"):
+                 linear_solver: str = "auto", self_contact: bool = False):
         from skfem import Basis, ElementTriP2
 
         from .linear import resolve
@@ -571,6 +572,14 @@ class Model:
             self.contact = RigidContact(self.boundary_edges, self.X, dies,
                                         friction, contact_penalty * material["youngs_modulus"]
                                         / h, friction_penalty, h)
+        self.self_contact = None
+        if self_contact:
+            h = contact_size or float(np.sqrt(self.volume.mean() * 2.0))
+            self.self_contact = SelfContact(self.boundary_edges, self.X, friction,
+                                            contact_penalty * material["youngs_modulus"] / h,
+                                            friction_penalty, h)
+        self._extra = None  # dof (rows, cols) the pattern holds for self-contact pairs
+        self._fallbacks_before = 0  # solve fallbacks of patterns replaced by a rebuild
         self.gauge = self._gauge_rows() if gauge else None
         self._gauge_free = None
         self.contact_time = 0.0  # wall time spent in contact evaluation (for the benchmark)
@@ -692,6 +701,7 @@ class Model:
                                     trial_state)
         out.pop("yielding", None)
         out["F"] = F
+        fself, kself = self._self_contact(u, tangent, out)
         re = np.empty((self.ne, 12))
         _element_forces(self.dN, self.w, P, re)
         fint = np.zeros(self.ndof)
@@ -702,7 +712,9 @@ class Model:
             ke = np.empty((self.ne, 12, 12))
             _element_stiffness(self.dN, self.w, np.ascontiguousarray(L), np.ascontiguousarray(Nj),
                                F, self.volume, self.fbar, ke)
-            pattern = self._sparsity() if self.pressure_matrix is None else None
+            pattern = None
+            if self.pressure_matrix is None:
+                pattern = self._sparsity(kself)
             if pattern is None:
                 K = sp.csr_matrix((ke.ravel(), (self._rows, self._cols)),
                                   shape=(self.ndof, self.ndof))
@@ -729,8 +741,19 @@ class Model:
             elif tangent:
                 K = K + kc
             self.contact_time += time.perf_counter() - t0
+        if kself is not None:
+            if pattern is not None:
+                _scatter_add(pattern.slots(*kself[:2]), np.ascontiguousarray(kself[2]), kdata)
+            else:
+                K = K + sp.csr_matrix((kself[2], kself[:2]), shape=(self.ndof, self.ndof))
         if tangent and K is None:
             K = pattern.matrix(kdata)
+        if fself is not None:
+            fcon = fcon + fself
+            if "contact" in out:
+                info = out["self_contact"]
+                out["contact"]["penalty_energy"] += info["penalty_energy"]
+                out["contact"]["slip_work"] += info["slip_work"]
         out["fint"], out["fext"], out["fcon"] = fint, fext, fcon
         return fint - fext - fcon, K, out
 
@@ -738,13 +761,39 @@ class Model:
     @property
     def solve_fallbacks(self) -> int:
         """PARDISO solves of this model redone by SuperLU (Sparsity.solve)."""
-        return self._pattern.fallbacks if self._pattern is not None else 0
+        return self._fallbacks_before + (self._pattern.fallbacks if self._pattern is not None
+                                         else 0)
 
-    def _sparsity(self):
+    def _self_contact(self, u, tangent, out):
+        """Self-contact forces and tangent entries (COO) at u, None while the outline is not
+        near itself; its penalty energy and slip work join the die contact's (the energy
+        account reads them there)."""
+        sc = self.self_contact
+        if sc is None or not sc.armed:
+            return None, None
+        t0 = time.perf_counter()
+        f, coo, info = sc.evaluate(self.positions(u), self.positions(self.u), tangent)
+        out["self_contact"] = info
+        self.contact_time += time.perf_counter() - t0
+        return f, coo
+
+    def _sparsity(self, extra=None):
         """The fixed pattern of K (element blocks and every boundary edge's contact block),
         built once: assembly is then a bincount into it, and the bordered free-dof matrix of
         the solve a gather from it, instead of a COO -> CSR conversion, a sum of two sparse
-        matrices, two slicings and a block assembly on every Newton iteration."""
+        matrices, two slicings and a block assembly on every Newton iteration.
+
+        extra: the self-contact tangent's (rows, cols, values); a pattern without some of its
+        entries is rebuilt with them and every pair near contact (SelfContact.pattern_pairs),
+        which it then keeps."""
+        if (extra is not None and self._pattern is not None
+                and not self._pattern.holds(*extra[:2])):
+            near = self.self_contact.pattern_pairs(self.positions())
+            rows = [extra[0], near[0]] + ([self._extra[0]] if self._extra else [])
+            cols = [extra[1], near[1]] + ([self._extra[1]] if self._extra else [])
+            self._extra = (np.concatenate(rows), np.concatenate(cols))
+            self._fallbacks_before += self._pattern.fallbacks
+            self._pattern = None
         if self._pattern is None:
             edge_blocks = None
             if self.contact is not None:
@@ -752,7 +801,10 @@ class Model:
                 d = np.stack([2 * e, 2 * e + 1], axis=-1).reshape(len(e), 6)
                 edge_blocks = (np.repeat(d, 6, axis=1), np.tile(d, (1, 6)))
             self._pattern = Sparsity(self.ndof, self._rows, self._cols, edge_blocks,
-                                     self.free, self.gauge, self.linear_solver, self.threads)
+                                     self.free, self.gauge, self.linear_solver, self.threads,
+                                     self._extra)
+            if extra is not None and not self._pattern.holds(*extra[:2]):
+                return self._sparsity(extra)
         return self._pattern
 
     def solve_linear(self, K, rhs):
@@ -786,6 +838,8 @@ class Model:
         s.fbar_inv = inv2(out["Fb"])[0]
         if self.contact is not None:
             self.contact.commit(out["contact"])
+        if self.self_contact is not None:
+            self.self_contact.commit(self.positions(u), out.get("self_contact"))
 
     # ----------------------------------------------------------------------- diagnostics
     def cauchy(self, state: State | None = None):
@@ -850,7 +904,7 @@ class Sparsity:
     index. Same matrices as the general path (up to the summation order of duplicates)."""
 
     def __init__(self, ndof, rows, cols, edge_blocks, free, gauge, backend="superlu",
-                 threads=1):
+                 threads=1, extra=None):
         self.ndof = ndof
         self.backend = backend
         self.threads = threads  # of PARDISO's factorisation
@@ -861,12 +915,17 @@ class Sparsity:
         if edge_blocks is not None:
             r.append(edge_blocks[0].ravel())
             c.append(edge_blocks[1].ravel())
+        if extra is not None:  # self-contact pairs (after the edges: their slots stay)
+            r.append(np.asarray(extra[0]).ravel())
+            c.append(np.asarray(extra[1]).ravel())
         key = np.concatenate(r).astype(np.int64) * ndof + np.concatenate(c)
         unique, slot = np.unique(key, return_inverse=True)
+        self.keys = unique
         self.nnz = len(unique)
         self.element_slots = slot[:n_elem]
-        self.edge_slots = (slot[n_elem:].reshape(-1, 36) if edge_blocks is not None
-                           else np.zeros((0, 36), int))
+        n_edge = edge_blocks[0].size if edge_blocks is not None else 0
+        self.edge_slots = (slot[n_elem:n_elem + n_edge].reshape(-1, 36)
+                           if edge_blocks is not None else np.zeros((0, 36), int))
         prow, pcol = unique // ndof, unique % ndof
         self.indices = pcol.astype(np.int32)
         self.indptr = np.concatenate([[0], np.cumsum(np.bincount(prow, minlength=ndof))]
@@ -966,6 +1025,16 @@ class Sparsity:
         x = np.empty_like(y)
         x[self.order] = y
         return x[: len(self.free)]
+
+    def slots(self, rows, cols):
+        """Positions in K.data of the entries (rows, cols), all held (holds)."""
+        return np.searchsorted(self.keys, np.asarray(rows, np.int64) * self.ndof + cols)
+
+    def holds(self, rows, cols) -> bool:
+        """Whether the pattern has every entry (rows, cols)."""
+        key = np.asarray(rows, np.int64) * self.ndof + cols
+        at = np.minimum(np.searchsorted(self.keys, key), self.nnz - 1)
+        return bool(np.all(self.keys[at] == key))
 
     def matrix(self, data):
         K = sp.csr_matrix((data, self.indices, self.indptr), shape=(self.ndof, self.ndof))

@@ -74,6 +74,11 @@ PARAMETERS = [
     dict(name="remesh_at", kind="float", default=0.0, unit="",
          doc="also remesh once at this reduction whatever the mesh quality (0 = never; checks "
              "what a remesh alone changes)", min=0.0, max=1.0),
+    dict(name="self_contact", kind="bool", default=True, unit="",
+         doc="penalty contact of the workpiece's outline with itself (fold faces that meet; "
+             "the contact penalty and friction of the dies), searched only while two parts of "
+             "the outline more than 3 element sizes apart along it come within 1.5 element "
+             "sizes of each other, so a body that does not fold pays nothing"),
     dict(name="gauge", kind="bool", default=True, unit="",
          doc="hold the mean horizontal translation and mean rotation of the workpiece at zero "
              "(they are free between frictionless dies)"),
