@@ -287,12 +287,17 @@ class FormingRun:
         return self.summary()
 
     def model_landing(self, model: Model) -> Landing:
-        """Where both dies first touch the mesh's contact points (the points the penalty
-        contact sees, so that both dies hold the body from the first loaded increment)."""
-        c = model.contact
+        """Where both dies first touch the mesh's boundary nodes and contact points (the
+        points the penalty contact sees). Dies touching the case's outline at t = 0 touch
+        (the mesh's points on a sampled arc lie a sagitta inside it: the first increment
+        closes that)."""
+        args = (self.problem["dies"], self.h0, self.closing_speed, self.target)
+        found = landing(Outline.polygon(self.problem["workpiece"]["boundary"]), *args)
+        if found is not None and found.reduction == 0.0:
+            return found
         none = np.zeros((0, 2))
-        found = landing(Outline(c.points(model.X), none, none), self.problem["dies"], self.h0,
-                        self.closing_speed, self.target)
+        points = np.vstack([model.contact.points(model.X), model.X[model.boundary_nodes]])
+        found = landing(Outline(points, none, none), *args)
         if found is None:
             raise InputError("loading.reduction", "the dies do not both reach the meshed "
                              f"workpiece by reduction {self.target:g}")
@@ -305,6 +310,9 @@ class FormingRun:
         resumed = writer.resume_state() if hasattr(writer, "resume_state") else None
         if resumed is not None:
             start = self.restore(resumed)
+            sc = self.s.model.self_contact
+            if sc is not None:  # armed from the restored positions, not the mesh's own
+                sc.armed = sc.near(self.s.model.positions())
             writer.log(f"fem: resumed at reduction {start:.5f}, increment "
                        f"{self.s.stats.increments}")
             return start

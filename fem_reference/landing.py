@@ -14,6 +14,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+# Dies whose clearances add up to less than this fraction of h0 touch at t = 0
+TOUCHING = 1e-6
 # Bisection steps on the landing time (2^-80 of the bracket: round-off)
 BISECTIONS = 80
 # Bracket scan of the total clearance over the loading, in steps of the whole stroke
@@ -87,7 +89,7 @@ def landing(body: Outline, dies, h0: float, closing_speed: float,
                 + side_clearance(body, dies, "below", t))
 
     rest = {d["name"]: np.zeros(2) for d in dies}
-    if total(0.0) <= 1e-9 * h0:
+    if total(0.0) <= TOUCHING * h0:
         return Landing(0.0, 0.0, rest)
     t_end = target * h0 / closing_speed
     times = np.linspace(0.0, t_end, SCAN_STEPS + 1)
