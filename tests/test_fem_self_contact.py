@@ -157,3 +157,16 @@ def test_self_contact_tangent_is_exact(tmp_path):
                    - sc.evaluate(xm, model.X, tangent=False)[0]) / (2 * eps)
         worst = max(worst, float(np.abs(column - K[:, d]).max()))
     assert worst <= 1e-6 * np.abs(K).max()
+
+
+def test_a_body_that_does_not_fold_pays_nothing(tmp_path):
+    """The shipped disk (coarse mesh): its outline is nowhere within reach of itself, so the
+    search is off and a residual evaluation runs no self-contact at all; the U strips' slot
+    (1 mm, one element) arms it from the start."""
+    from fem_reference.model import Loads
+
+    model = build_model(load_case("disk_compression", ["fem.mesh_size=4e-3"]).problem())
+    assert model.self_contact is not None and not model.self_contact.armed
+    _, _, out = model.evaluate(model.u, Loads(die_displacement={}), tangent=False)
+    assert "self_contact" not in out
+    assert build_model(u_strip_case(tmp_path).problem()).self_contact.armed
