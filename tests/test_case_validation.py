@@ -70,7 +70,7 @@ def test_corpus_covers_every_rule_family():
     for phrase in ("is required", "unknown key", "unknown section", "must be a number",
                    "must be finite", "must be >=", "must be one of", "no such material",
                    "intersects itself", "counter-clockwise", "close toward each other",
-                   "overlaps the workpiece", "must start within", "non-decreasing",
+                   "overlaps the workpiece", "never touches", "non-decreasing",
                    "does not fit", "<= loading.reduction", "must increase", "empty case file",
                    "not a text file", "TOML syntax error", "no such die", "must lie inside"):
         assert phrase in messages, phrase

@@ -20,7 +20,6 @@ from .schema import CaseError, resolve_sections
 
 CASES_DIR = Path(__file__).parent / "cases"
 ARC_TOLERANCE_FRACTION = 1e-5  # chord sagitta of sampled arcs, as a fraction of h0
-START_GAP_FRACTION = 0.05  # each die starts within this fraction of h0 of the workpiece
 
 
 def find_case_file(name_or_path: str) -> Path:
@@ -296,7 +295,7 @@ def cross_check(r: dict, source: str) -> Case:
             fail(f"{p}.{key}", str(exc), show_value=False)
         profiles[die["name"]] = profile
         sides[die["side"]].append(die)
-        check_die_placement(die, profile, polygon, h0, source)
+        check_die_placement(die, profile, polygon, h0, r["loading"]["reduction"], source)
     for side in ("above", "below"):
         if not sides[side]:
             fail("dies", f"needs a die with side = \"{side}\": the workpiece is pressed between "
@@ -333,8 +332,9 @@ def cross_check(r: dict, source: str) -> Case:
 
 
 def check_die_placement(die: dict, profile: geometry.Profile, polygon: np.ndarray, h0: float,
-                        source: str) -> None:
-    """No overlap with the workpiece at t = 0, and a start gap within START_GAP_FRACTION h0."""
+                        reduction: float, source: str) -> None:
+    """No overlap with the workpiece at t = 0, and a start gap the loading can close (both
+    solvers close a gap without load: the dies touch once the stroke has used it up)."""
     surface = profile.points
     key = f"dies.{die['name']}.profile"
     tol = 1e-9 * h0
@@ -350,9 +350,10 @@ def check_die_placement(die: dict, profile: geometry.Profile, polygon: np.ndarra
                         "move it clear of the workpiece", show_value=False)
     gap = min(geometry.distance_to_polyline(polygon, surface).min(),
               geometry.distance_to_polyline(surface, np.vstack([polygon, polygon[:1]])).min())
-    if gap > START_GAP_FRACTION * h0 * (1 + 1e-9):
-        raise CaseError(source, key, f"die starts {gap:.4g} m from the workpiece: must start "
-                        f"within {START_GAP_FRACTION:g} h0 = {START_GAP_FRACTION * h0:.4g} m",
-                        show_value=False)
+    stroke = reduction * h0
+    if gap >= stroke:
+        raise CaseError(source, key, f"die starts {gap:.4g} m from the workpiece: the dies "
+                        f"close only loading.reduction x h0 = {stroke:.4g} m, so it never "
+                        "touches", show_value=False)
     if not math.isfinite(gap):
         raise CaseError(source, key, "non-finite geometry", show_value=False)
