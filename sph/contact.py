@@ -475,76 +475,64 @@ def inside_any(x, grid, ux, uy):
 
 
 @njit(cache=True)
-def body_contact(work, dw, die, surf, law, dt, ft, reach):
-    """Penalty contact of the workpiece with a particle die body (same laws as a rigid die).
+def body_contact(work, die, surf, prox, partner, law, dt, ft, fg):
+    """Penalty contact of the workpiece with a particle die body (same laws as a rigid die),
+    on the geometry of `body_geometry` (the same step's positions).
 
-    Each workpiece particle i meets its nearest surface particle j of the die body (within
-    `reach`); the die surface there is the plane through x_j - d_j n_j, n_j = F_j^-T n0_j
-    (normalised, out of the die), d_j = ds_j |F_j^T n_j|; the gap g = (x_i - x_j) . n_j - d_j.
-    Normal force f_n = max(0, k (d_i - g) - 2 zeta sqrt(k m_i) v_n) with v_n the relative normal
-    velocity, Coulomb stick spring capped at mu f_n; f on i, -f on j (momentum conserved).
+    Each workpiece particle i meets its partner, the nearest surface particle j of the die
+    body; the die surface there is the plane through x_j - d_j n_j. Normal force
+    f_n = max(0, k (d_i - g) - 2 zeta sqrt(k m_i) v_n) with v_n the normal velocity relative to
+    j; Coulomb stick spring relative to j, capped at mu (f_n + images' normal load) as for a
+    rigid die (the images carry most of the load); f on i, -f on j. Every image force on a
+    workpiece particle (fg) is the die's reaction too and goes, reversed, to the particle's
+    partner (to the nearest surface particle where it has none), so the two bodies' momentum
+    changes only by the drive.
 
     Parameters
     ----------
     work : records.Particles
-        The workpiece: reads x, v, m, F; adds the contact forces into fc.
-    dw : (N,) float array
-        The workpiece particles' reference contact distances, m.
+        The workpiece: reads x, v, m; adds the contact forces into fc.
     die : records.Particles
-        The die body: reads x, v, F; adds the reactions into fc.
+        The die body: reads x, v; adds the reactions into fc.
     surf : records.Surface
         The die body's surface particles (idx, n0, dcon).
+    prox : records.Proximity
+        This die's geometry from `body_geometry`.
+    partner : (N,) int64 array
+        Each workpiece particle's surface particle (die body index, -1 for none).
     law : records.ContactLaw
     dt : float
         Time step (stick-spring increment).
     ft : (N, 2) float array, in/out
         Tangential force state of each workpiece particle against this die.
-    reach : float
-        A surface particle farther than this is not a partner, m.
+    fg : (N, 2) float array
+        Force of this die's mirror images on each workpiece particle (zeros without images).
 
     Returns
     -------
     tuple
-        (Fx, Fy) total force on the workpiece from the die, number in contact, number sticking,
-        largest penetration d_i - g (m), a workpiece particle whose centre crossed the die
-        surface (-1 if none), its gap (m).
+        (Fx, Fy) total force on the workpiece from the die (images included), number in
+        contact, number sticking, largest penetration d_i - g (m), a workpiece particle whose
+        centre crossed the die surface (-1 if none), its gap (m).
     """
     xw = work.x
     vw = work.v
     mw = work.m
-    Fw = work.F
     fcw = work.fc
     xs = die.x
     vs = die.v
-    Fs = die.F
     fcs = die.fc
     sidx = surf.idx
-    n0 = surf.n0
-    ds = surf.dcon
+    found = prox.found
+    gap = prox.gap
+    nrm = prox.nrm
+    deff = prox.deff
     k = law.k
     zeta = law.zeta
     mu = law.mu
     kt = law.kt
     friction = law.friction
     n = xw.shape[0]
-    ns = sidx.shape[0]
-    nrm = np.empty((ns, 2))
-    dj = np.empty(ns)
-    for s in range(ns):
-        j = sidx[s]
-        a = n0[s, 0]
-        b = n0[s, 1]
-        det = Fs[j, 0] * Fs[j, 3] - Fs[j, 1] * Fs[j, 2]
-        px = (Fs[j, 3] * a - Fs[j, 2] * b) / det
-        py = (-Fs[j, 1] * a + Fs[j, 0] * b) / det
-        ln = math.sqrt(px * px + py * py)
-        px /= ln
-        py /= ln
-        nrm[s, 0] = px
-        nrm[s, 1] = py
-        gx = Fs[j, 0] * px + Fs[j, 2] * py
-        gy = Fs[j, 1] * px + Fs[j, 3] * py
-        dj[s] = ds[s] * math.sqrt(gx * gx + gy * gy)
     fx_tot = 0.0
     fy_tot = 0.0
     ncon = 0
@@ -552,34 +540,27 @@ def body_contact(work, dw, die, surf, law, dt, ft, reach):
     bad = -1
     bad_gap = 0.0
     pen = 0.0
-    r2 = reach * reach
     for i in range(n):
-        best = r2
-        sb = -1
-        for s in range(ns):
-            j = sidx[s]
-            ex = xw[i, 0] - xs[j, 0]
-            if ex > reach or ex < -reach:
-                continue
-            ey = xw[i, 1] - xs[j, 1]
-            if ey > reach or ey < -reach:
-                continue
-            d2 = ex * ex + ey * ey
-            if d2 < best:
-                best = d2
-                sb = s
-        if sb < 0:
+        gxi = fg[i, 0]
+        gyi = fg[i, 1]
+        if gxi != 0.0 or gyi != 0.0:
+            j = partner[i]
+            if j < 0:
+                j = nearest_surface_particle(xw[i, 0], xw[i, 1], xs, sidx)
+            fcs[j, 0] -= gxi
+            fcs[j, 1] -= gyi
+            fx_tot += gxi
+            fy_tot += gyi
+        if not found[i]:
             if friction:
                 ft[i, 0] = 0.0
                 ft[i, 1] = 0.0
             continue
-        j = sidx[sb]
-        nxv = nrm[sb, 0]
-        nyv = nrm[sb, 1]
-        g = (xw[i, 0] - xs[j, 0]) * nxv + (xw[i, 1] - xs[j, 1]) * nyv - dj[sb]
-        gx = Fw[i, 0] * nxv + Fw[i, 2] * nyv
-        gy = Fw[i, 1] * nxv + Fw[i, 3] * nyv
-        di = dw[i] * math.sqrt(gx * gx + gy * gy)
+        j = partner[i]
+        g = gap[i]
+        nxv = nrm[i, 0]
+        nyv = nrm[i, 1]
+        di = deff[i]
         touching = g < di
         rvx = vw[i, 0] - vs[j, 0]
         rvy = vw[i, 1] - vs[j, 1]
@@ -598,13 +579,14 @@ def body_contact(work, dw, die, surf, law, dt, ft, reach):
         fxi = fn * nxv
         fyi = fn * nyv
         if friction:
-            if fn <= 0.0:
+            load = fn + max(gxi * nxv + gyi * nyv, 0.0)
+            if load <= 0.0:
                 ft[i, 0] = 0.0
                 ft[i, 1] = 0.0
             else:
                 tx, ty, stuck = coulomb_return(ft[i, 0], ft[i, 1], rvx, rvy, vn, nxv, nyv,
-                                               kt, dt, mu * fn)
-                if stuck:
+                                               kt, dt, mu * load)
+                if stuck and touching:
                     nstick += 1
                 ft[i, 0] = tx
                 ft[i, 1] = ty
@@ -621,12 +603,35 @@ def body_contact(work, dw, die, surf, law, dt, ft, reach):
     return fx_tot, fy_tot, ncon, nstick, pen, bad, bad_gap
 
 
+@njit(cache=True, inline="always")
+def nearest_surface_particle(px, py, xs, sidx):
+    """Index (die body) of the surface particle nearest to (px, py), no distance limit."""
+    best = 1e300
+    jb = sidx[0]
+    for s in range(sidx.shape[0]):
+        j = sidx[s]
+        d2 = (px - xs[j, 0]) ** 2 + (py - xs[j, 1]) ** 2
+        if d2 < best:
+            best = d2
+            jb = j
+    return jb
+
+
 @njit(cache=True)
-def body_geometry(work, dw, die, surf, reach, prox, partner):
-    """Gaps, normals and contact distances of the workpiece particles to a particle die body
-    (the surface of `body_contact`: the nearest surface particle's plane), for the mirror
-    images (`select_ghosts`): arguments as `body_contact`, the result in `prox`
-    (records.Proximity); `partner` is that surface particle (-1 when none in reach)."""
+def body_geometry(work, dw, die, surf, reach, search, prox, partner):
+    """Gaps, normals and contact distances of the workpiece particles to a particle die body,
+    for its contact (`body_contact`) and the mirror images (`select_ghosts`).
+
+    A workpiece particle's partner is the die body's nearest surface particle j within
+    `search` (centre to centre); the die surface there is the plane through x_j - d_j n_j,
+    n_j = F_j^-T n0_j (normalised, out of the die), d_j = ds_j |F_j^T n_j|, and the gap is
+    g = (x_i - x_j) . n_j - d_j. As against a rigid die (`die_geometry`), the die is found
+    when g <= `reach` (the solver passes the rigid dies' reach, 2h + twice the contact
+    distance, so elastic dies reach the same particles); `search` must cover that reach
+    plus the surface particle's contact distance and half the surface row's spacing.
+    Arguments as `body_contact`; `dw` the workpiece particles' reference contact distances;
+    the result in `prox` (records.Proximity) and `partner` (die body index, -1 when no
+    surface particle is within `search`; kept also where g > reach)."""
     xw = work.x
     Fw = work.F
     xs = die.x
@@ -640,7 +645,7 @@ def body_geometry(work, dw, die, surf, reach, prox, partner):
     deff = prox.deff
     n = xw.shape[0]
     ns = sidx.shape[0]
-    r2 = reach * reach
+    r2 = search * search
     for i in range(n):
         best = r2
         sb = -1
@@ -648,7 +653,7 @@ def body_geometry(work, dw, die, surf, reach, prox, partner):
             j = sidx[s]
             ex = xw[i, 0] - xs[j, 0]
             ey = xw[i, 1] - xs[j, 1]
-            if ex > reach or ex < -reach or ey > reach or ey < -reach:
+            if ex > search or ex < -search or ey > search or ey < -search:
                 continue
             d2 = ex * ex + ey * ey
             if d2 < best:
@@ -671,11 +676,16 @@ def body_geometry(work, dw, die, surf, reach, prox, partner):
         gx = Fs[j, 0] * px + Fs[j, 2] * py
         gy = Fs[j, 1] * px + Fs[j, 3] * py
         dj = ds[sb] * math.sqrt(gx * gx + gy * gy)
-        found[i] = True
         partner[i] = j
-        gap[i] = (xw[i, 0] - xs[j, 0]) * px + (xw[i, 1] - xs[j, 1]) * py - dj
+        g = (xw[i, 0] - xs[j, 0]) * px + (xw[i, 1] - xs[j, 1]) * py - dj
+        gap[i] = g
         nrm[i, 0] = px
         nrm[i, 1] = py
+        if g > reach:
+            found[i] = False
+            deff[i] = 0.0
+            continue
+        found[i] = True
         gx = Fw[i, 0] * px + Fw[i, 2] * py
         gy = Fw[i, 1] * px + Fw[i, 3] * py
         deff[i] = dw[i] * math.sqrt(gx * gx + gy * gy)

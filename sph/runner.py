@@ -82,14 +82,14 @@ class Runner:
         sim = self.sim
         b = sim.workpiece
         width, height = sim.extents()
-        d = sim.force_die
-        speed = float(np.linalg.norm(d.V))
-        force = float(d.force @ d.V) / speed if speed > 0 else float(-d.force[1])
+        force, tangential = sim.normal_tangential(sim.force_die, sim.row_force(sim.force_die))
+        instant = sim.normal_tangential(sim.force_die, sim.force_die.force)[0]
         internal = sim.elastic_energy + sim.plastic_work
         ratio = sim.kinetic_energy / internal if internal > 0 else 0.0
         area = sim.area()
         row = dict(
             time=sim.t, stroke=sim.stroke(sim.t), reduction=reduction, force=force,
+            force_instant=instant, force_tangential=tangential,
             width=width, height=height, area=area, eqps_max=float(b.eqps.max()),
             kinetic_energy=sim.kinetic_energy, internal_energy=internal,
             plastic_work=sim.plastic_work, external_work=sim.external_work,
@@ -112,6 +112,9 @@ class Runner:
         friction = any(st.name in ("contact_friction", "body_contact_friction")
                        for st in sim.steps)
         for die in sim.all_dies:
+            fn, ft = sim.normal_tangential(die, sim.row_force(die))
+            row[f"force_normal_{die.name}"] = fn
+            row[f"force_tangential_{die.name}"] = ft
             row[f"contact_{die.name}"] = die.n_contact
             if friction:
                 row[f"stick_{die.name}"] = die.n_stick
@@ -134,6 +137,7 @@ class Runner:
         t0 = time.perf_counter()
         sim = self.sim
         row = self.row(reduction)
+        sim.close_interval()  # the next row's force is the impulse from this row on
         self.max_energy_error = max(self.max_energy_error, abs(row["energy_error"]))
         after_ramp = sim.t > sim.ramp.T
         if after_ramp:

@@ -131,6 +131,8 @@ class RigidDie:
         self.grid = contact.SegmentGrid(d["surface"], d["side"], reach, cell)
         self.grid_record = records.die_grid(self.grid)
         self.force = np.zeros(2)  # force on the workpiece particles at the last step
+        self.impulse = np.zeros(2)  # sum of force x kick step since the last history row
+        self.mean_before = np.zeros(2)  # mean force over the interval before that row
         self.n_contact = 0
         self.n_stick = 0
 
@@ -175,6 +177,8 @@ class ElasticDie:
                                lattice.outline_distance(pts[self.surface_idx], poly))
         self.surface = records.surface(self.surface_idx, self.n0, self.dcon)
         self.force = np.zeros(2)
+        self.impulse = np.zeros(2)  # sum of force x kick step since the last history row
+        self.mean_before = np.zeros(2)  # mean force over the interval before that row
         self.n_contact = 0
         self.n_stick = 0
         self.drive_force = np.zeros(2)  # force of the drive on the back rows, last step
@@ -442,16 +446,25 @@ class DieGeometryStep(Step):
             contact.die_geometry(b.particles, sim.dcon, d.grid_record, u[0], u[1],
                                  sim.die_reach, self.proximity[k], self.candidates[k])
         nr = len(sim.dies)
+        # an elastic die reaches the particles a rigid one does: its surface particle sits
+        # up to its contact distance (half a spacing) behind the surface and half a surface
+        # spacing aside, so the partner search is 1.5 spacings wider than the gap reach
+        search = sim.die_reach + 1.5 * sim.spacing
         for e, d in enumerate(sim.elastic_dies):
             k = nr + e
             db = d.body
             self.vdie[k] = db.v[d.surface_idx].mean(axis=0)
             contact.body_geometry(b.particles, sim.dcon, db.particles, d.surface,
-                                  2.0 * sim.spacing, self.proximity[k], self.partner[e])
+                                  sim.die_reach, search, self.proximity[k], self.partner[e])
         if sim.use_ghosts:
             contact.select_ghosts(b.particles, b.neighbours, sim.spacing, self.found,
                                   self.gap, self.nrm, self.deff, self.vdie, 2.0 * sim.h,
                                   b.images)
+            for e, d in enumerate(sim.elastic_dies):
+                # an image against an elastic die moves with the die where it stands: its
+                # partner surface particle's velocity, not the surface row's mean
+                on = np.flatnonzero(b.gdie == nr + e)
+                b.gvd[on] = d.body.v[self.partner[e][on]]
 
 
 def contact_law(sim, mu: float) -> records.ContactLaw:
@@ -510,8 +523,9 @@ class RigidContactStep(FrictionStateMixin, Step):
 class BodyContactStep(FrictionStateMixin, Step):
     """Workpiece against every elastic particle die (`contact.body_contact`): the rigid dies'
     penalty normal law and Coulomb stick spring, between a workpiece particle and the die
-    body's nearest surface particle; equal and opposite forces on the two bodies. A workpiece
-    particle whose centre crosses the die body's surface stops the run."""
+    body's nearest surface particle (its partner, from `DieGeometryStep`); equal and opposite
+    forces on the two bodies, the mirror images' forces on the workpiece included. A
+    workpiece particle whose centre crosses the die body's surface stops the run."""
 
     def __init__(self, sim, friction: float, geometry: DieGeometryStep):
         super().__init__()
@@ -522,24 +536,19 @@ class BodyContactStep(FrictionStateMixin, Step):
         self.law = contact_law(sim, self.mu)
         n = len(sim.workpiece.x)
         self.ft = {d.name: np.zeros((n, 2)) for d in sim.elastic_dies}
+        self.no_ghost = np.zeros((n, 2))
 
     def __call__(self, sim):
         w = sim.workpiece
-        reach = 2.0 * sim.spacing
+        g = self.geo
+        nr = len(sim.dies)
         for e, d in enumerate(sim.elastic_dies):
             b = d.body
             fx, fy, ncon, nstick, pen, bad, gap = contact.body_contact(
-                w.particles, sim.dcon, b.particles, d.surface, self.law,
-                max(sim.dt_prev, sim.dt_estimate), self.ft[d.name], reach)
+                w.particles, b.particles, d.surface, g.proximity[nr + e], g.partner[e],
+                self.law, max(sim.dt_prev, sim.dt_estimate), self.ft[d.name],
+                w.fg[nr + e] if sim.use_ghosts else self.no_ghost)
             d.force[:] = (fx, fy)
-            if sim.use_ghosts:
-                # the workpiece's mirror images against this die: their force on the
-                # workpiece is the die's reaction too, carried by the partner particles
-                fg = w.fg[len(sim.dies) + e]
-                part = self.geo.partner[e]
-                on = (part >= 0) & (fg[:, 0] != 0.0) | (part >= 0) & (fg[:, 1] != 0.0)
-                np.subtract.at(b.fc, part[on], fg[on])
-                d.force += contact.total_force(fg)
             d.n_contact, d.n_stick = ncon, nstick
             sim.max_penetration = max(sim.max_penetration, pen)
             if bad >= 0:
@@ -705,13 +714,17 @@ class Simulation:
         self.max_penetration = 0.0  # largest d_i - gap of a touching particle, m
         self.drift_max = 0.0  # Prandtl-Reuss: max |q / sigma_y - 1| since the last row
         self.drift_max_run = 0.0
+        self.impulse_time = 0.0  # sum of the kick steps since the last history row, s
+        self.impulse_moment = 0.0  # sum of kick step x its mid time since that row, s^2
+        self.mid_before = -1.0  # mid time of the interval before that row (-1: none), s
         self.integrate_seconds = 0.0
         self.area0 = float(np.sum(self.workpiece.m / self.workpiece.rho))
 
     # -- checkpoint state ------------------------------------------------------------------
     SCALARS = ("t", "dt_prev", "dt_last", "step_index", "plastic_work", "ghost_power",
                "elastic_energy", "external_work", "contact_work", "numerical_work",
-               "kinetic_energy", "vmax", "max_penetration", "drift_max", "drift_max_run")
+               "kinetic_energy", "vmax", "max_penetration", "drift_max", "drift_max_run",
+               "impulse_time", "impulse_moment", "mid_before")
     BODY_ARRAYS = ("x", "v", "rho", "stress", "eqps", "F", "fc")
 
     def state(self) -> dict:
@@ -729,6 +742,9 @@ class Simulation:
             out[f"die{k}_force"] = d.force
             out[f"die{k}_n_contact"] = d.n_contact
             out[f"die{k}_n_stick"] = d.n_stick
+        for k, d in enumerate(self.all_dies):
+            out[f"die{k}_impulse"] = d.impulse
+            out[f"die{k}_mean_before"] = d.mean_before
         for step in self.steps:
             for k, v in step.state().items():
                 out[f"step_{step.name}_{k}"] = v
@@ -753,6 +769,9 @@ class Simulation:
             d.force[:] = state[f"die{k}_force"]
             d.n_contact = int(state[f"die{k}_n_contact"])
             d.n_stick = int(state[f"die{k}_n_stick"])
+        for k, d in enumerate(self.all_dies):
+            d.impulse[:] = state[f"die{k}_impulse"]
+            d.mean_before[:] = state[f"die{k}_mean_before"]
         for step in self.steps:
             prefix = f"step_{step.name}_"
             step.restore({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
@@ -824,6 +843,12 @@ class Simulation:
             p_num += pn
             vmax = max(vmax, vm)
         w_ext = sum(float(d.force @ d.velocity(self.t)) for d in self.dies) * dt_kick
+        for d in self.all_dies:
+            # the momentum each die gives the workpiece in this kick: the history's force is
+            # its sum over the output interval, continuous as contact spreads
+            d.impulse += d.force * dt_kick
+        self.impulse_time += dt_kick
+        self.impulse_moment += dt_kick * (self.t + 0.25 * (dt - self.dt_prev))
         w_ext += w_drive
         self.external_work += w_ext
         self.contact_work += w_ext - (p_con + self.ghost_power) * dt_kick
@@ -856,6 +881,40 @@ class Simulation:
         return err
 
     # -- measurements ------------------------------------------------------------------------
+    @staticmethod
+    def normal_tangential(die, force: np.ndarray) -> tuple[float, float]:
+        """(normal, tangential) of the workpiece's force on a die from `force`, the die's force
+        on the workpiece: along the die's face normal into the die (+y above, -y below:
+        positive in compression, the FEM's `force`) and along +x."""
+        sign = 1.0 if die.side == "above" else -1.0
+        return -sign * float(force[1]), -float(force[0])
+
+    def row_force(self, die) -> np.ndarray:
+        """The die's force on the workpiece at a history row, from impulses alone: the mean
+        over the kicks since the last row (the momentum it gave over the interval, so
+        continuous as contact spreads), carried from the interval's mid time to the row's
+        time along the line through the previous interval's mean (exact for a linear force:
+        the mean alone lags the row by half an interval). Before any kick,
+        the last step's force."""
+        if self.impulse_time <= 0.0:
+            return die.force.copy()
+        mean = die.impulse / self.impulse_time
+        mid = self.impulse_moment / self.impulse_time
+        if self.mid_before < 0.0 or mid <= self.mid_before:
+            return mean
+        return mean + (mean - die.mean_before) * (self.t - mid) / (mid - self.mid_before)
+
+    def close_interval(self) -> None:
+        """After a history row: its interval's means become the previous ones."""
+        if self.impulse_time <= 0.0:
+            return
+        for d in self.all_dies:
+            d.mean_before[:] = d.impulse / self.impulse_time
+            d.impulse[:] = 0.0
+        self.mid_before = self.impulse_moment / self.impulse_time
+        self.impulse_time = 0.0
+        self.impulse_moment = 0.0
+
     def extents(self) -> tuple[float, float]:
         """Width, height: the extents of the particle body's faces. Each particle's face sits
         its contact distance d_i (half a spacing, capped at its initial distance to the

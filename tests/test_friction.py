@@ -3,8 +3,9 @@ friction hill on a pressed block, for both solvers, and SPH against FEM.
 
 Both solvers are driven through their run entry points (sph.runner.Runner,
 fem_reference.forming.FormingRun); a subclass only copies each die's force vector into the
-history row, whose `force` holds one component (FEM: the normal one; SPH: the one along the
-die velocity, which for a sliding die is mostly the friction force).
+history row, whose `force` holds the normal component (both solvers; the SPH also writes
+each die's normal and tangential force, interval impulses, as force_normal_<die> and
+force_tangential_<die>).
 """
 
 from __future__ import annotations
@@ -81,15 +82,28 @@ def test_sliding_block_friction_force_is_mu_times_the_normal_force(solver, mu, t
         assert (np.sign(tangential) == np.sign(die["velocity"][0])).all()
     if solver == "sph":  # no contact particle sticks once the dies slide at full speed
         assert all(r[f"stick_{d['name']}"] == 0 for r in steady for d in problem["dies"])
+        # the history's per-die impulses obey the same law, and `force` is the force die's
+        # normal force, as the FEM's (not its component along the sliding die's velocity)
+        for die in problem["dies"]:
+            fn = np.array([r[f"force_normal_{die['name']}"] for r in steady])
+            ft = np.array([r[f"force_tangential_{die['name']}"] for r in steady])
+            assert (fn > 0).all()
+            assert np.abs(np.abs(ft) / (mu * fn) - 1.0).max() <= 0.01
+        force_die = problem["loading"]["force_die"]
+        assert all(r["force"] == r[f"force_normal_{force_die}"] for r in rows)
 
 
 @pytest.mark.slow  # elastic particle dies: a few times the rigid run
-@pytest.mark.xfail(strict=True, reason="SPH elastic dies cap friction at mu times the penalty "
-                   "force alone, without the mirror-image load that carries most of F_n")
+@pytest.mark.xfail(strict=True, reason="the cap is on the full normal load now (|F_t| = mu F_n "
+                   "to 1e-4 until the die has slid about a third of a spacing), but then "
+                   "the contact count jumps as workpiece particles change partner on the "
+                   "sliding die's surface row, and the stick spring lags the load by 2-7 %")
 def test_sliding_block_on_elastic_sph_dies_friction_force_is_mu_times_the_normal_force(
         tmp_path):
-    """The sliding block of the test above (mu = 0.3) between elastic steel particle dies:
-    |F_t| = mu F_n within 1 % (max_abs relative over the steady rows) on each die."""
+    """The sliding block of the test above (mu = 0.3) between elastic steel particle dies
+    (friction capped on the full normal load, the mirror images' included, as on a rigid
+    die): |F_t| = mu F_n within 1 % (max_abs relative over the steady rows) on each die, and
+    the history's per-die normal and tangential forces (interval impulses) likewise."""
     sets = ["contact.friction=0.3", "dies.upper.model=elastic", "dies.lower.model=elastic"]
     problem, rows = run_rows("sph", "block_sliding", sets, tmp_path)
     target = problem["loading"]["reduction"]
@@ -98,6 +112,11 @@ def test_sliding_block_on_elastic_sph_dies_friction_force_is_mu_times_the_normal
     for die in problem["dies"]:
         f = np.array([r[f"f_{die['name']}"] for r in steady])
         assert np.abs(np.abs(f[:, 0]) / (0.3 * np.abs(f[:, 1])) - 1.0).max() <= 0.01
+        name = die["name"]
+        fn = np.array([r[f"force_normal_{name}"] for r in steady])
+        ft = np.array([r[f"force_tangential_{name}"] for r in steady])
+        assert (fn > 0).all()
+        assert np.abs(np.abs(ft) / (0.3 * fn) - 1.0).max() <= 0.01
 
 
 # ------------------------------------------------------------ the slab method's friction hill

@@ -22,7 +22,7 @@ def blocks_problem(spacing):
           "dies.upper.thickness=0.01", "dies.upper.profile=[[-0.01, 0.01], [0.01, 0.01]]",
           "dies.upper.velocity=[0.0, -0.05]", "dies.lower.velocity=[0.0, 0.05]",
           "loading.reduction=0.002", "loading.snapshots=[0.002]", f"sph.spacing={spacing}",
-          "sph.ramp_time=1e-4"]
+          "sph.ramp_time=1e-4", "sph.output_interval=2e-4"]
     problem = load_case("homogeneous_compression", ov).problem()
     problem["workpiece"]["material"].update(yield_stress=None, plastic=False,
                                             hardening="none")
@@ -148,9 +148,13 @@ def test_body_contact_law_and_crossing_detection():
         work = records.particles(xw, F=eye[:1], fc=fcw)
         die = records.particles(xs, F=eye, fc=fcs)
         law = records.ContactLaw(k=k, zeta=0.3, mu=0.0, kt=0.0, friction=False)
-        out = contact.body_contact(work, np.full(1, 0.5 * dx), die,
-                                   records.surface(sidx, n0, ds), law, 1e-8, np.zeros((1, 2)),
-                                   2 * dx)
+        surf = records.surface(sidx, n0, ds)
+        found, gap, nrm, deff = np.zeros(1, bool), np.zeros(1), np.zeros((1, 2)), np.zeros(1)
+        prox, partner = records.proximity(found, gap, nrm, deff), np.full(1, -1, np.int64)
+        contact.body_geometry(work, np.full(1, 0.5 * dx), die, surf, 2 * dx, 3.5 * dx, prox,
+                              partner)
+        out = contact.body_contact(work, die, surf, prox, partner, law, 1e-8,
+                                   np.zeros((1, 2)), np.zeros((1, 2)))
         g = (xs[3, 1] - y) - 0.5 * dx
         assert out[1] == pytest.approx(-k * (0.5 * dx - g), rel=1e-12)
         assert np.abs(fcs.sum(axis=0) + fcw[0]).max() < 1e-6
@@ -181,3 +185,56 @@ def test_paper_setting_disk_reaches_50_percent_coarse_rung():
     assert extras["final_reduction"] == pytest.approx(0.5)
     assert runner.rows[-1]["force"] > 0.0
     assert max(abs(r["energy_error"]) for r in runner.rows) < 0.05
+
+
+def total_momentum(sim) -> np.ndarray:
+    return sum((b.m[:, None] * b.v).sum(axis=0) for b in sim.bodies)
+
+
+def test_elastic_die_conserves_momentum_but_for_the_drive():
+    """The block pressed by an elastic steel die that slides over it (mu = 0.3, mirror images
+    on) on a rigid lower die (not mirrored by an elastic one: two equal elastic dies would
+    cancel each other's lost reactions), the first 400 steps (landing, stick, slip). At every
+    step: the contact forces are equal and opposite, the die body's summing to minus the
+    die's force on the workpiece, images included (relative 1e-12 of its largest component);
+    the forces between the bodies (f_c of all particles, the drive on the die's back rows
+    included) sum to the drive's and the rigid die's force (1e-12 of the sum of |f_c|); and
+    the change of the total momentum of the workpiece and the die body is the impulse
+    (dt_{n-1} + dt_n)/2 of those forces and of the bodies' own pair forces (1e-12 of the
+    impulse of the sum of |m a| + |f_c|, plus 1e-14 of the sum of |m v|: round-off). The pair
+    forces are left out of the balance: the momentum pass's 1/rho_i factor makes them sum
+    to zero only to about the density variation times their size."""
+    problem = load_case("block_sliding", ["contact.friction=0.3", "dies.upper.model=elastic",
+                                          *STEEL, "dies.upper.material=steel"]).problem()
+    sph.check(problem)
+    sim = sph.solver.Simulation(problem)
+    assert sim.use_ghosts and len(sim.dies) == 1 and len(sim.elastic_dies) == 1
+    (die,), (rigid,) = sim.elastic_dies, sim.dies
+    worst, touched = 0.0, 0
+    for _ in range(400):
+        sim.compute_rates()
+        dt = sim.auto_dt(sim.vmax)
+        dt_kick = 0.5 * (sim.dt_prev + dt)
+        on_die = die.body.fc.sum(axis=0)
+        assert np.abs(on_die + die.force).max() <= 1e-12 * np.abs(die.force).max(), (
+            on_die, die.force)
+        p0 = total_momentum(sim)
+        external = rigid.force.copy()
+        sim.kick_drift(dt)  # adds the drive into the back rows' f_c
+        fc = sum(b.fc.sum(axis=0) for b in sim.bodies)
+        fc_size = sum(float(np.abs(b.fc).sum()) for b in sim.bodies)
+        assert np.abs(fc - die.drive_force - external).max() <= 1e-12 * fc_size, (
+            fc, die.drive_force, external)
+        pair = sum((b.m[:, None] * (b.a_phys + b.a_num)).sum(axis=0) for b in sim.bodies)
+        change = total_momentum(sim) - p0 - dt_kick * (pair + die.drive_force + external)
+        scale = sum(float(np.abs(b.m[:, None] * (b.a_phys + b.a_num)).sum()) for b in sim.bodies)
+        size = sum(float(np.abs(b.m[:, None] * b.v).sum()) for b in sim.bodies)
+        bound = 1e-12 * dt_kick * (scale + fc_size) + 1e-14 * size
+        worst = max(worst, float(np.abs(change).max()) / max(bound, 1e-300))
+        touched = max(touched, die.n_contact)
+        sim.t += dt
+        sim.dt_prev = dt
+        sim.step_index += 1
+    assert touched > 0  # the die carries load
+    assert np.abs(sim.workpiece.fg[1]).max() > 0.0  # and so do its images
+    assert worst <= 1.0, worst
