@@ -1,4 +1,12 @@
-"""The time loop of a run: events (history rows, snapshots, the end), output, progress."""
+"""The time loop of a run: events (history rows, snapshots, the end), output, progress.
+
+A row's die forces (`force`, the force die's normal force as the FEM writes it, and each
+die's force_normal_<die>, force_tangential_<die>) are the dies' impulses over a window from
+the mid time before the row to the mid time after it, divided by its span: the momentum the
+die gave the workpiece, continuous as contact spreads and centred on the row, where one
+step's sample (`force_instant`) jumps as particles land. A row is written when its window
+closes; the last row's half window is carried to the row along the line from the row
+before."""
 
 from __future__ import annotations
 
@@ -59,7 +67,19 @@ class Runner:
         reductions.add(self.target)
         self.snapshot_at = set(snaps) | {0.0, self.target}
         self.events = sorted(reductions)
-        self.event_times = [sim.time_for_reduction(r) for r in self.events]
+        # a row's force is the dies' impulse over the window from the mid time before the
+        # row to the one after it (centred: no lag as the force rises), so the loop also
+        # stops at those mid times (event_rows None) to split the impulse there
+        row_times = [sim.time_for_reduction(r) for r in self.events]
+        self.event_times, self.event_rows = [], []
+        for k, (t, r) in enumerate(zip(row_times, self.events, strict=True)):
+            if k > 0:
+                self.event_times.append(0.5 * (row_times[k - 1] + t))
+                self.event_rows.append(None)
+            self.event_times.append(t)
+            self.event_rows.append(r)
+        self.pending = None  # (row, impulses, span) of a row waiting for its window's end
+        self.last_force = None  # (time, force of each die) of the last completed row
         self.markers = np.asarray(loading["markers"], dtype=float).reshape(-1, 2)
         self.marker_w = marker_weights(sim.workpiece.X0, self.markers, sim.h, sim.kernel)
         self.rows = []
@@ -82,14 +102,13 @@ class Runner:
         sim = self.sim
         b = sim.workpiece
         width, height = sim.extents()
-        force, tangential = sim.normal_tangential(sim.force_die, sim.row_force(sim.force_die))
         instant = sim.normal_tangential(sim.force_die, sim.force_die.force)[0]
         internal = sim.elastic_energy + sim.plastic_work
         ratio = sim.kinetic_energy / internal if internal > 0 else 0.0
         area = sim.area()
         row = dict(
-            time=sim.t, stroke=sim.stroke(sim.t), reduction=reduction, force=force,
-            force_instant=instant, force_tangential=tangential,
+            time=sim.t, stroke=sim.stroke(sim.t), reduction=reduction, force=instant,
+            force_instant=instant, force_tangential=0.0,
             width=width, height=height, area=area, eqps_max=float(b.eqps.max()),
             kinetic_energy=sim.kinetic_energy, internal_energy=internal,
             plastic_work=sim.plastic_work, external_work=sim.external_work,
@@ -111,10 +130,8 @@ class Runner:
             sim.drift_max = 0.0
         friction = any(st.name in ("contact_friction", "body_contact_friction")
                        for st in sim.steps)
+        self.fill_forces(row, [d.force for d in sim.all_dies])  # until the window closes
         for die in sim.all_dies:
-            fn, ft = sim.normal_tangential(die, sim.row_force(die))
-            row[f"force_normal_{die.name}"] = fn
-            row[f"force_tangential_{die.name}"] = ft
             row[f"contact_{die.name}"] = die.n_contact
             if friction:
                 row[f"stick_{die.name}"] = die.n_stick
@@ -133,11 +150,24 @@ class Runner:
             stress_mises=von_mises(s), contact_distance=self.sim.dcon.copy(),
         )
 
-    def output(self, reduction: float) -> None:
+    def fill_forces(self, row: dict, forces) -> None:
+        """The force columns of a row from each die's force on the workpiece (all_dies
+        order): force_normal_<die>, force_tangential_<die>, and the force die's as `force`
+        and `force_tangential`."""
+        sim = self.sim
+        for die, f in zip(sim.all_dies, forces, strict=True):
+            fn, ft = sim.normal_tangential(die, f)
+            row[f"force_normal_{die.name}"] = fn
+            row[f"force_tangential_{die.name}"] = ft
+            if die is sim.force_die:
+                row["force"], row["force_tangential"] = fn, ft
+
+    def output(self, reduction: float, final: bool = False) -> None:
+        """A history row at this step: markers and snapshots now, the row itself once its
+        force window closes (`split`; the final row at once)."""
         t0 = time.perf_counter()
         sim = self.sim
         row = self.row(reduction)
-        sim.close_interval()  # the next row's force is the impulse from this row on
         self.max_energy_error = max(self.max_energy_error, abs(row["energy_error"]))
         after_ramp = sim.t > sim.ramp.T
         if after_ramp:
@@ -150,17 +180,52 @@ class Runner:
                         f"internal energy = {row['kinetic_ratio']:.3g} > "
                         f"{sim.params['quasi_static_ratio']:g}")
                 self.warned = True
-        self.rows.append(row)
+        impulses, span, mid = sim.take_impulses()
         if self.writer is not None:
-            self.writer.history(row)
             if len(self.markers):
                 self.writer.markers(sim.t, reduction, self.marker_positions())
             if any(abs(reduction - s) < 1e-12 for s in self.snapshot_at):
                 self.writer.snapshot(reduction, sim.t, sim.workpiece.x.copy(),
                                      self.point_data())
-            self.writer.progress(reduction, f"F={row['force']:.4g} N/m "
+            self.writer.progress(reduction, f"F={row['force_instant']:.4g} N/m "
                                  f"dE={row['energy_error']:+.2%} dt={sim.dt_last:.3g}s")
+        if final:
+            self.complete(row, self.final_forces(impulses, span, mid))
+        else:
+            self.pending = (row, impulses, span)
         self.output_seconds += time.perf_counter() - t0
+
+    def split(self) -> None:
+        """The mid time after a row: its force window is closed, the row written."""
+        impulses, span, _ = self.sim.take_impulses()
+        row, before, span0 = self.pending
+        self.pending = None
+        total = span0 + span
+        if total > 0.0:
+            forces = [(a + b) / total for a, b in zip(before, impulses, strict=True)]
+        else:
+            forces = [d.force.copy() for d in self.sim.all_dies]
+        self.complete(row, forces)
+
+    def final_forces(self, impulses, span: float, mid: float) -> list:
+        """The last row has only the half window before it: its mean force, carried from
+        the half window's mid time to the row along the line from the previous row's."""
+        sim = self.sim
+        if span <= 0.0:
+            return [d.force.copy() for d in sim.all_dies]
+        mean = [a / span for a in impulses]
+        if self.last_force is None or not mid > self.last_force[0]:
+            return mean
+        t0, before = self.last_force
+        c = (sim.t - mid) / (mid - t0)
+        return [m + (m - f) * c for m, f in zip(mean, before, strict=True)]
+
+    def complete(self, row: dict, forces) -> None:
+        self.fill_forces(row, forces)
+        self.last_force = (row["time"], [np.asarray(f, dtype=float).copy() for f in forces])
+        self.rows.append(row)
+        if self.writer is not None:
+            self.writer.history(row)
 
     # ---------------------------------------------------------------------- checkpoints
     RUNNER_SCALARS = ("warned", "quasi_static_violations", "max_energy_error",
@@ -173,6 +238,8 @@ class Runner:
         for k in self.RUNNER_SCALARS:
             out[f"run_{k}"] = getattr(self, k)
         out["run_last_row"] = np.array(json.dumps(self.rows[-1]))
+        out["run_last_force_time"] = self.last_force[0]
+        out["run_last_force"] = np.array(self.last_force[1])
         return out
 
     def restore(self, state: dict) -> int:
@@ -182,6 +249,9 @@ class Runner:
             v = state[f"run_{k}"]
             setattr(self, k, type(getattr(self, k))(v.item() if hasattr(v, "item") else v))
         self.rows = [json.loads(str(state["run_last_row"]))]
+        self.last_force = (float(state["run_last_force_time"]),
+                           [np.array(f) for f in state["run_last_force"]])
+        self.pending = None
         return int(state["run_ev"])
 
     # ---------------------------------------------------------------------- the loop
@@ -204,7 +274,7 @@ class Runner:
         while True:
             sim.compute_rates()
             at_event = abs(sim.t - self.event_times[ev]) <= tol
-            nxt = self.event_times[ev + 1] if at_event and ev + 1 < len(self.events) \
+            nxt = self.event_times[ev + 1] if at_event and ev + 1 < len(self.event_times) \
                 else self.event_times[ev]
             dt = sim.auto_dt(sim.vmax)
             landing = False
@@ -220,8 +290,12 @@ class Runner:
             if (at_event or sim.step_index % ENERGY_CHECK_EVERY == 0) and sim.t > 0.25 * sim.ramp.T:
                 sim.check_energy()
             if at_event:
-                self.output(self.events[ev])
-                if ev == len(self.events) - 1:
+                final = ev == len(self.event_times) - 1
+                if self.event_rows[ev] is None:
+                    self.split()
+                else:
+                    self.output(self.event_rows[ev], final)
+                if final:
                     break
                 ev += 1
             sim.t = nxt if landing else sim.t + dt
@@ -229,8 +303,9 @@ class Runner:
                 raise PhysicalFailure(f"step {sim.step_index}: passed the end time {t_end}")
             sim.dt_prev = dt
             sim.step_index += 1
-            if at_event and self.writer is not None and hasattr(self.writer, "checkpoint_due") \
-                    and self.writer.checkpoint_due():
+            # checkpoints between windows only (no row waiting for its force)
+            if at_event and self.pending is None and self.writer is not None \
+                    and hasattr(self.writer, "checkpoint_due") and self.writer.checkpoint_due():
                 self.writer.save_checkpoint(self.state(ev))
         wall = time.perf_counter() - started
         last = self.rows[-1]

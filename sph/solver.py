@@ -131,8 +131,7 @@ class RigidDie:
         self.grid = contact.SegmentGrid(d["surface"], d["side"], reach, cell)
         self.grid_record = records.die_grid(self.grid)
         self.force = np.zeros(2)  # force on the workpiece particles at the last step
-        self.impulse = np.zeros(2)  # sum of force x kick step since the last history row
-        self.mean_before = np.zeros(2)  # mean force over the interval before that row
+        self.impulse = np.zeros(2)  # sum of force x kick step since `take_impulses`
         self.n_contact = 0
         self.n_stick = 0
 
@@ -177,8 +176,7 @@ class ElasticDie:
                                lattice.outline_distance(pts[self.surface_idx], poly))
         self.surface = records.surface(self.surface_idx, self.n0, self.dcon)
         self.force = np.zeros(2)
-        self.impulse = np.zeros(2)  # sum of force x kick step since the last history row
-        self.mean_before = np.zeros(2)  # mean force over the interval before that row
+        self.impulse = np.zeros(2)  # sum of force x kick step since `take_impulses`
         self.n_contact = 0
         self.n_stick = 0
         self.drive_force = np.zeros(2)  # force of the drive on the back rows, last step
@@ -714,9 +712,8 @@ class Simulation:
         self.max_penetration = 0.0  # largest d_i - gap of a touching particle, m
         self.drift_max = 0.0  # Prandtl-Reuss: max |q / sigma_y - 1| since the last row
         self.drift_max_run = 0.0
-        self.impulse_time = 0.0  # sum of the kick steps since the last history row, s
-        self.impulse_moment = 0.0  # sum of kick step x its mid time since that row, s^2
-        self.mid_before = -1.0  # mid time of the interval before that row (-1: none), s
+        self.impulse_time = 0.0  # sum of the kick steps since `take_impulses`, s
+        self.impulse_moment = 0.0  # sum of kick step x its mid time since then, s^2
         self.integrate_seconds = 0.0
         self.area0 = float(np.sum(self.workpiece.m / self.workpiece.rho))
 
@@ -724,7 +721,7 @@ class Simulation:
     SCALARS = ("t", "dt_prev", "dt_last", "step_index", "plastic_work", "ghost_power",
                "elastic_energy", "external_work", "contact_work", "numerical_work",
                "kinetic_energy", "vmax", "max_penetration", "drift_max", "drift_max_run",
-               "impulse_time", "impulse_moment", "mid_before")
+               "impulse_time", "impulse_moment")
     BODY_ARRAYS = ("x", "v", "rho", "stress", "eqps", "F", "fc")
 
     def state(self) -> dict:
@@ -744,7 +741,6 @@ class Simulation:
             out[f"die{k}_n_stick"] = d.n_stick
         for k, d in enumerate(self.all_dies):
             out[f"die{k}_impulse"] = d.impulse
-            out[f"die{k}_mean_before"] = d.mean_before
         for step in self.steps:
             for k, v in step.state().items():
                 out[f"step_{step.name}_{k}"] = v
@@ -771,7 +767,6 @@ class Simulation:
             d.n_stick = int(state[f"die{k}_n_stick"])
         for k, d in enumerate(self.all_dies):
             d.impulse[:] = state[f"die{k}_impulse"]
-            d.mean_before[:] = state[f"die{k}_mean_before"]
         for step in self.steps:
             prefix = f"step_{step.name}_"
             step.restore({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
@@ -845,7 +840,7 @@ class Simulation:
         w_ext = sum(float(d.force @ d.velocity(self.t)) for d in self.dies) * dt_kick
         for d in self.all_dies:
             # the momentum each die gives the workpiece in this kick: the history's force is
-            # its sum over the output interval, continuous as contact spreads
+            # its sum over a window around the row, continuous as contact spreads
             d.impulse += d.force * dt_kick
         self.impulse_time += dt_kick
         self.impulse_moment += dt_kick * (self.t + 0.25 * (dt - self.dt_prev))
@@ -889,31 +884,18 @@ class Simulation:
         sign = 1.0 if die.side == "above" else -1.0
         return -sign * float(force[1]), -float(force[0])
 
-    def row_force(self, die) -> np.ndarray:
-        """The die's force on the workpiece at a history row, from impulses alone: the mean
-        over the kicks since the last row (the momentum it gave over the interval, so
-        continuous as contact spreads), carried from the interval's mid time to the row's
-        time along the line through the previous interval's mean (exact for a linear force:
-        the mean alone lags the row by half an interval). Before any kick,
-        the last step's force."""
-        if self.impulse_time <= 0.0:
-            return die.force.copy()
-        mean = die.impulse / self.impulse_time
-        mid = self.impulse_moment / self.impulse_time
-        if self.mid_before < 0.0 or mid <= self.mid_before:
-            return mean
-        return mean + (mean - die.mean_before) * (self.t - mid) / (mid - self.mid_before)
-
-    def close_interval(self) -> None:
-        """After a history row: its interval's means become the previous ones."""
-        if self.impulse_time <= 0.0:
-            return
+    def take_impulses(self) -> tuple[list, float, float]:
+        """([impulse of each of all_dies], kick time, mid time) since the last call, and a
+        fresh start: the impulse is the momentum the die gave the workpiece (N s/m), the
+        kick time the span it covers (s)."""
+        out = [d.impulse.copy() for d in self.all_dies]
+        span = self.impulse_time
+        mid = self.impulse_moment / span if span > 0.0 else self.t
         for d in self.all_dies:
-            d.mean_before[:] = d.impulse / self.impulse_time
             d.impulse[:] = 0.0
-        self.mid_before = self.impulse_moment / self.impulse_time
         self.impulse_time = 0.0
         self.impulse_moment = 0.0
+        return out, span, mid
 
     def extents(self) -> tuple[float, float]:
         """Width, height: the extents of the particle body's faces. Each particle's face sits

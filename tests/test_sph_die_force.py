@@ -1,0 +1,124 @@
+"""The SPH die force as the history reports it: continuous as contact spreads over the die
+(each row's `force` is built from the die's impulse over the output interval, not one
+step's sample), and the same for elastic particle plates as for rigid ones."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import sph
+from sph.runner import Runner
+from verification.case import load_case
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+COARSE = ["sph.spacing=2.28e-3"]  # the coarse rung of the disk cases (coarse_factor 2)
+WINDOW = 0.05  # reduction span of the local quadratic fit
+FROM = 0.05  # smoothness asserted from this reduction on
+
+
+def departure_from_local_fit(r: np.ndarray, f: np.ndarray, start: float = FROM,
+                             window: float = WINDOW) -> np.ndarray:
+    """f / q(r) - 1 at every row from `start` on, q the least-squares quadratic through the
+    rows within a `window` of reduction centred on the row; rows whose window holds fewer
+    than 4 rows (the history's last, where a quadratic would pass through them all) are
+    left out."""
+    out = []
+    for rk, fk in zip(r, f, strict=True):
+        sel = np.abs(r - rk) <= 0.5 * window + 1e-12
+        if rk < start - 1e-12 or sel.sum() < 4:
+            continue
+        q = np.polyval(np.polyfit(r[sel], f[sel], 2), rk)
+        out.append(fk / q - 1.0)
+    return np.array(out)
+
+
+def history(case: str, overrides) -> list[dict]:
+    problem = load_case(case, list(overrides)).problem()
+    sph.check(problem)
+    runner = Runner(problem)
+    runner.run()
+    return runner.rows
+
+
+def columns(rows, *names):
+    return [np.array([row[n] for row in rows]) for n in names]
+
+
+def test_departure_measure_sees_spikes_and_steps_and_passes_a_smooth_curve():
+    """The smoothness measure at 1 % rows: a quadratic gives 0 (abs 1e-9), 1 + sqrt(r) under
+    1e-4; a one-row +5 % spike or a +10 % step in it gives more than the coarse tolerance
+    of 2 % (a quadratic over five or six rows takes up part of either)."""
+    r = np.round(np.arange(0.0, 0.5001, 0.01), 12)
+    assert np.abs(departure_from_local_fit(r, 1.0 + r + 2.0 * r ** 2)).max() < 1e-9
+    smooth = 1.0 + np.sqrt(r)
+    assert np.abs(departure_from_local_fit(r, smooth)).max() < 1e-4
+    spike = smooth.copy()
+    spike[20] *= 1.05
+    assert np.abs(departure_from_local_fit(r, spike)).max() > 0.02
+    step = smooth * np.where(r > 0.2, 1.1, 1.0)
+    assert np.abs(departure_from_local_fit(r, step)).max() > 0.02
+
+
+@pytest.fixture(scope="module")
+def coarse_disk():
+    return history("disk_compression", COARSE)
+
+
+def test_coarse_disk_force_is_smooth_as_contact_spreads(coarse_disk):
+    """The disk at the coarse rung (2.28 mm, rows every 1 % reduction, 50 %): beyond 5 %
+    reduction the history's force departs from a local quadratic over 5 % of reduction by
+    at most 2 % (max-norm over the rows, relative), while the die's contact count grows by
+    whole columns; the impulse force's mean over the rows matches the one-step samples'
+    within 1 % (relative: the same force, less the landing noise)."""
+    r, f, inst = columns(coarse_disk, "reduction", "force", "force_instant")
+    contact = columns(coarse_disk, "contact_upper")[0]
+    assert contact[-1] > contact[r >= FROM][0] + 4  # contact spreads over the rows
+    dep = departure_from_local_fit(r, f)
+    assert np.abs(dep).max() <= 0.02, dep
+    late = r >= FROM
+    assert abs(f[late].mean() / inst[late].mean() - 1.0) <= 0.01
+
+
+def test_force_is_the_force_dies_normal_force(coarse_disk):
+    """`force` is the upper (force) die's normal force: force_normal_upper (exactly), the
+    lower die's within 1 % beyond 5 % (relative: the disk is quasi-static and symmetric),
+    and no tangential force on frictionless dies (abs 1e-6 of the normal force)."""
+    r, f, fu, fl, tu = columns(coarse_disk, "reduction", "force", "force_normal_upper",
+                               "force_normal_lower", "force_tangential_upper")
+    assert (f == fu).all()
+    late = r >= FROM
+    assert np.abs(fl[late] / fu[late] - 1.0).max() <= 0.01
+    assert np.abs(tu[late]).max() <= 1e-6 * fu[late].max()
+
+
+@pytest.mark.slow  # the default-rung disk of make verify (read from, or made into, its cache)
+def test_default_disk_force_is_smooth_as_contact_spreads():
+    """The disk at the default spacing (1.14 mm): beyond 5 % reduction the history's force
+    departs from a local quadratic over 5 % of reduction by at most 1 % (max-norm over the
+    rows, relative)."""
+    from cached import read_run, verify_run
+
+    h = read_run(verify_run("disk_compression", "sph"))[2]
+    dep = departure_from_local_fit(h.reduction.to_numpy(), h.force.to_numpy())
+    assert np.abs(dep).max() <= 0.01, dep
+
+
+@pytest.mark.slow  # two runs of the paper setting at 1 m/s: minutes each
+@pytest.mark.paper
+def test_elastic_plates_give_the_rigid_plates_force_coarse():
+    """The paper-setting disk (elastic steel plates, 1 m/s) at the coarse rung against the
+    same run with rigid plates: the force within 2 % beyond 10 % reduction (max-norm over
+    the rows, relative; the plates' compliance is micrometres)."""
+    elastic = history("disk_compression_paper", COARSE)
+    rigid = history("disk_compression_paper", [*COARSE, "dies.upper.model=rigid",
+                                               "dies.lower.model=rigid"])
+    (r, fe), (r2, fr) = columns(elastic, "reduction", "force"), columns(rigid, "reduction",
+                                                                         "force")
+    assert (r == r2).all()
+    late = r >= 0.1 - 1e-12
+    assert np.abs(fe[late] / fr[late] - 1.0).max() <= 0.02
