@@ -17,7 +17,9 @@ STEEL = ["materials.steel.youngs_modulus=206e9", "materials.steel.poisson_ratio=
 def blocks_problem(spacing):
     """An elastic aluminium block (20 x 20 mm) on a rigid frictionless die, pressed by an
     elastic steel block (20 x 10 mm, the upper die's body) driven through its back row, to a
-    stroke of 40 um at 0.1 m/s closing speed (quasi-static: kinetic / internal < 1e-4)."""
+    stroke of 40 um at 0.1 m/s closing speed (quasi-static: kinetic / internal < 1e-4), a
+    history row every 0.02 % (ten: a row's force is the die's impulse over a window around
+    it, so a single row would average the whole loading)."""
     ov = ["dies.upper.model=elastic", *STEEL, "dies.upper.material=steel",
           "dies.upper.thickness=0.01", "dies.upper.profile=[[-0.01, 0.01], [0.01, 0.01]]",
           "dies.upper.velocity=[0.0, -0.05]", "dies.lower.velocity=[0.0, 0.05]",
