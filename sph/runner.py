@@ -1,12 +1,12 @@
 """The time loop of a run: events (history rows, snapshots, the end), output, progress.
 
 A row's die forces (`force`, the force die's normal force as the FEM writes it, and each
-die's force_normal_<die>, force_tangential_<die>) are the dies' impulses over a window from
-the mid time before the row to the mid time after it, divided by its span: the momentum the
-die gave the workpiece, continuous as contact spreads and centred on the row, where one
-step's sample (`force_instant`) jumps as particles land. A row is written when its window
-closes; the last row's half window is carried to the row along the line from the row
-before."""
+die's force_normal_<die>, force_tangential_<die>) are the dies' mean forces over their travel
+from the mid reduction before the row to the one after it (their work over their stroke
+there; their impulse over the window's time once the ramp is over): continuous as contact
+spreads and centred on the row, where one step's sample (`force_instant`) jumps as particles
+land. A row is written when its window closes; the last row's half window is carried to
+the row along the line from the row before."""
 
 from __future__ import annotations
 
@@ -67,16 +67,16 @@ class Runner:
         reductions.add(self.target)
         self.snapshot_at = set(snaps) | {0.0, self.target}
         self.events = sorted(reductions)
-        # a row's force is the dies' impulse over the window from the mid time before the
-        # row to the one after it (centred: no lag as the force rises), so the loop also
-        # stops at those mid times (event_rows None) to split the impulse there
-        row_times = [sim.time_for_reduction(r) for r in self.events]
+        # a row's force is the dies' mean force over their travel from the mid reduction
+        # before the row to the one after it (centred: no lag as the force rises), so the
+        # loop also stops there (event_rows None) to split the impulses
         self.event_times, self.event_rows = [], []
-        for k, (t, r) in enumerate(zip(row_times, self.events, strict=True)):
+        for k, r in enumerate(self.events):
             if k > 0:
-                self.event_times.append(0.5 * (row_times[k - 1] + t))
+                mid = 0.5 * (self.events[k - 1] + r)
+                self.event_times.append(sim.time_for_reduction(mid))
                 self.event_rows.append(None)
-            self.event_times.append(t)
+            self.event_times.append(sim.time_for_reduction(r))
             self.event_rows.append(r)
         self.pending = None  # (row, impulses, span) of a row waiting for its window's end
         self.last_force = None  # (time, force of each die) of the last completed row
@@ -196,7 +196,7 @@ class Runner:
         self.output_seconds += time.perf_counter() - t0
 
     def split(self) -> None:
-        """The mid time after a row: its force window is closed, the row written."""
+        """The mid reduction after a row: its force window is closed, the row written."""
         impulses, span, _ = self.sim.take_impulses()
         row, before, span0 = self.pending
         self.pending = None
@@ -209,7 +209,8 @@ class Runner:
 
     def final_forces(self, impulses, span: float, mid: float) -> list:
         """The last row has only the half window before it: its mean force, carried from
-        the half window's mid time to the row along the line from the previous row's."""
+        the half window's (travel-weighted) mid time to the row along the line from the
+        previous row's."""
         sim = self.sim
         if span <= 0.0:
             return [d.force.copy() for d in sim.all_dies]

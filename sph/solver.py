@@ -131,7 +131,7 @@ class RigidDie:
         self.grid = contact.SegmentGrid(d["surface"], d["side"], reach, cell)
         self.grid_record = records.die_grid(self.grid)
         self.force = np.zeros(2)  # force on the workpiece particles at the last step
-        self.impulse = np.zeros(2)  # sum of force x kick step since `take_impulses`
+        self.impulse = np.zeros(2)  # sum of force x travel since `take_impulses`
         self.n_contact = 0
         self.n_stick = 0
 
@@ -176,7 +176,7 @@ class ElasticDie:
                                lattice.outline_distance(pts[self.surface_idx], poly))
         self.surface = records.surface(self.surface_idx, self.n0, self.dcon)
         self.force = np.zeros(2)
-        self.impulse = np.zeros(2)  # sum of force x kick step since `take_impulses`
+        self.impulse = np.zeros(2)  # sum of force x travel since `take_impulses`
         self.n_contact = 0
         self.n_stick = 0
         self.drive_force = np.zeros(2)  # force of the drive on the back rows, last step
@@ -712,8 +712,10 @@ class Simulation:
         self.max_penetration = 0.0  # largest d_i - gap of a touching particle, m
         self.drift_max = 0.0  # Prandtl-Reuss: max |q / sigma_y - 1| since the last row
         self.drift_max_run = 0.0
-        self.impulse_time = 0.0  # sum of the kick steps since `take_impulses`, s
-        self.impulse_moment = 0.0  # sum of kick step x its mid time since then, s^2
+        # the dies' travel (kick step x ramp factor) since `take_impulses`, s, and its
+        # first moment in time, s^2
+        self.impulse_time = 0.0
+        self.impulse_moment = 0.0
         self.integrate_seconds = 0.0
         self.area0 = float(np.sum(self.workpiece.m / self.workpiece.rho))
 
@@ -838,12 +840,14 @@ class Simulation:
             p_num += pn
             vmax = max(vmax, vm)
         w_ext = sum(float(d.force @ d.velocity(self.t)) for d in self.dies) * dt_kick
+        # each die's force over this kick weighted by the die's travel (its work over its
+        # stroke; after the ramp, its momentum exchange): the history's force is the mean
+        # over a window around the row, continuous as contact spreads
+        travel = self.ramp.factor(self.t) * dt_kick
         for d in self.all_dies:
-            # the momentum each die gives the workpiece in this kick: the history's force is
-            # its sum over a window around the row, continuous as contact spreads
-            d.impulse += d.force * dt_kick
-        self.impulse_time += dt_kick
-        self.impulse_moment += dt_kick * (self.t + 0.25 * (dt - self.dt_prev))
+            d.impulse += d.force * travel
+        self.impulse_time += travel
+        self.impulse_moment += travel * (self.t + 0.25 * (dt - self.dt_prev))
         w_ext += w_drive
         self.external_work += w_ext
         self.contact_work += w_ext - (p_con + self.ghost_power) * dt_kick
@@ -885,9 +889,11 @@ class Simulation:
         return -sign * float(force[1]), -float(force[0])
 
     def take_impulses(self) -> tuple[list, float, float]:
-        """([impulse of each of all_dies], kick time, mid time) since the last call, and a
-        fresh start: the impulse is the momentum the die gave the workpiece (N s/m), the
-        kick time the span it covers (s)."""
+        """([impulse of each of all_dies], travel, mid time) since the last call, and a fresh
+        start: the impulse is the sum of the die's force times its travel, the kick step
+        times the ramp's velocity factor (N s/m: its work over its stroke times the travel;
+        the momentum it gave the workpiece once the ramp is over), the travel their sum
+        (s), the mid time their travel-weighted time."""
         out = [d.impulse.copy() for d in self.all_dies]
         span = self.impulse_time
         mid = self.impulse_moment / span if span > 0.0 else self.t

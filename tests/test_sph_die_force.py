@@ -1,6 +1,6 @@
 """The SPH die force as the history reports it: continuous as contact spreads over the die
-(each row's `force` is built from the die's impulse over the output interval, not one
-step's sample), and the same for elastic particle plates as for rigid ones."""
+(each row's `force` is the die's mean force over its travel in a window centred on the row,
+not one step's sample), and the same for elastic particle plates as for rigid ones."""
 
 from __future__ import annotations
 
