@@ -13,7 +13,9 @@ Along a loaded die the particles within 2h of it also get mirror images behind t
 (`select_ghosts`; frictionless symmetry: mirrored position, stress and normal velocity), which
 complete their kernel support, so a uniform stress state is an exact equilibrium next to the
 die and the die's reaction is the stress flux, not a truncated-kernel surface layer spread
-over several rows. The images' forces are part of the die's reaction and of its work.
+over several rows. The images' forces are part of the die's reaction and of its work. An
+image mirrors the normal velocity only once the body has landed (before, it moves with its
+particle: no strain before touch), and on a curved die its volume follows the curvature.
 
 Contact law (penalty with damping — chosen over a kinematic constraint because it needs no
 iteration, conserves momentum between workpiece and die exactly, and its work is accounted:
@@ -231,6 +233,53 @@ def die_geometry(body, dcon, grid, ux, uy, reach, prox, candidates):
 # Gap, in contact distances, at which a touching particle's images start to weigh in
 # (`select_ghosts`).
 GHOST_APPROACH = 1.75
+# Gap, in contact distances, below which the images start to mirror the normal velocity: the
+# images hold the body at a gap a few 1e-3 contact distances above d (they, not the penalty,
+# carry the load), so the switch sits just above d; the gap closed while it ramps in is
+# compressed as if touching, hence short.
+GHOST_LANDING = 1.02
+# Largest image volume ratio on a concave die (`image_jacobian`), where a conforming layer's
+# images spread and the ratio grows without bound as the gap nears the radius.
+IMAGE_JACOBIAN_MAX = 3.0
+
+
+@njit(cache=True, inline="always")
+def smoothstep(u):
+    """0 for u <= 0, 1 for u >= 1, 3u^2 - 2u^3 between."""
+    if u >= 1.0:
+        return 1.0
+    if u <= 0.0:
+        return 0.0
+    return u * u * (3.0 - 2.0 * u)
+
+
+@njit(cache=True, inline="always")
+def image_jacobian(x, nbr, count, found, nrm, i, g, near):
+    """Area ratio of the mirror map x -> x - 2 g n(x) at particle i: 1 - 2 g dn/ds, with the
+    tangential derivative dn/ds of the die normal field (1 / radius of the offset curve,
+    positive on a convex die) fitted by least squares over i's neighbours that see the same
+    die. On a flat die it is 1; on a curved one the images of a conforming layer crowd
+    (convex) or spread (concave), and their volume follows."""
+    n0 = nrm[i, 0]
+    n1 = nrm[i, 1]
+    num = 0.0
+    den = 0.0
+    for kk in range(count[i]):
+        j = nbr[i, kk]
+        ex = x[j, 0] - x[i, 0]
+        ey = x[j, 1] - x[i, 1]
+        if not found[j] or ex * ex + ey * ey > near * near:
+            continue
+        # the normal lines of i and j meet at the centre of curvature, 1 / c from i:
+        # c = (n_i x n_j) / ((x_j - x_i) x n_j), exact on an arc for any pair
+        q = ex * nrm[j, 1] - ey * nrm[j, 0]
+        sn = n1 * nrm[j, 0] - n0 * nrm[j, 1]
+        num += sn * q
+        den += q * q
+    if num == 0.0 or den == 0.0:
+        return 1.0
+    jac = 1.0 - 2.0 * g * num / den
+    return min(max(jac, 0.0), IMAGE_JACOBIAN_MAX)
 
 
 @njit(cache=True, parallel=True)
@@ -258,10 +307,25 @@ def select_ghosts(body, nb, spacing, found, gap, nrm, deff, vdie, reach, im):
     widens the contact; 0.75 contact distances gave the disk's force and bulge closest to
     the FEM's.
 
+    The weight completes the kernel support; the velocity is mirrored only on landing. Until
+    a column within 2.5 lateral spacings (this one or the next two) is within GHOST_LANDING
+    d_j of the die, the images move with their own particle (the image of b has b's
+    velocity: no velocity gradient, no strain before touch); the mirrored normal velocity
+    ramps in (smoothstep) between GHOST_LANDING d_j and d_j. Mirroring from the first weight
+    on compressed an approaching block as against a symmetry plane: dies 0.35 spacings clear
+    of a homogeneous block gave the rows next to them 57 % more eqps than exact. The
+    neighbouring columns' landing counts so that a contact patch spreading over a curved
+    body keeps the approach ramp at its edge (on the coarse disk, against the FEM: force
+    8.0 % before, 14 % mirroring on the column's own landing only, 9.5 % with the next
+    column's, 7.7 % with the next two's).
+
+    On a curved die the images of a conforming layer crowd (convex) or spread (concave):
+    each image's volume is scaled by the mirror map's area ratio (`image_jacobian`).
+
     Parameters
     ----------
     body : records.Particles
-        Reads the positions x and deformation gradients F.
+        Reads the positions x, velocities v and deformation gradients F.
     nb : records.Neighbours
     spacing : float
         Initial spacing, m.
@@ -270,9 +334,12 @@ def select_ghosts(body, nb, spacing, found, gap, nrm, deff, vdie, reach, im):
         Die velocities.
     reach : float
     im : records.Images, out
-        gdie, gn, ggap, gvd and gw of each particle (see `passes.velocity_gradient`).
+        gdie, gn, ggap, gvd and gw of each particle (see `passes.velocity_gradient`); gvd is
+        the velocity the image's normal motion is mirrored about: the die's once landed, the
+        particle's own before, a blend between.
     """
     x = body.x
+    v = body.v
     F = body.F
     nbr = nb.nbr
     count = nb.count
@@ -287,11 +354,13 @@ def select_ghosts(body, nb, spacing, found, gap, nrm, deff, vdie, reach, im):
         best = -1
         bg = 1e300
         bw = 0.0
+        bl = 0.0
         for d in range(nd):
             if not found[d, i] or gap[d, i] - deff[d, i] > reach or gap[d, i] <= 0.0:
                 continue
             touch = False
             wmax = 0.0
+            landed = 0.0
             for kk in range(count[i] + 1):
                 j = nbr[i, kk] if kk < count[i] else np.int64(i)
                 if not found[d, j] or gap[d, j] >= GHOST_APPROACH * deff[d, j]:
@@ -302,26 +371,40 @@ def select_ghosts(body, nb, spacing, found, gap, nrm, deff, vdie, reach, im):
                 gy = F[j, 1] * n0 + F[j, 3] * n1
                 thin = math.sqrt(gx * gx + gy * gy)
                 half = 0.5 * spacing / max(thin, 1e-12)
-                off = -(x[i, 0] - x[j, 0]) * n1 + (x[i, 1] - x[j, 1]) * n0
-                if abs(off) <= half:
+                off = abs(-(x[i, 0] - x[j, 0]) * n1 + (x[i, 1] - x[j, 1]) * n0)
+                sl = smoothstep((GHOST_LANDING * deff[d, j] - gap[d, j]) / (
+                    (GHOST_LANDING - 1.0) * deff[d, j]))
+                if off <= 5.0 * half and sl > landed:
+                    landed = sl  # this or the next column has landed: the patch spreads
+                if off <= half:
                     touch = True
-                    u = (GHOST_APPROACH * deff[d, j] - gap[d, j]) / (
-                        (GHOST_APPROACH - 1.0) * deff[d, j])
-                    w = 1.0 if u >= 1.0 else u * u * (3.0 - 2.0 * u)
+                    w = smoothstep((GHOST_APPROACH * deff[d, j] - gap[d, j]) / (
+                        (GHOST_APPROACH - 1.0) * deff[d, j]))
                     if w > wmax:
                         wmax = w
             if touch and gap[d, i] < bg:
                 bg = gap[d, i]
                 best = d
                 bw = wmax
+                bl = landed
         gdie[i] = best
         if best >= 0:
             gn[i, 0] = nrm[best, i, 0]
             gn[i, 1] = nrm[best, i, 1]
             ggap[i] = gap[best, i]
-            gvd[i, 0] = vdie[best, 0]
-            gvd[i, 1] = vdie[best, 1]
-            gw[i] = bw
+            if bl >= 1.0:
+                gvd[i, 0] = vdie[best, 0]
+                gvd[i, 1] = vdie[best, 1]
+            else:
+                gvd[i, 0] = v[i, 0] + bl * (vdie[best, 0] - v[i, 0])
+                gvd[i, 1] = v[i, 1] + bl * (vdie[best, 1] - v[i, 1])
+            gx = F[i, 0] * gn[i, 0] + F[i, 2] * gn[i, 1]
+            gy = F[i, 1] * gn[i, 0] + F[i, 3] * gn[i, 1]
+            # the nearest neighbours along the die: the curvature is local, within 1.1 of
+            # the current spacing along it (the fit over 2h smears a fillet into its flats)
+            near = 1.1 * spacing / max(math.sqrt(gx * gx + gy * gy), 1e-12)
+            gw[i] = bw * image_jacobian(x, nbr, count, found[best], nrm[best], i, ggap[i],
+                                        near)
         else:
             ggap[i] = 0.0
             gw[i] = 0.0

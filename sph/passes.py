@@ -72,9 +72,10 @@ def velocity_gradient(body, nb, im, h, kind, correct, lam_min, want_art, w_spaci
         support) and, when `want_art`, art_factor ((W(r_ij)/W(spacing))^n).
     im : records.Images
         Mirror images (`contact.select_ghosts`): the image of particle j (gdie[j] >= 0) sits
-        at x_j - 2 ggap_j gn_j with velocity v_die + Q (v_j - v_die), Q = I - 2 n n^T
-        (free-slip symmetry), weighted by gw_j (its volume fraction: images switch on
-        smoothly as the particle comes into contact). Writes Lg, the images' part of L (for
+        at x_j - 2 ggap_j gn_j with velocity gvd_j + Q (v_j - gvd_j), Q = I - 2 n n^T
+        (free-slip symmetry about gvd_j: the die velocity once landed, v_j before), weighted
+        by gw_j (its volume fraction: images switch on smoothly as the particle comes into
+        contact). Writes Lg, the images' part of L (for
         the energy bookkeeping: it feeds internal energy without a particle force).
     h : float
         Smoothing length, m.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import meshio
 import numpy as np
 import pandas as pd
 import pytest
@@ -52,6 +53,12 @@ def test_disk_coarse_energy_and_no_penetration(tmp_path):
     assert extras["energy_error_max"] < 0.02
     # force grows monotonically once plastic (no contact chatter at history resolution)
     assert (np.diff(h.force[h.reduction >= 0.05]) > -0.02 * h.force.max()).all()
+    # the final particle centres lie between the dies' surfaces (which close symmetrically)
+    last = sorted((tmp_path / "run" / "fields").glob("snapshot_*.vtu"))[-1]
+    y = meshio.read(last).points[:, 1]
+    top = max(d["surface"][:, 1].max() for d in problem["dies"] if d["side"] == "above")
+    face = top - 0.5 * h.stroke.iloc[-1]
+    assert face - y.max() >= 0.0 and y.min() + face >= 0.0
 
 
 @pytest.mark.slow  # a 70 % forging run: in make verify, beside the default-rung forging checks

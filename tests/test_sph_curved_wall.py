@@ -1,0 +1,153 @@
+"""SPH mirror images on a curved rigid die: a particle layer at rest against a fillet."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sph import contact, kernels, passes, records
+
+DX = 1e-3
+H = 1.5 * DX  # the solver's default smoothing ratio
+P = 1e8  # uniform pressure, Pa
+RHO = 2710.0
+ROWS = 6  # the first row's support (2h) ends inside the layer
+LEG = 9 * DX  # flat faces on either side of the fillet
+MAT = records.MaterialParameters(G=26e9, K=58e9, E=70e9, c=5000.0, y0=0.0, law=0, hmod=0.0,
+                                 sk=0.0, sn=0.0, se0=0.0)
+
+
+def fillet_die(radius, convex, segments=64):
+    """A lower die's profile: y = 0 for x <= 0, a quarter fillet, a vertical face at x = R.
+    Convex: the die's rounded corner (centre (0, -R)), the body above and to the right of
+    it; concave: a rounded inner corner (centre (0, R)), the body in it."""
+    phi = np.linspace(0.0, 0.5 * math.pi, segments + 1)
+    cy = -radius if convex else radius
+    arc = np.column_stack([radius * np.sin(phi), cy + (radius if convex else -radius)
+                           * np.cos(phi)])
+    end = [radius, cy - 3 * LEG] if convex else [radius, cy + 3 * LEG]
+    return np.vstack([[[-3 * LEG, 0.0]], arc, [end]])
+
+
+def offset_point(radius, convex, s, a):
+    """The point at depth s from the die and arc length a from the fillet's bisector along
+    the offset curve (flat, arc of radius R +- s, flat; a sharp corner where R - s <= 0)."""
+    rad = radius + s if convex else radius - s
+    arc = 0.5 * math.pi * max(rad, 0.0)
+    corner_x = radius - s if not convex and rad <= 0 else 0.0
+    corner_y = s if not convex and rad <= 0 else radius
+    if a < -0.5 * arc:
+        t = -0.5 * arc - a
+        return (-t, s) if convex else (corner_x - t, s)
+    if a > 0.5 * arc:
+        t = a - 0.5 * arc
+        return (radius + s, -radius - t) if convex else (radius - s, corner_y + t)
+    phi = (a + 0.5 * arc) / rad
+    if convex:
+        return rad * math.sin(phi), -radius + rad * math.cos(phi)
+    return rad * math.sin(phi), radius - rad * math.cos(phi)
+
+
+def conforming_layer(radius, convex):
+    """Rows at depth (k + 1/2) DX along the offset curves, spaced as near DX as fits; each
+    particle's volume is its share of the row's strip (arc spacing x DX). Returns positions,
+    volumes, row index and arc length from the bisector."""
+    pts, vol, row, arcs = [], [], [], []
+    for k in range(ROWS):
+        s = (k + 0.5) * DX
+        length = 2 * LEG + 0.5 * math.pi * max(radius + s if convex else radius - s, 0.0)
+        n = int(round(length / DX))
+        ds = length / n
+        for q in range(n):
+            a = -0.5 * length + (q + 0.5) * ds
+            pts.append(offset_point(radius, convex, s, a))
+            vol.append(ds * DX)
+            row.append(k)
+            arcs.append(a)
+    return np.array(pts), np.array(vol), np.array(row), np.array(arcs)
+
+
+def flat_layer():
+    xs = np.array([[(q + 0.5) * DX, (k + 0.5) * DX] for k in range(ROWS) for q in range(-20, 20)])
+    return (np.array([[-0.1, 0.0], [0.1, 0.0]]), xs, np.full(len(xs), DX * DX),
+            np.repeat(np.arange(ROWS), 40), xs[:, 0])
+
+
+def wall_state(profile, x, vol):
+    """Images of a layer at rest under uniform pressure P against the lower die `profile`:
+    each particle's net force (stress divergence plus its images' force, N/m) and its
+    sum of V W over neighbours, itself and the images."""
+    n = len(x)
+    grid = records.die_grid(contact.SegmentGrid(profile, "below", 2 * H + 2 * DX, DX))
+    m, rho = RHO * vol, np.full(n, RHO)
+    stress = np.tile([-P, -P, 0.0, -P], (n, 1))
+    B, T, acc = np.tile([1.0, 0.0, 1.0], (n, 1)), np.zeros((n, 4)), np.zeros((n, 2))
+    body = records.particles(x, m=m, rho=rho, stress=stress, B=B, T=T, a_phys=acc)
+    found, gap, deff, nrm = np.zeros((1, n), bool), np.zeros((1, n)), np.zeros((1, n)), \
+        np.zeros((1, n, 2))
+    contact.die_geometry(body, np.full(n, 0.5 * DX), grid, 0.0, 0.0, 2 * H + DX,
+                         records.proximity(found[0], gap[0], nrm[0], deff[0]), np.arange(n))
+    nbr, count = kernels.build_neighbours(x, 2 * H, 128)
+    nb = records.neighbours(nbr, count)
+    gdie, gn, ggap, gw = np.full(n, -1, np.int64), np.zeros((n, 2)), np.zeros(n), np.zeros(n)
+    fg = np.zeros((1, n, 2))
+    im = records.images(gdie, gn, ggap, np.zeros((n, 2)), gw, np.zeros((n, 4)), fg)
+    contact.select_ghosts(body, nb, DX, found, gap, nrm, deff, np.zeros((1, 2)), 2 * H, im)
+    passes.velocity_gradient(body, nb, im, H, 0, True, 0.15, False, 1.0, 4.0, True)
+    passes.stress_flux(stress, B, rho, T)
+    passes.momentum(body, nb, im, MAT, H, 0, 0.0, 0.0, False, False, True, 0.0)
+    svw = vol * kernels.kernel_w(0.0, H, 0)
+    for i in range(n):
+        for j in list(nbr[i, :count[i]]) + [i]:
+            r = np.hypot(*(x[i] - x[j]))
+            if j != i and r < 2 * H:
+                svw[i] += vol[j] * kernels.kernel_w(r, H, 0)
+            if gdie[j] >= 0:
+                r = np.hypot(*(x[i] - x[j] + 2 * ggap[j] * gn[j]))
+                svw[i] += gw[j] * vol[j] * kernels.kernel_w(r, H, 0) if r < 2 * H else 0.0
+    return m[:, None] * acc + fg[0], svw
+
+
+def first_row(radius, convex):
+    """Net force / (P DX) and sum V W / its flat-die value of the first-row particles within
+    LEG - 2h - DX of the bisector (beyond, the layer's own ends are in their support)."""
+    profile, x, vol, row, arc = flat_layer()
+    _, svw = wall_state(profile, x, vol)
+    flat = svw[(row == 0) & (np.abs(arc) < 10 * DX)].mean()
+    x, vol, row, arc = conforming_layer(radius, convex)
+    force, svw = wall_state(fillet_die(radius, convex), x, vol)
+    sel = (row == 0) & (np.abs(arc) < LEG - 2 * H - DX)
+    return np.linalg.norm(force[sel], axis=1) / (P * DX), svw[sel] / flat
+
+
+def test_flat_wall_is_an_exact_equilibrium():
+    """The flat die's layer under uniform pressure: no net force on the first row (1e-12
+    P DX, max-norm: round-off) and its sum V W is 1 within 1 %: the images complete the
+    support, so the fillets' first rows are held to this value."""
+    profile, x, vol, row, arc = flat_layer()
+    force, svw = wall_state(profile, x, vol)
+    inner = np.abs(arc) < 10 * DX
+    assert np.abs(force[inner & (row == 0)]).max() < 1e-12 * P * DX
+    assert svw[inner & (row == 0)].mean() == pytest.approx(1.0, rel=0.01)
+
+
+UNMET = pytest.mark.xfail(strict=True, reason="a single mirror image per particle cannot "
+                          "tile the die region of a fillet this tight")
+
+
+@pytest.mark.parametrize("radius, convex", [
+    (4.0, True), (2.0, True), (4.0, False),
+    pytest.param(1.0, True, marks=UNMET), pytest.param(0.5, True, marks=UNMET),
+    pytest.param(2.0, False, marks=UNMET), pytest.param(1.0, False, marks=UNMET),
+    pytest.param(0.5, False, marks=UNMET)])
+def test_images_on_a_fillet(radius, convex):
+    """A layer conforming to a fillet of radius R spacings under uniform pressure: the
+    spurious net force on every first-row particle <= 0.05 P DX (max-norm) and its sum V W
+    within 2 % of the flat die's. Images mirrored in each particle's tangent plane without
+    their volume change gave, at R = 1.75 (the forging's fillets at the default spacing),
+    0.45 P DX and +17 % (convex), 0.56 P DX and -16 % (concave)."""
+    force, svw = first_row(radius * DX, convex)
+    assert force.max() <= 0.05
+    assert np.abs(svw - 1.0).max() <= 0.02
