@@ -397,6 +397,7 @@ class DieGeometryStep(Step):
         self.nrm = np.zeros((nd, n, 2))
         self.deff = np.zeros((nd, n))
         self.vdie = np.zeros((nd, 2))
+        self.landed_share = np.zeros(n)
         self.proximity = [records.proximity(self.found[k], self.gap[k], self.nrm[k],
                                             self.deff[k]) for k in range(nd)]
         sim.workpiece.set_image_dies(nd)
@@ -457,12 +458,15 @@ class DieGeometryStep(Step):
         if sim.use_ghosts:
             contact.select_ghosts(b.particles, b.neighbours, sim.spacing, self.found,
                                   self.gap, self.nrm, self.deff, self.vdie, 2.0 * sim.h,
-                                  b.images)
+                                  b.images, self.landed_share)
             for e, d in enumerate(sim.elastic_dies):
                 # an image against an elastic die moves with the die where it stands: its
                 # partner surface particle's velocity, not the surface row's mean
+                # partner surface particle's velocity, not the surface row's mean, blended
+                # with the particle's own as it lands (no strain before touch)
                 on = np.flatnonzero(b.gdie == nr + e)
-                b.gvd[on] = d.body.v[self.partner[e][on]]
+                share = self.landed_share[on, None]
+                b.gvd[on] = b.v[on] + share * (d.body.v[self.partner[e][on]] - b.v[on])
 
 
 def contact_law(sim, mu: float) -> records.ContactLaw:
