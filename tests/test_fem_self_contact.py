@@ -111,7 +111,8 @@ def self_contact_on_top_arms(model) -> float:
     return float(f.reshape(-1, 2)[top, 1].sum())
 
 
-@pytest.mark.parametrize("friction", [0.0, 0.1])
+# the frictional fold runs in make verify: make test keeps under its time budget
+@pytest.mark.parametrize("friction", [0.0, pytest.param(0.1, marks=pytest.mark.slow)])
 def test_u_strips_fold_without_overlap(tmp_path, friction):
     """The top arms pressed onto the bottom arms (30 % of the 5 mm height). With self-contact
     the slot faces meet without overlap (deepest node under 1 % of the element size, by the
