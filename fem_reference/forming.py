@@ -94,10 +94,20 @@ def marker_map(model: Model, markers: np.ndarray):
 
 
 # (gmsh algorithm, re-equilibration stages, element size factor) tried in turn at a
-# remesh: another mesh of the same outline when the first one's re-equilibration fails (a
-# different mesh resolves the contact zone differently), then finer ones, for this remesh
-# only (the next remesh goes back to the case's size).
-REMESH_ATTEMPTS = ((6, 8, 1.0), (5, 32, 1.0), (6, 32, 0.75), (5, 64, 0.5))
+# remesh: other meshes of the same outline at the run's own size when the first one's
+# re-equilibration fails (another mesher resolves the contact zone differently); a finer
+# mesh only as the last resort, for this remesh only, counted in the summary
+# (size_fallbacks): the run's resolution is then not one size along its path.
+REMESH_ATTEMPTS = ((6, 8, 1.0), (5, 32, 1.0), (1, 32, 1.0), (6, 64, 0.75))
+# A new mesh's smallest angle is asked to reach fem.min_angle, or this share of the smallest
+# interior angle of its own outline where that is sharper: an element at a corner of the
+# deformed outline cannot have a larger angle there than the corner itself.
+CORNER_SHARE = 0.5
+# The columns of remesh_log.csv, one row per remesh
+REMESH_LOG_COLUMNS = ["remesh", "reduction", "elements", "min_angle", "force_before",
+                      "force_after", "eqps_integral_before", "eqps_integral_after",
+                      "eqps_max_before", "eqps_max_after", "area_before", "area_after",
+                      "laps_closed"]
 
 
 class RemeshNeeded(Exception):
@@ -231,6 +241,16 @@ class Transfer(NamedTuple):
     iterations: int
     jacobian_ratio: float
     min_angle: float
+    transferred: dict  # state_integrals of the new mesh before its re-equilibration
+    size_factor: float  # of the attempt taken (REMESH_ATTEMPTS)
+    angle_floor: float  # the smallest angle the new mesh had to reach (check_handed_on)
+
+
+def angle_floor(model: Model, p: dict) -> float:
+    """The hard limit on the model's smallest element angle: fem.min_angle, or, on a mesh
+    whose own outline has a sharper corner, CORNER_SHARE of that corner (set at a remesh,
+    check_handed_on)."""
+    return min(p["min_angle"], getattr(model, "angle_floor", p["min_angle"]))
 
 
 class FormingRun:
@@ -270,6 +290,7 @@ class FormingRun:
         writer.log(f"fem: {model.ne} P2 elements, {model.nn} nodes, {model.nq} quadrature "
                    f"points per element, volumetric = {p['volumetric']}, contact penalty "
                    f"{model.contact.kn:.3g} N/m^3, mu = {model.contact.mu:g}")
+        self.write_remesh_log()  # its header: every run folder has one
 
     # ------------------------------------------------------------------------ the run
     def run(self) -> dict:
@@ -345,10 +366,11 @@ class FormingRun:
         q = s.model.quality(u)
         ratio = jacobian_ratio(s.model, u)
         e, ej = int(np.argmin(q)), int(np.argmin(ratio))
-        if q[e] >= p["min_angle"] and ratio[ej] >= p["min_jacobian_ratio"]:
+        floor = angle_floor(s.model, p)
+        if q[e] >= floor and ratio[ej] >= p["min_jacobian_ratio"]:
             return
         what = (f"element {e}: smallest angle {q[e]:.2f} deg < fem.min_angle = "
-                f"{p['min_angle']:g}" if q[e] < p["min_angle"] else
+                f"{floor:.3g}" if q[e] < floor else
                 f"element {ej}: Jacobian ratio {ratio[ej]:.3g} < fem.min_jacobian_ratio = "
                 f"{p['min_jacobian_ratio']:g}")
         if s.stats.increments > s.last_remesh_increment:
@@ -403,10 +425,11 @@ class FormingRun:
     def fail_past_hard_limits(self, r, q, e, ratio, ej):
         s, p = self.s, self.p
         used = f"{len(s.remesh_log)} of fem.max_remeshes = {p['max_remeshes']} remeshes used"
-        if q[e] < p["min_angle"]:
+        if q[e] < angle_floor(s.model, p):
             raise PhysicalFailure(
                 f"fem: increment {s.stats.increments}, reduction {r:.4f}: element {e} has a "
-                f"smallest angle of {q[e]:.2f} deg < fem.min_angle = {p['min_angle']:g} deg "
+                f"smallest angle of {q[e]:.2f} deg < fem.min_angle = "
+                f"{angle_floor(s.model, p):.3g} deg "
                 f"(mesh too distorted; {used})")
         if ratio[ej] < p["min_jacobian_ratio"]:
             c = s.model.positions()[s.model.enodes[ej, :3]].mean(0)
@@ -575,7 +598,15 @@ class FormingRun:
                         f"{wall:.1f} s")
         contact = model.contact_time + s.contact_time
         other = max(wall - tm.assembly - tm.solve - self.t_build, 0.0)
+        self.write_remesh_log()
+        log = s.remesh_log
+        jumps = [abs(e["force_jump"]) for e in log]
         return dict(
+            # remeshes whose new mesh was finer than the run's size (REMESH_ATTEMPTS' last)
+            size_fallbacks=sum(e.get("size_factor", 1.0) != 1.0 for e in log),
+            remesh_force_jump_max=max(jumps, default=0.0),
+            remesh_eqps_integral_change_max=max(
+                (e.get("eqps_integral_change", 0.0) for e in log), default=0.0),
             n_nodes=model.nn, n_elements=model.ne, steps=stats.increments,
             increments=stats.increments,
             newton_iterations_mean=(float(np.mean(stats.iterations)) if stats.iterations
@@ -652,12 +683,13 @@ class FormingRun:
                 continue
             new = build_model(self.problem, mesh_new)
             j0_new, outside = remesh.transfer_state(old, new)
+            transferred = remesh.state_integrals(new)
             remesh.transfer_contact(old, new)
             try:
                 u, out, _, it = self.re_equilibrate(new, loads, stages, number)
                 j_new, angle_new = self.check_handed_on(new, u)
                 return Transfer(new, j0_new, darea, outside, laps, u, out, it, j_new,
-                                angle_new)
+                                angle_new, transferred, factor, new.angle_floor)
             except NotConverged as exc:
                 s.plastic = plastic_before  # the failed attempt's stages do not count
                 failure = (f"the re-equilibration on the new mesh ({new.ne} elements) "
@@ -672,16 +704,20 @@ class FormingRun:
     def check_handed_on(self, new, u):
         """(Jacobian ratio, smallest angle) of the re-equilibrated new mesh. A remesh must hand
         on a mesh that can go on: a re-equilibration that folds an element past the hard
-        limits failed (NotConverged). Past the remesh triggers only, the next increment
-        remeshes again."""
+        limits failed (NotConverged). The angle limit is the mesh's own (angle_floor): a
+        sharp corner of the deformed outline is no fault of the new mesh. Past the remesh
+        triggers only, the next increment remeshes again."""
         p = self.p
+        corner = remesh.outline_corner_angle(new.mesh)
+        new.angle_floor = min(p["min_angle"], CORNER_SHARE * corner)
         j_new = float(jacobian_ratio(new, u).min())
         angle_new = float(new.quality(u).min())
-        if j_new < p["min_jacobian_ratio"] or angle_new < p["min_angle"]:
+        if j_new < p["min_jacobian_ratio"] or angle_new < new.angle_floor:
             raise NotConverged(
                 f"its equilibrium distorts the new mesh (Jacobian ratio {j_new:.3g},"
                 f" fem.min_jacobian_ratio = {p['min_jacobian_ratio']:g}; smallest "
-                f"angle {angle_new:.3g} deg, fem.min_angle = {p['min_angle']:g})")
+                f"angle {angle_new:.3g} deg, fem.min_angle = {p['min_angle']:g}, the "
+                f"outline's sharpest corner {corner:.3g} deg)")
         return j_new, angle_new
 
     def re_equilibrate(self, new, loads, stages, number):
@@ -735,10 +771,49 @@ class FormingRun:
                      wall_s=time.perf_counter() - t0)
         entry["eqps_max_jump"] = entry["eqps_max_after"] - entry["eqps_max_before"]
         entry["width_jump_over_h0"] = (entry["width_after"] - entry["width_before"]) / self.h0
+        entry.update(self.integral_changes(old, model, done.transferred))
+        entry.update(size_factor=done.size_factor, angle_floor=done.angle_floor)
         return entry
+
+    @staticmethod
+    def integral_changes(old, new, transferred) -> dict:
+        """Area, int eqps dv and int sigma dv before the remesh (old), on the new mesh as
+        transferred, and after its re-equilibration (new, committed), with the relative
+        changes (remesh.relative_change; sigma: the norm over its components)."""
+        before, after = remesh.state_integrals(old), remesh.state_integrals(new)
+        out = dict(area_before=before["area"], area_after=after["area"],
+                   eqps_integral_before=before["eqps"],
+                   eqps_integral_transferred=transferred["eqps"],
+                   eqps_integral_after=after["eqps"],
+                   sigma_integral_before=before["sigma"],
+                   sigma_integral_transferred=transferred["sigma"],
+                   sigma_integral_after=after["sigma"],
+                   eqps_max_transferred=transferred["eqps_max"])
+        for key in ("eqps", "sigma"):
+            out[f"{key}_integral_change_transfer"] = remesh.relative_change(
+                before[key], transferred[key])
+            out[f"{key}_integral_change"] = remesh.relative_change(before[key], after[key])
+        return out
+
+    def write_remesh_log(self):
+        """remesh_log.csv in the run folder (through the writer): one row per remesh."""
+        table = getattr(self.writer, "table", None)
+        if table is None:
+            return
+        rows = [dict(remesh=k + 1, reduction=e["reduction"], elements=e["elements_new"],
+                     min_angle=e["min_angle_after"], force_before=e["force_before"],
+                     force_after=e["force_after"],
+                     eqps_integral_before=e.get("eqps_integral_before", np.nan),
+                     eqps_integral_after=e.get("eqps_integral_after", np.nan),
+                     eqps_max_before=e["eqps_max_before"], eqps_max_after=e["eqps_max_after"],
+                     area_before=e.get("area_before", np.nan),
+                     area_after=e.get("area_after", np.nan), laps_closed=e["laps"])
+                for k, e in enumerate(self.s.remesh_log)]
+        table("remesh_log.csv", REMESH_LOG_COLUMNS, rows)
 
     def log_remesh(self, r, reason, old, entry, laps):
         number = len(self.s.remesh_log)
+        self.write_remesh_log()
         for e in laps:
             self.writer.log(f"fem: remesh {number}: outline lap ({e['kind']}) closed at "
                             f"({e['x']:.4g}, {e['y']:.4g}) m, area {e['area_added']:+.3g} m^2")
@@ -747,7 +822,13 @@ class FormingRun:
             f"{self.s.model.ne} elements, area change {entry['area_change']:.3g}, force jump "
             f"{entry['force_jump']:.3g}, eqps_max {entry['eqps_max_before']:.4g} -> "
             f"{entry['eqps_max_after']:.4g}, width jump {entry['width_jump_over_h0']:.3g} h0, "
-            f"{entry['newton_iterations']} Newton iterations")
+            f"int eqps dv change {entry['eqps_integral_change']:.3g} (transfer "
+            f"{entry['eqps_integral_change_transfer']:.3g}), int sigma dv change "
+            f"{entry['sigma_integral_change']:.3g} (transfer "
+            f"{entry['sigma_integral_change_transfer']:.3g}), "
+            f"{entry['newton_iterations']} Newton iterations"
+            + (f", {entry['size_factor']:g} x the element size" if entry["size_factor"] != 1.0
+               else ""))
 
     # ------------------------------------------------------------------ checkpoints
     def checkpoint_if_due(self, r):
@@ -795,6 +876,7 @@ class FormingRun:
 
         s = self.s
         s.remesh_log[:] = json.loads(str(state["remesh_log"]))
+        self.write_remesh_log()  # the checkpoint's remeshes (a later one is redone)
         if s.remesh_log:
             mesh_new = MeshTri2(np.array(state["mesh_doflocs"], float),
                                 np.array(state["mesh_t"]))

@@ -5,14 +5,18 @@ The solver is total Lagrangian from the last meshed configuration. A remesh take
 mid-side nodes and points in between, so curved edges stay curved) is meshed again with gmsh
 (meshing.py) at the case's size function, and the new displacement is zero (F = I).
 
-State transfer (transfer_state): the elastic log strain 1/2 ln be, eqps and the yield ratio
-q / sigma_y at the old quadrature points are each projected onto the continuous P2 field of
-the old mesh in L2 (its consistent mass matrix: one global solve, l2_projection), and that
-nodal field is interpolated at the new quadrature points (probes: the old deformed mesh's
-isoparametric map inverted at each point, as scikit-fem's Basis.probes does; a point just
-outside the old mesh takes the value at the nearest point of the old boundary curve). The
-projection smooths the deviator, so it is rescaled to the carried yield ratio, and be =
-exp(2 eps). The contact state of each new contact point comes from the nearest old one
+State transfer (transfer_state): the true Cauchy stress and eqps at the old quadrature points
+are mapped to the new quadrature points by a local, bounded map (local_map): each new point
+is located in the old deformed mesh (its isoparametric map inverted, as scikit-fem's
+Basis.probes does; a point just outside takes the nearest point of the old boundary curve),
+and the old element's own quadratic least-squares fit of its quadrature values is evaluated
+there, limited to the min..max of the old values around that element (its vertex patch). A
+conservative correction (conserve) then moves every point by one share of its room within
+the same bounds, so int sigma dv and int eqps dv over the current body are the old mesh's
+and no eqps exceeds the old local maximum. be follows from the stress (strain_of_cauchy),
+and the material's return map (material.hencky_j2) takes a point the map left outside the
+yield surface back onto it. Nothing is smoothed across old elements and nothing rescaled.
+The contact state of each new contact point comes from the nearest old one
 (transfer_contact).
 
 Before meshing, laps are closed (resolve_laps: a free surface that touches or crosses
@@ -201,9 +205,99 @@ def _clamp_to_triangle(ref):
 def transfer_matrix(old_model, new_model):
     """Probe matrix from the old model's nodes to the new model's quadrature points (in the
     old deformed configuration = the new reference), and the outside mask."""
-    xq = np.asarray(new_model.basis.global_coordinates()).reshape(2, -1).T  # (E' Q', 2)
+    xq = quadrature_points(new_model)
     return probes(old_model.positions(), old_model.enodes, old_model.mesh.t.T, xq,
                   old_model.boundary_edges)
+
+
+def quadrature_points(model) -> np.ndarray:
+    """(E Q, 2) positions of the model's quadrature points in its reference mesh."""
+    return np.asarray(model.basis.global_coordinates()).reshape(2, -1).T
+
+
+def current_volumes(model) -> np.ndarray:
+    """(E, Q) current volume (area) of each quadrature point: reference weight times J."""
+    F = model.deformation_gradient(model.u)
+    return model.basis.dx * (F[..., 0, 0] * F[..., 1, 1] - F[..., 0, 1] * F[..., 1, 0])
+
+
+def locate(old_model, points, candidates: int = 64):
+    """(old element, reference coordinates in it, outside mask) of points (n, 2) of the old
+    deformed configuration; a point outside the old mesh is taken at the nearest point of
+    its boundary curve (as probes)."""
+    x = old_model.positions()
+    t = old_model.mesh.t.T
+    pts = np.asarray(points, float)
+    cells, ref, outside = _locate(x, old_model.enodes, t, pts, candidates)
+    if outside.any():
+        moved = nearest_on_boundary(x, old_model.boundary_edges, pts[outside])
+        c2, r2, _ = _locate(x, old_model.enodes, t, moved, candidates)
+        cells[outside], ref[outside] = c2, r2
+    return cells, _clamp_to_triangle(ref), outside
+
+
+LOCAL_DEGREE = 2  # of local_map's fit (1 on a rule of fewer than 6 points)
+
+
+def _monomials(ref, degree):
+    r, s = ref[:, 0], ref[:, 1]
+    cols = [np.ones(len(ref)), r, s] + ([r * r, r * s, s * s] if degree == 2 else [])
+    return np.column_stack(cols)
+
+
+def local_map(old_model, cells, ref, values):
+    """Quadrature-point values (E, Q, C) of the old model at points given by their old
+    element and reference coordinates: the element's own least-squares fit of its Q values
+    (quadratic on 6 or more points, else linear), evaluated there and limited to the min..max
+    of each component over the element's vertex patch.
+    Returns (values (n, C), lo (n, C), hi (n, C)).
+
+    Local (only the element holding the point contributes: nothing is smoothed across
+    elements) and bounded (no new extremum beyond the old values around that element,
+    patch_bounds, whatever the fit does near a corner); exact for a field quadratic in the
+    element's reference coordinates."""
+    xq = np.asarray(old_model.basis.quadrature[0]).T  # (Q, 2) reference coordinates
+    degree = LOCAL_DEGREE if old_model.nq >= 6 else 1
+    coeffs = np.einsum("kq,eqc->ekc", np.linalg.pinv(_monomials(xq, degree)), values)
+    fit = np.einsum("nk,nkc->nc", _monomials(ref, degree), coeffs[cells])
+    lo, hi = patch_bounds(old_model, values)
+    return np.clip(fit, lo[cells], hi[cells]), lo[cells], hi[cells]
+
+
+def patch_bounds(model, values):
+    """(E, C) min and max of quadrature values (E, Q, C) over each element's vertex patch
+    (the elements sharing a vertex with it). A new point near an old vertex lies outside
+    the hull of its element's quadrature points, where a smooth field goes past their range
+    by the gradient times the distance: bounds of the element alone would cut that (a first
+    order error)."""
+    t = model.mesh.t.T  # (E, 3) vertices
+    emin, emax = values.min(axis=1), values.max(axis=1)
+    nv = int(t.max()) + 1
+    vmin = np.full((nv, emin.shape[1]), np.inf)
+    vmax = np.full((nv, emin.shape[1]), -np.inf)
+    for k in range(3):
+        np.minimum.at(vmin, t[:, k], emin)
+        np.maximum.at(vmax, t[:, k], emax)
+    return vmin[t].min(axis=1), vmax[t].max(axis=1)
+
+
+def conserve(values, lo, hi, weights, target):
+    """values (n, C) moved within their bounds lo..hi so that sum(weights * values) equals
+    `target` (C,) per component: each point moves the same share of its room towards hi
+    (when the sum is short) or lo (when it is over). Bounded by construction; where the room
+    is not enough, the values end at their bounds and the sum stays short of the target."""
+    out = np.array(values, float)
+    w = np.asarray(weights, float)[:, None]
+    deficit = np.asarray(target, float) - (w * out).sum(0)
+    up = (w * (hi - out)).sum(0)
+    down = (w * (out - lo)).sum(0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a_up = np.where(deficit > 0, np.minimum(deficit / np.where(up > 0, up, 1.0), 1.0), 0.0)
+        a_dn = np.where(deficit < 0, np.minimum(-deficit / np.where(down > 0, down, 1.0), 1.0),
+                        0.0)
+    a_up = np.where(up > 0, a_up, 0.0)
+    a_dn = np.where(down > 0, a_dn, 0.0)
+    return out + a_up * (hi - out) - a_dn * (out - lo)
 
 
 def l2_projection(model, values):
@@ -226,28 +320,46 @@ def l2_projection(model, values):
     return spla.splu(M).solve(rhs).reshape((model.nn,) + v.shape[2:])
 
 
-RECOVERY = "l2"  # "l2" (L2 projection) or "average" (element fits averaged at the nodes)
-MAX_YIELD_RESCALE = 1.5  # largest factor restore_yield applies to a recovered deviator
+RECOVERY = "local"  # "local" (local_map), "l2" (L2 projection) or "average" (nodal averages)
 
 
-def recover(model, values, method=None):
-    """Quadrature-point values to the model's nodes, by `method` (default RECOVERY)."""
-    method = method or RECOVERY
+def recover(model, values, method):
+    """Quadrature-point values to the model's nodes ("l2" or "average")."""
     if method == "l2":
         return l2_projection(model, values)
     return model.nodal_average(values)
 
 
-def transfer_fields(old_model, new_model, fields: dict, matrix=None, method=None) -> dict:
-    """Quadrature-point arrays (E, Q, ...) of the old model -> (E', Q', ...) of the new one:
-    recovery to the old nodes (recover), then the probe matrix."""
-    if matrix is None:
-        matrix, _ = transfer_matrix(old_model, new_model)
+def transfer_fields(old_model, new_model, fields: dict, method=None, conservative=True,
+                    where=None) -> dict:
+    """Quadrature-point arrays (E, Q, ...) of the old model -> (E', Q', ...) of the new one.
+
+    "local" (the default): local_map at each new quadrature point, then, with conservative,
+    each component's integral over the current volume restored to the old one (conserve,
+    within the same bounds). "l2" / "average": recovery to the old nodes, then the P2 field
+    there (smooths: kept to compare against). where: locate()'s answer for the new
+    quadrature points, when already known."""
+    method = method or RECOVERY
+    xq = quadrature_points(new_model)
+    if method != "local":
+        matrix, _ = probes(old_model.positions(), old_model.enodes, old_model.mesh.t.T, xq,
+                           old_model.boundary_edges)
+    else:
+        cells, ref, _ = where if where is not None else locate(old_model, xq)
+        w_old, w_new = current_volumes(old_model), new_model.basis.dx.ravel()
     out = {}
     for name, value in fields.items():
         value = np.asarray(value, float)
-        nodal = recover(old_model, value, method).reshape(old_model.nn, -1)
-        out[name] = (matrix @ nodal).reshape((new_model.ne, new_model.nq) + value.shape[2:])
+        shape = (new_model.ne, new_model.nq) + value.shape[2:]
+        flat = value.reshape(old_model.ne, old_model.nq, -1)
+        if method != "local":
+            nodal = recover(old_model, flat, method).reshape(old_model.nn, -1)
+            out[name] = (matrix @ nodal).reshape(shape)
+            continue
+        moved, lo, hi = local_map(old_model, cells, ref, flat)
+        if conservative:
+            moved = conserve(moved, lo, hi, w_new, np.einsum("eq,eqc->c", w_old, flat))
+        out[name] = moved.reshape(shape)
     return out
 
 
@@ -274,64 +386,104 @@ def _deviator(eps):
     return vol, dev
 
 
-def _mises_of_strain(material, dev):
+def kirchhoff_of_strain(material, eps):
+    """Hencky Kirchhoff stress (..., 4) of the elastic log strain."""
     from .material import elastic_moduli
 
-    shear, _ = elastic_moduli(material)
-    return np.sqrt(6.0 * shear**2 * (dev[..., 0] ** 2 + dev[..., 1] ** 2 + dev[..., 3] ** 2
-                                     + 2.0 * dev[..., 2] ** 2))
+    shear, bulk = elastic_moduli(material)
+    vol, dev = _deviator(eps)
+    tau = 2.0 * shear * dev
+    tau[..., [0, 1, 3]] += (bulk * vol)[..., None]
+    return tau
 
 
-def transfer_state(old_model, new_model, method=None, restore_yield=True):
+def cauchy_of_strain(material, eps):
+    """True Cauchy stress (..., 4) of the elastic log strain: the Kirchhoff stress over the
+    volume ratio to the stress-free body, exp(tr eps) = sqrt(det be)."""
+    return kirchhoff_of_strain(material, eps) / np.exp(_deviator(eps)[0])[..., None]
+
+
+def strain_of_cauchy(material, sigma):
+    """The inverse of cauchy_of_strain: tr eps from the mean stress, K v exp(-v) = p (by
+    Newton from p / K; |v| << 1 in a metal), then the deviator from the stress deviator."""
+    from .material import elastic_moduli
+
+    shear, bulk = elastic_moduli(material)
+    p = (sigma[..., 0] + sigma[..., 1] + sigma[..., 3]) / 3.0
+    v = p / bulk
+    for _ in range(8):
+        v = v - (bulk * v * np.exp(-v) - p) / (bulk * (1.0 - v) * np.exp(-v))
+    eps = np.asarray(sigma, float) * (np.exp(v) / (2.0 * shear))[..., None]
+    eps[..., [0, 1, 3]] -= (p * np.exp(v) / (2.0 * shear))[..., None]
+    eps[..., [0, 1, 3]] += v[..., None] / 3.0
+    return eps
+
+
+def transfer_state(old_model, new_model, method=None):
     """Move the committed state of old_model onto new_model (whose reference is old_model's
     current configuration). Returns (j0, share of new points outside the old mesh).
 
-    Carried: the elastic log strain 1/2 ln be (linear in the Kirchhoff stress, so this moves
-    the stress; exp of any recovered strain is a valid be), eqps (clipped at 0), and the
-    yield ratio q / sigma_y. Recovery averages tensors of differing directions, which
-    shrinks the deviatoric stress where the field varies fast: a plastic zone comes out
-    inside the yield surface and unloads elastically (the force drops). With restore_yield
-    the deviatoric strain is rescaled to the carried yield ratio times sigma_y(eqps) at each
-    new point (direction and pressure as recovered)."""
-    from .material import elastic_moduli, yield_stress
+    Carried, by transfer_fields (local, bounded, conservative): the true Cauchy stress and
+    eqps, so that int sigma dv and int eqps dv over the current body are those of the old
+    mesh. be follows from the stress (strain_of_cauchy); the material's return map
+    (hencky_j2) then takes a point the map left outside the yield surface back onto it (its
+    eqps grows by the plastic multiplier, as in any increment)."""
+    from .material import hencky_j2
     from .model import State
 
-    matrix, outside = transfer_matrix(old_model, new_model)
-    s = old_model.state
     material = old_model.material
-    eps = elastic_log_strain(s.be)
-    fields = dict(eps=eps, eqps=s.eqps)
-    restore_yield = restore_yield and old_model.plastic
-    if restore_yield:
-        _, dev = _deviator(eps)
-        fields["ratio"] = np.minimum(_mises_of_strain(material, dev)
-                                     / yield_stress(material, s.eqps)[0], 1.0)
-    moved = transfer_fields(old_model, new_model, fields, matrix, method)
-    eps, eqps = moved["eps"], np.maximum(moved["eqps"], 0.0)
-    vol, dev = _deviator(eps)
-    if restore_yield:
-        q = _mises_of_strain(material, dev)
-        target = np.clip(moved["ratio"], 0.0, 1.0) * yield_stress(material, eqps)[0]
-        # only undo the shrinkage of averaging (bounded): where the recovered deviator nearly
-        # vanishes (directions cancelling) its direction means nothing to scale up
-        scale = np.clip(np.where(q > 0, target / np.where(q > 0, q, 1.0), 1.0), 0.0,
-                        MAX_YIELD_RESCALE)
-        dev = dev * scale[..., None]
-        eps = dev.copy()
-        eps[..., [0, 1, 3]] += vol[..., None] / 3.0
+    s = old_model.state
+    where = locate(old_model, quadrature_points(new_model))
+    sigma = cauchy_of_strain(material, elastic_log_strain(s.be))
+    moved = transfer_fields(old_model, new_model, dict(sigma=sigma, eqps=s.eqps[..., None]),
+                            method, where=where)
+    eps = strain_of_cauchy(material, moved["sigma"])
     state = State.initial(new_model.ne, new_model.nq)
     state.be = elastic_left_cauchy_green(eps)
-    state.eqps = eqps
-    # Kirchhoff stress of the new state, for output until the re-equilibration commits
-    shear, bulk = elastic_moduli(material)
-    state.tau = 2.0 * shear * dev
-    state.tau[..., [0, 1, 3]] += (bulk * vol)[..., None]
+    state.eqps = np.maximum(moved["eqps"][..., 0], 0.0)
+    state.tau = kirchhoff_of_strain(material, eps)
+    if old_model.plastic:
+        state.tau, state.be, state.eqps, _ = hencky_j2(material, state.be, state.eqps)
     new_model.state = state
-    j0 = np.exp(vol)  # sqrt(det be)
+    j0 = np.exp(_deviator(eps)[0])  # sqrt(det be); the return map keeps it
     # original-body volumes as quadrature weights (see the module docstring)
     new_model.w = new_model.basis.dx / j0
     new_model.volume = new_model.w.sum(1)
-    return j0, float(outside.mean())
+    return j0, float(where[2].mean())
+
+
+def state_integrals(model) -> dict:
+    """Integrals over the current body of the committed state: area, eqps dv, sigma dv
+    (true Cauchy stress, (xx, yy, xy, zz)), and the largest eqps."""
+    dv = current_volumes(model)
+    sigma = cauchy_of_strain(model.material, elastic_log_strain(model.state.be))
+    return dict(area=float(dv.sum()), eqps=float((dv * model.state.eqps).sum()),
+                sigma=[float(v) for v in np.einsum("eq,eqc->c", dv, sigma)],
+                eqps_max=float(model.state.eqps.max()))
+
+
+def relative_change(before, after) -> float:
+    """|after - before| / |before| of a scalar or of a tensor's components (Euclidean norm
+    over them), 0 where both vanish."""
+    b, a = np.asarray(before, float), np.asarray(after, float)
+    norm = float(np.linalg.norm(b))
+    return float(np.linalg.norm(a - b)) / norm if norm > 0 else float(np.linalg.norm(a))
+
+
+def outline_corner_angle(mesh) -> float:
+    """The smallest interior angle (deg) of the mesh's outline at its boundary vertices: the
+    sum of the angles of the elements meeting there. No element at that vertex can have a
+    larger angle there than this, whatever the mesher does."""
+    p = mesh.p.T
+    t = mesh.t.T
+    total = np.zeros(len(p))
+    for i in range(3):
+        a = p[t[:, (i + 1) % 3]] - p[t[:, i]]
+        b = p[t[:, (i + 2) % 3]] - p[t[:, i]]
+        cos = (a * b).sum(1) / (np.hypot(*a.T) * np.hypot(*b.T))
+        np.add.at(total, t[:, i], np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    boundary = np.unique(mesh.facets[:, mesh.boundary_facets()])
+    return float(total[boundary].min())
 
 
 def contact_stretch(model) -> np.ndarray:

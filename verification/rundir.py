@@ -40,7 +40,7 @@ HEARTBEAT_STALE_S = 600.0
 # What a run writes into its folder (and the temporaries it writes them through): the only
 # files a run ever deletes, so that `--out` into a folder of one's own never loses a file.
 RUN_FILES = ("history.csv", "markers.csv", "summary.json", "resolved_case.toml", "log.txt",
-             "checkpoint.npz")
+             "checkpoint.npz", "remesh_log.csv")
 RUN_FILE_PATTERNS = tuple(f".{name}.tmp*" for name in RUN_FILES) + (".checkpoint.tmp*.npz",)
 FIELD_FILE_PATTERNS = ("snapshot_*.vtu", "fields.pvd", ".snapshot_*.vtu.tmp", ".fields.pvd.tmp*")
 PACKAGES = ["numpy", "numba", "scipy", "scikit-fem", "meshio", "gmsh", "pyvista", "pandas",
@@ -339,6 +339,17 @@ class RunWriter:
         """Positions (n, 2) of the case's markers at this output step."""
         for k, (x, y) in enumerate(np.asarray(positions, dtype=float)):
             self.marker_rows.append([float(time_s), float(reduction), k, float(x), float(y)])
+
+    def table(self, name: str, columns: list[str], rows: list[dict]) -> None:
+        """Write a solver's own table (a CSV named in RUN_FILES, e.g. the FEM's remesh log)
+        into the run folder, whole and atomically: one row per dict, in `columns` order."""
+        if name not in RUN_FILES or not name.endswith(".csv"):
+            raise ValueError(f"table {name!r}: not a CSV file of RUN_FILES {RUN_FILES}")
+        out = io.StringIO()
+        writer = csv.writer(out, lineterminator="\n")
+        writer.writerow(columns)
+        writer.writerows([row[c] for c in columns] for row in rows)
+        atomic_write(self.directory / name, out.getvalue())
 
     def snapshot(self, reduction: float, time_s: float, points: np.ndarray, point_data: dict,
                  cells: tuple[str, np.ndarray] | None = None) -> Path:
