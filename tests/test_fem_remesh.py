@@ -514,6 +514,23 @@ def check_remeshed_run(problem, rows, extras, n_min, force_continuity=True):
     assert max(r["penetration_ratio"] for r in rows) < 0.01
 
 
+def check_remesh_log(directory, extras, force_jump=0.01):
+    """remesh_log.csv of the run folder: one row per remesh; across each, int eqps dv (after
+    the re-equilibration) changes by at most 0.5 %, and the die force at the same die
+    positions by at most force_jump (None: not asserted); no remesh fell back to a finer
+    mesh."""
+    import pandas as pd
+
+    log = pd.read_csv(Path(directory) / "remesh_log.csv")
+    assert len(log) == extras["remeshes"]
+    change = (log["eqps_integral_after"] / log["eqps_integral_before"] - 1).abs()
+    assert (change <= 5e-3).all(), change.tolist()
+    if force_jump is not None:
+        jump = (log["force_after"] / log["force_before"] - 1).abs()
+        assert (jump <= force_jump).all(), jump.tolist()
+    assert extras["size_fallbacks"] == 0
+
+
 @pytest.mark.slow
 def test_coarse_disk_to_70_percent_with_remeshing(tmp_path):
     """Disk on a 3 mm mesh to 70 %: one remesh (at 58.7 %, smallest angle), passing
@@ -522,20 +539,26 @@ def test_coarse_disk_to_70_percent_with_remeshing(tmp_path):
     against the fit of the rows before: the unremeshed 3 mm run's own rows move by -1.6 to
     +2.3 % against it at 15-34 %, as boundary edges roll onto the dies, so at 3 mm it
     resolves 1 % only by luck; a remesh forced at 30 % reads +2.4 %, where the unremeshed
-    run reads +2.1 to +2.3 %.)"""
+    run reads +2.1 to +2.3 %.) remesh_log.csv: int eqps dv +5.5e-5 across the remesh; the
+    die force at the same die positions -1.20 % (not asserted at 3 mm: the re-equilibration's
+    elastic unloading, see test_re_equilibration_keeps_the_die_force; -0.76 % at 2 mm)."""
     problem, writer, extras = run_case(tmp_path / "run", "disk_compression", [
         "fem.mesh_size=3e-3", "loading.reduction=0.7", "loading.snapshots=[0.35, 0.7]"])
     check_remeshed_run(problem, writer.rows, extras, 1)
+    check_remesh_log(tmp_path / "run", extras, force_jump=None)
 
 
 @pytest.mark.slow
 def test_disk_to_70_percent_with_remeshing(tmp_path):
     """The disk on a 2 mm mesh to 70 %, as the coarse test. Measured: one remesh (at
     57.4 %, smallest angle), history jump +0.29 %, width jump -2.8e-5 h0, die force after
-    the re-equilibration -0.49 %, outline offset 4e-6 h; 38 s CPU."""
+    the re-equilibration -0.49 %, outline offset 4e-6 h; 38 s CPU. With the local
+    conservative transfer: remesh at 57.3 %, history jump +0.33 %, die force after the
+    re-equilibration -0.76 %, int eqps dv +4.0e-5 (remesh_log.csv, within 1 % and 0.5 %)."""
     problem, writer, extras = run_case(tmp_path / "run", "disk_compression", [
         "fem.mesh_size=2e-3", "loading.reduction=0.7", "loading.snapshots=[0.35, 0.7]"])
     check_remeshed_run(problem, writer.rows, extras, 1)
+    check_remesh_log(tmp_path / "run", extras)
 
 
 @pytest.mark.slow
@@ -564,3 +587,18 @@ def test_shipped_forging_case_reaches_70_percent():
     assert summary["status"] == "completed", summary.get("reason")
     problem = load_case("die_forging").problem()
     check_remeshed_run(problem, hist.to_dict("records"), summary, 1, force_continuity=False)
+
+
+@pytest.mark.slow
+def test_coarse_forging_remesh_log_conserves_eqps():
+    """The forging case at its coarse rung (2 mm; the run `make verify` makes, from its
+    cache) reaches 70 % at the run's own element size (no size fallback), and across every
+    remesh int eqps dv changes by at most 0.5 % (remesh_log.csv; measured at most 0.34 %,
+    of it the transfer's under 2e-5, the rest plastic flow in the re-equilibration). The
+    force at the same die positions is not asserted: it drops by 1.7 to 10 % (rms 6.3 %)
+    across the re-equilibration on a fresh mesh of a distorted one, the history recovering
+    part of it (next row -4.6 % to +0.6 % of the fit before)."""
+    directory = verify_run("die_forging", "fem", rung="coarse")
+    summary, _, _ = read_run(directory)
+    assert summary["status"] == "completed", summary.get("reason")
+    check_remesh_log(directory, summary, force_jump=None)
