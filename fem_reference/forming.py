@@ -253,6 +253,13 @@ def angle_floor(model: Model, p: dict) -> float:
     return min(p["min_angle"], getattr(model, "angle_floor", p["min_angle"]))
 
 
+def set_angle_floor(model: Model, p: dict) -> float:
+    """Give a remeshed model its angle_floor; returns its outline's sharpest corner (deg)."""
+    corner = remesh.outline_corner_angle(model.mesh)
+    model.angle_floor = min(p["min_angle"], CORNER_SHARE * corner)
+    return corner
+
+
 class FormingRun:
     """A workpiece pressed between rigid dies to the target reduction.
 
@@ -708,8 +715,7 @@ class FormingRun:
         sharp corner of the deformed outline is no fault of the new mesh. Past the remesh
         triggers only, the next increment remeshes again."""
         p = self.p
-        corner = remesh.outline_corner_angle(new.mesh)
-        new.angle_floor = min(p["min_angle"], CORNER_SHARE * corner)
+        corner = set_angle_floor(new, p)
         j_new = float(jacobian_ratio(new, u).min())
         angle_new = float(new.quality(u).min())
         if j_new < p["min_jacobian_ratio"] or angle_new < new.angle_floor:
@@ -881,6 +887,7 @@ class FormingRun:
             mesh_new = MeshTri2(np.array(state["mesh_doflocs"], float),
                                 np.array(state["mesh_t"]))
             s.model = build_model(self.problem, mesh_new)
+            set_angle_floor(s.model, self.p)
             s.model.w = np.array(state["w"], float)
             s.model.volume = s.model.w.sum(1)
             s.j0 = np.array(state["j0"], float)
