@@ -593,11 +593,11 @@ def test_shipped_forging_case_reaches_70_percent():
 def test_coarse_forging_remesh_log_conserves_eqps():
     """The forging case at its coarse rung (2 mm; the run `make verify` makes, from its
     cache) reaches 70 % at the run's own element size (no size fallback), and across every
-    remesh int eqps dv changes by at most 0.5 % (remesh_log.csv; measured at most 0.34 %,
-    of it the transfer's under 2e-5, the rest plastic flow in the re-equilibration). The
-    force at the same die positions is not asserted: it drops by 1.7 to 10 % (rms 6.3 %)
-    across the re-equilibration on a fresh mesh of a distorted one, the history recovering
-    part of it (next row -4.6 % to +0.6 % of the fit before)."""
+    remesh int eqps dv changes by at most 0.5 % (remesh_log.csv; measured at most 0.35 %,
+    of it the transfer's under 2.2e-5, the rest plastic flow in the re-equilibration). The
+    force at the same die positions is not asserted: it drops by 2.0 to 13.4 % (rms 7.5 %,
+    11 remeshes) across the re-equilibration, the next row back near the force history
+    before (-4.5 % to +0.3 % of its fit)."""
     directory = verify_run("die_forging", "fem", rung="coarse")
     summary, _, _ = read_run(directory)
     assert summary["status"] == "completed", summary.get("reason")
