@@ -582,11 +582,19 @@ def test_shipped_forging_case_reaches_70_percent():
     ratio of 0.029, which 4e64cc3 no longer commits (verification/shortfalls.toml). With the
     fourth remesh attempt (half-size mesh) the 4e64cc3 run, resumed from its checkpoint at
     59.1 %, reaches 70 % with 32 remeshes and passes these checks (every row's Jacobian ratio
-    >= 0.074, penetration <= 0.50 % of h)."""
-    summary, _, hist = read_run(verify_run("die_forging", "fem"))
+    >= 0.074, penetration <= 0.50 % of h). With the local conservative transfer and the
+    corner-relative angle limit it reaches 70 % with 18 remeshes, none taking a second
+    attempt or a finer mesh (the run that failed at remesh 18, 57.4 %, had taken 17 by
+    57.1 %, one of them on a half-size mesh); remesh_log.csv: int eqps dv within 0.06 %
+    across every remesh (the transfer's 7e-6), the force at fixed dies -0.7 to -3.9 %
+    (rms 2.5 %), not asserted; every row's Jacobian ratio >= 0.088, penetration <= 0.29 %
+    of h."""
+    directory = verify_run("die_forging", "fem")
+    summary, _, hist = read_run(directory)
     assert summary["status"] == "completed", summary.get("reason")
     problem = load_case("die_forging").problem()
     check_remeshed_run(problem, hist.to_dict("records"), summary, 1, force_continuity=False)
+    check_remesh_log(directory, summary, force_jump=None)
 
 
 @pytest.mark.slow
