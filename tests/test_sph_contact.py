@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import meshio
 import numpy as np
 import pandas as pd
 import pytest
@@ -40,25 +39,6 @@ def test_die_without_contact_does_nothing(tmp_path):
     b = runner.sim.workpiece
     assert np.all(b.stress == 0.0) and np.all(b.v == 0.0) and np.all(b.x == b.X0)
     assert all(r["force"] == 0.0 and r["external_work"] == 0.0 for r in runner.rows)
-
-
-def test_disk_coarse_energy_and_no_penetration(tmp_path):
-    """Disk at twice the default spacing to 50 %: |energy error| < 2 % on every row after the
-    ramp, no particle centre ever inside a die (the run would stop), the final gaps >= 0."""
-    case, problem = problem_of("disk_compression", ["sph.spacing=2.28e-3"])
-    extras, h = run_problem(case, problem, tmp_path)
-    late = h[h.time > problem["sph"]["ramp_time"]]
-    assert h.reduction.iloc[-1] == pytest.approx(0.5, abs=1e-9)
-    assert np.abs(late.energy_error).max() < 0.02
-    assert extras["energy_error_max"] < 0.02
-    # force grows monotonically once plastic (no contact chatter at history resolution)
-    assert (np.diff(h.force[h.reduction >= 0.05]) > -0.02 * h.force.max()).all()
-    # the final particle centres lie between the dies' surfaces (which close symmetrically)
-    last = sorted((tmp_path / "run" / "fields").glob("snapshot_*.vtu"))[-1]
-    y = meshio.read(last).points[:, 1]
-    top = max(d["surface"][:, 1].max() for d in problem["dies"] if d["side"] == "above")
-    face = top - 0.5 * h.stroke.iloc[-1]
-    assert face - y.max() >= 0.0 and y.min() + face >= 0.0
 
 
 @pytest.mark.slow  # a 70 % forging run: in make verify, beside the default-rung forging checks

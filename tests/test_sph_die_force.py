@@ -1,18 +1,23 @@
 """The SPH die force as the history reports it: continuous as contact spreads over the die
 (each row's `force` is the die's mean force over its travel in a window centred on the row,
-not one step's sample), and the same for elastic particle plates as for rigid ones."""
+not one step's sample), and the same for elastic particle plates as for rigid ones; the
+coarse disk's energy and die gaps from the same run."""
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
+import meshio
 import numpy as np
+import pandas as pd
 import pytest
 
 import sph
 from sph.runner import Runner
 from verification.case import load_case
+from verification.rundir import RunWriter
 
 sys.path.insert(0, str(Path(__file__).parent))
 
@@ -37,16 +42,16 @@ def departure_from_local_fit(r: np.ndarray, f: np.ndarray, start: float = FROM,
     return np.array(out)
 
 
-def history(case: str, overrides) -> list[dict]:
+def history(case: str, overrides) -> pd.DataFrame:
     problem = load_case(case, list(overrides)).problem()
     sph.check(problem)
     runner = Runner(problem)
     runner.run()
-    return runner.rows
+    return pd.DataFrame(runner.rows)
 
 
-def columns(rows, *names):
-    return [np.array([row[n] for row in rows]) for n in names]
+def columns(h: pd.DataFrame, *names):
+    return [h[n].to_numpy() for n in names]
 
 
 def test_departure_measure_sees_spikes_and_steps_and_passes_a_smooth_curve():
@@ -64,9 +69,47 @@ def test_departure_measure_sees_spikes_and_steps_and_passes_a_smooth_curve():
     assert np.abs(departure_from_local_fit(r, step)).max() > 0.02
 
 
+class CoarseDisk(NamedTuple):
+    problem: dict
+    extras: dict
+    history: pd.DataFrame
+    run_dir: Path
+
+
 @pytest.fixture(scope="module")
-def coarse_disk():
-    return history("disk_compression", COARSE)
+def coarse_disk_run(tmp_path_factory) -> CoarseDisk:
+    """One coarse-rung disk run to 50 % in a run folder, shared by this module's tests."""
+    case = load_case("disk_compression", COARSE)
+    problem = case.problem()
+    run_dir = tmp_path_factory.mktemp("disk_coarse") / "run"
+    writer = RunWriter(run_dir, "sph", case.resolved_toml(), quiet=True)
+    writer.target = problem["loading"]["reduction"]
+    extras = sph.run(problem, writer)
+    writer.finish("completed", "", extras)
+    return CoarseDisk(problem, extras, pd.read_csv(run_dir / "history.csv"), run_dir)
+
+
+@pytest.fixture(scope="module")
+def coarse_disk(coarse_disk_run) -> pd.DataFrame:
+    return coarse_disk_run.history
+
+
+def test_disk_coarse_energy_and_no_penetration(coarse_disk_run):
+    """Disk at twice the default spacing to 50 %: |energy error| < 2 % on every row after the
+    ramp, no particle centre ever inside a die (the run would stop), the final gaps >= 0."""
+    problem, extras, h = coarse_disk_run.problem, coarse_disk_run.extras, coarse_disk_run.history
+    late = h[h.time > problem["sph"]["ramp_time"]]
+    assert h.reduction.iloc[-1] == pytest.approx(0.5, abs=1e-9)
+    assert np.abs(late.energy_error).max() < 0.02
+    assert extras["energy_error_max"] < 0.02
+    # force grows monotonically once plastic (no contact chatter at history resolution)
+    assert (np.diff(h.force[h.reduction >= 0.05]) > -0.02 * h.force.max()).all()
+    # the final particle centres lie between the dies' surfaces (which close symmetrically)
+    last = sorted((coarse_disk_run.run_dir / "fields").glob("snapshot_*.vtu"))[-1]
+    y = meshio.read(last).points[:, 1]
+    top = max(d["surface"][:, 1].max() for d in problem["dies"] if d["side"] == "above")
+    face = top - 0.5 * h.stroke.iloc[-1]
+    assert face - y.max() >= 0.0 and y.min() + face >= 0.0
 
 
 def test_coarse_disk_force_is_smooth_as_contact_spreads(coarse_disk):
