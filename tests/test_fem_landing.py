@@ -8,13 +8,12 @@ import numpy as np
 import pytest
 
 import fem_reference
-from fem_reference.forming import FormingRun
 from fem_reference.landing import Outline, landing
 from verification.case import load_case
-from verification.rundir import RunWriter
 
 sys.path.insert(0, str(Path(__file__).parent))
 from exact import homogeneous_compression  # noqa: E402
+from fem_run import run_forming  # noqa: E402
 
 H0 = 0.02  # the shipped block's height and width (m)
 
@@ -30,14 +29,6 @@ def gapped(upper: float, lower: float, reduction: float, mesh_size=4e-3):
         f"loading.snapshots=[{reduction!r}]"])
 
 
-def run(tmp_path, case):
-    writer = RunWriter(tmp_path / "run", "fem", case.resolved_toml(), quiet=True)
-    forming = FormingRun(case.problem(), writer)
-    extras = forming.run()
-    writer.finish("completed", extra=extras)
-    return forming, writer, extras
-
-
 def test_gap_closes_without_load_then_the_exact_path(tmp_path):
     """Dies 0.5 mm away each: the rows before the landing carry exactly zero force and strain
     (height unchanged); the landing at stroke = both gaps (to round-off, 1e-12 relative);
@@ -46,7 +37,7 @@ def test_gap_closes_without_load_then_the_exact_path(tmp_path):
     shipped mesh."""
     gap = 0.5e-3
     case = gapped(gap, gap, 0.2, mesh_size=2e-3)
-    forming, writer, extras = run(tmp_path, case)
+    forming, writer, extras = run_forming(tmp_path, case)
     load = case.problem()["loading"]
     assert extras["landing_reduction"] == pytest.approx(2 * gap / H0, rel=1e-12)
     r = np.array([row["reduction"] for row in writer.rows])
@@ -77,7 +68,7 @@ def test_one_sided_gap_shifts_the_body_rigidly(tmp_path):
     down by half the gap (0.3 mm) while the dies close it (shift to 1e-9 relative); the marker
     on the block's top face moves with it (to 1e-9 m) and no force is carried up to there."""
     case = gapped(0.0, 0.6e-3, 0.05)
-    forming, writer, extras = run(tmp_path, case)
+    forming, writer, extras = run_forming(tmp_path, case)
     assert extras["landing_reduction"] == pytest.approx(0.6e-3 / H0, rel=1e-9)
     assert extras["landing_shift"] == pytest.approx(-0.3e-3, rel=1e-9)
     r = np.array([row["reduction"] for row in writer.rows])
@@ -98,7 +89,7 @@ def test_landed_block_is_uniform_and_exact(tmp_path, spacings):
     gap = spacings * dx
     net_target = 0.1
     case = gapped(gap, gap, net_target + 2 * gap / H0)
-    forming, writer, extras = run(tmp_path, case)
+    forming, writer, extras = run_forming(tmp_path, case)
     model = forming.s.model
     w, e = model.w, model.state.eqps
     mean = float((w * e).sum() / w.sum())

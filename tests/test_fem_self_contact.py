@@ -4,10 +4,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fem_run import run_forming
 
-from fem_reference.forming import FormingRun, build_model
+from fem_reference.forming import build_model
 from verification.case import load_case
-from verification.rundir import RunWriter
 
 # A central web carrying four arms (two U-shaped strips back to back, symmetric about x = 0,
 # so the gauge rows hold only free modes): arms T thick, a slot G high between them, L long
@@ -74,14 +74,6 @@ self_contact = {str(self_contact).lower()}
     return load_case(str(path))
 
 
-def run(tmp_path, case):
-    writer = RunWriter(tmp_path / "run", "fem", case.resolved_toml(), quiet=True)
-    forming = FormingRun(case.problem(), writer)
-    extras = forming.run()
-    writer.finish("completed", extra=extras)
-    return forming, writer, extras
-
-
 def slot_overlap(model) -> float:
     """Largest depth (m) by which a slot face node of one arm lies behind the facing slot
     face of the other arm (its height interpolated at the node's x), over both slots and
@@ -120,7 +112,7 @@ def test_u_strips_fold_without_overlap(tmp_path, friction):
     force less what the web takes in bending: within 5 % below it (the arms' plastic hinge
     moments ~ sigma T^2 / 4 over the 9 mm lever give ~3 %). Without it, the faces run into
     each other by more than 10 % of the element size."""
-    forming, writer, extras = run(tmp_path / "on", u_strip_case(tmp_path, friction))
+    forming, writer, extras = run_forming(tmp_path / "on", u_strip_case(tmp_path, friction))
     model = forming.s.model
     assert writer.rows[-1]["reduction"] == pytest.approx(0.3)
     assert slot_overlap(model) < 0.01 * MESH
@@ -129,7 +121,8 @@ def test_u_strips_fold_without_overlap(tmp_path, friction):
     assert 0.0 < die - carried <= 0.05 * die
     assert extras["self_contact"]["max_penetration_ratio"] < 0.01
     if friction == 0.0:
-        off, _, _ = run(tmp_path / "off", u_strip_case(tmp_path, friction, self_contact=False))
+        off, _, _ = run_forming(tmp_path / "off",
+                                u_strip_case(tmp_path, friction, self_contact=False))
         assert slot_overlap(off.s.model) > 0.1 * MESH
 
 
