@@ -140,8 +140,6 @@ def test_force_is_the_force_dies_normal_force(coarse_disk):
 
 
 @pytest.mark.slow  # the default-rung disk of make verify (read from, or made into, its cache)
-@pytest.mark.xfail(strict=True, reason="1.03 % at 17 %: a step in the solver's force itself "
-                   "as a column lands (one-step samples 1.31 %), not in its reporting")
 def test_default_disk_force_is_smooth_as_contact_spreads():
     """The disk at the default spacing (1.14 mm): beyond 5 % reduction the history's force
     departs from a local quadratic over 5 % of reduction by at most 1 % (max-norm over the

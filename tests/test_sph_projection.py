@@ -185,8 +185,8 @@ def homogeneous_run(projection_on: bool, extra=()):
     scatter = []
     output = runner.output
 
-    def output_with_scatter(reduction):
-        output(reduction)
+    def output_with_scatter(reduction, final=False):
+        output(reduction, final)
         mask = yielded_interior(runner.sim)
         rho = runner.sim.workpiece.rho[mask]
         scatter.append(float(np.std(rho) / np.mean(rho)) if mask.any() else 0.0)
