@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -224,6 +225,84 @@ class RunState:
     last_remesh_increment: int = -1  # stats.increments at the last remesh
     contact_time: float = 0.0  # contact evaluation time of the models remeshes replaced
     fallbacks: int = 0  # SuperLU redos of PARDISO solves of the models remeshes replaced
+    # the committed state one increment before the last one, on the current model (Previous):
+    # a remesh transfers it and the new mesh carries the last increment itself
+    previous: Previous | None = None
+    pending: Previous | None = None  # the state an increment being screened started from
+
+
+@dataclass
+class Previous:
+    """A committed state of the current model and the run's accounts there."""
+
+    reduction: float
+    u: np.ndarray
+    state: object  # model.State
+    contact: tuple  # (ft, die_of, die_disp) of the rigid contact
+    accounts: dict  # external, plastic, friction, die_force, die_disp
+
+    @classmethod
+    def of(cls, s: RunState, model: Model | None = None, reduction=None) -> Previous:
+        """The committed state of `model` (default the run's) at `reduction` (default the
+        run's), with the run's accounts."""
+        model = s.model if model is None else model
+        c = model.contact
+        return cls(s.reduction if reduction is None else reduction, model.u.copy(),
+                   model.state.copy(),
+                   (c.ft.copy(), c.die_of.copy(), {k: np.array(v, float)
+                                                   for k, v in c.die_disp.items()}),
+                   dict(external=s.external, plastic=s.plastic, friction=s.friction,
+                        die_force={k: v.copy() for k, v in s.die_force.items()},
+                        die_disp={k: v.copy() for k, v in s.die_disp.items()}))
+
+    def arrays(self, prefix: str) -> dict:
+        """The checkpoint's entries (plain arrays, keys starting with prefix)."""
+        st, (ft, die_of, die_disp), a = self.state, self.contact, self.accounts
+        out = {f"{prefix}{k}": v for k, v in dict(
+            reduction=self.reduction, u=self.u, be=st.be, eqps=st.eqps, fbar_inv=st.fbar_inv,
+            tau=st.tau, jbar=st.jbar, ft=ft, die_of=die_of, external=a["external"],
+            plastic=a["plastic"], friction=a["friction"]).items()}
+        for k in a["die_force"]:
+            out[f"{prefix}die_force_{k}"] = a["die_force"][k]
+            out[f"{prefix}die_disp_{k}"] = a["die_disp"][k]
+        for k, v in die_disp.items():
+            out[f"{prefix}contact_die_disp_{k}"] = v
+        return out
+
+    @classmethod
+    def from_arrays(cls, state, prefix: str, dies, contact_dies) -> Previous | None:
+        """Previous from a checkpoint's entries (arrays); None where it holds none."""
+        if f"{prefix}reduction" not in state:
+            return None
+        from .model import State
+
+        g = {k[len(prefix):]: state[k] for k in state if str(k).startswith(prefix)}
+        arr = {k: np.array(v) for k, v in g.items()}
+        st = State(arr["be"], arr["eqps"], arr["fbar_inv"], arr["tau"], arr["jbar"])
+        contact = (arr["ft"].astype(float), arr["die_of"].astype(int),
+                   {k: arr[f"contact_die_disp_{k}"].astype(float) for k in contact_dies})
+        accounts = dict(external=float(arr["external"]), plastic=float(arr["plastic"]),
+                        friction=float(arr["friction"]),
+                        die_force={k: arr[f"die_force_{k}"].astype(float) for k in dies},
+                        die_disp={k: arr[f"die_disp_{k}"].astype(float) for k in dies})
+        return cls(float(arr["reduction"]), arr["u"].astype(float), st, contact, accounts)
+
+    def model(self, model: Model) -> Model:
+        """A shallow copy of `model` at this state (the mesh and its arrays shared)."""
+        m = copy.copy(model)
+        m.u, m.state = self.u.copy(), self.state.copy()
+        m.contact = copy.copy(model.contact)
+        m.self_contact = copy.deepcopy(model.self_contact)
+        ft, die_of, die_disp = self.contact
+        m.contact.ft, m.contact.die_of = ft.copy(), die_of.copy()
+        m.contact.die_disp = {k: v.copy() for k, v in die_disp.items()}
+        return m
+
+    def restore_accounts(self, s: RunState) -> None:
+        a = self.accounts
+        s.external, s.plastic, s.friction = a["external"], a["plastic"], a["friction"]
+        s.die_force = {k: v.copy() for k, v in a["die_force"].items()}
+        s.die_disp = {k: v.copy() for k, v in a["die_disp"].items()}
 
 
 class Transfer(NamedTuple):
@@ -242,6 +321,8 @@ class Transfer(NamedTuple):
     transferred: dict  # state_integrals of the new mesh before its re-equilibration
     size_factor: float  # of the attempt taken (REMESH_ATTEMPTS)
     angle_floor: float  # the smallest angle the new mesh had to reach (check_handed_on)
+    start: float  # the reduction of the state transferred (one increment back, or r)
+    committed: bool  # the new model holds u and out already (it carried the last increment)
 
 
 def angle_floor(model: Model, p: dict) -> float:
@@ -403,6 +484,7 @@ class FormingRun:
 
     def on_committed(self, r, out, it):
         """on_increment, after the self-contact of the committed increment is noted."""
+        self.s.previous, self.s.pending = self.s.pending, None
         info = out.get("self_contact")
         if info is not None and info["pairs"]:
             sc = self.self_contact
@@ -430,6 +512,7 @@ class FormingRun:
         state is remeshed instead, or, right after a remesh (remeshing it again changes
         nothing), the increment is cut back."""
         s, p = self.s, self.p
+        s.pending = Previous.of(s)  # the start of this increment, if it is committed
         if s.reduction <= self.landing.reduction or not self.can_remesh(s.reduction):
             # nothing committed yet (a remesh of the undeformed mesh changes nothing), or no
             # remesh left: on_increment judges the increment
@@ -678,6 +761,10 @@ class FormingRun:
         return dict(
             # remeshes whose new mesh was finer than the run's size (REMESH_ATTEMPTS' last)
             size_fallbacks=sum(e.get("size_factor", 1.0) != 1.0 for e in log),
+            # remeshes re-equilibrated at r itself: carrying the last increment failed on
+            # every mesh, or there was none to carry (FormingRun.transfer)
+            remeshes_at_fixed_dies=sum(e.get("transferred_at", e["reduction"])
+                                       >= e["reduction"] for e in log),
             remesh_force_jump_max=max(jumps, default=0.0),
             remesh_eqps_integral_change_max=max(
                 (e.get("eqps_integral_change", 0.0) for e in log), default=0.0),
@@ -715,75 +802,173 @@ class FormingRun:
 
     # ---------------------------------------------------------------------- remesh
     def remesh(self, r, reason):
-        """New mesh of the current outline, state moved onto it, equilibrium restored at the
-        same die positions; one entry of the remesh log."""
+        """New mesh of the outline, state moved onto it, equilibrium restored at the same die
+        positions; one entry of the remesh log.
+
+        The state moved is the old mesh's before its last increment (back_state), and the
+        new mesh, made at r and pulled back with the material, carries that increment
+        itself: releasing the map's out-of-balance force at fixed dies unloads the plastic
+        zone elastically (a few per cent of the force at r itself), and only further
+        plastic flow takes it back onto the yield surface."""
         s = self.s
         t0 = time.perf_counter()
         old = s.model
         last = self.writer.rows[-1]
-        markers = s.marker_base + (s.probe @ old.u.reshape(-1, 2) if s.probe is not None
+        back = self.back_state(r)
+        done = self.transfer(old, back, r, reason)
+        u_base = back.u if done.committed else old.u
+        markers = s.marker_base + (s.probe @ u_base.reshape(-1, 2) if s.probe is not None
                                    else 0.0)
-        done = self.transfer(old, self.load_at(r), r, reason)
+        base = back.model(old) if done.committed else old
         s.contact_time += old.contact_time
         s.fallbacks += old.solve_fallbacks
         s.model, s.j0 = done.model, done.j0
-        self.add_dissipation(done.out)
-        s.model.commit(done.u, done.out)
+        if not done.committed:
+            self.add_dissipation(done.out)
+            s.model.commit(done.u, done.out)
         s.marker_base = markers
         s.probe = marker_map(s.model, markers)
         info = done.out.get("contact")
         for k in self.velocity:
-            # the dies do not move during the re-equilibration: no external work, only the
-            # force the next increment's work starts from
+            # the dies stand at r: no external work from here, only the force the next
+            # increment's work starts from
             s.die_force[k] = info["die_force"][k].copy()
-        entry = self.remesh_entry(r, reason, old, done, last, self.reaction(info), t0)
+        entry = self.remesh_entry(r, reason, old, base, done, last, self.reaction(info), t0)
         s.remesh_log.append(entry)
         s.last_remesh_increment = s.stats.increments
-        if s.controller.last_du is not None:
+        s.previous = s.pending = None
+        if not done.committed and s.controller.last_du is not None:
             # the last increment's displacement field, moved to the new nodes: the next
             # increment's predictor (without it Newton from the bare committed state on
             # penalty contact is slow, or fails)
-            nodes, _ = remesh.probes(old.positions(), old.enodes, old.mesh.t.T, s.model.X,
-                                     old.boundary_edges)
-            s.controller.last_du = (nodes @ s.controller.last_du.reshape(-1, 2)).ravel()
+            s.controller.last_du = self.moved_increment(old, s.model, s.controller.last_du)
         self.log_remesh(r, reason, old, entry, done.laps)
 
-    def transfer(self, old, loads, r, reason) -> Transfer:
-        """The state of `old` on a new mesh, re-equilibrated at `loads`: the REMESH_ATTEMPTS
-        in turn until one re-equilibrates; PhysicalFailure when none does."""
+    def back_state(self, r) -> Previous | None:
+        """The committed state before the last increment, where there is one on the current
+        model past the landing (none right after a remesh, or from the first increment)."""
+        prev = self.s.previous
+        if prev is None or not self.landing.reduction + 1e-12 < prev.reduction < r - 1e-12:
+            return None  # (an unloaded start has nothing to re-equilibrate)
+        return prev
+
+    @staticmethod
+    def pulled_back(mesh, old, base):
+        """`mesh` (made at old's positions) with its nodes moved with the material to base's
+        positions (old's displacement from base interpolated, remesh.probes): the new mesh
+        as it was one increment before, which the last increment brings back to its shape
+        as made."""
+        from skfem import MeshTri2
+
+        x = np.asarray(mesh.doflocs, float)
+        nodes, _ = remesh.probes(old.positions(), old.enodes, old.mesh.t.T, x.T,
+                                 old.boundary_edges)
+        back = nodes @ (base.u - old.u).reshape(-1, 2)
+        return MeshTri2(x + back.T, np.asarray(mesh.t))
+
+    @staticmethod
+    def moved_increment(old, new, du):
+        """A displacement increment of `old` (at its current positions) at the nodes of
+        `new`."""
+        nodes, _ = remesh.probes(old.positions(), old.enodes, old.mesh.t.T, new.X,
+                                 old.boundary_edges)
+        return (nodes @ du.reshape(-1, 2)).ravel()
+
+    def transfer(self, old, back, r, reason) -> Transfer:
+        """A new mesh of old's outline at r holding old's state at `back` (one increment
+        before r, the new mesh pulled back there, then carried to r) or, where back is None
+        or fails on every mesh, at r itself: the REMESH_ATTEMPTS in turn until one
+        re-equilibrates; PhysicalFailure when none does."""
         s = self.s
-        size = remesh_size(self.problem, loads.die_displacement)
         number = len(s.remesh_log) + 1
+        at_r = Previous.of(s)
         failure = None
-        for attempt, (algorithm, stages, factor) in enumerate(REMESH_ATTEMPTS):
-            plastic_before = s.plastic
-            try:
-                mesh_new, darea, laps = remesh.remesh_mesh(
-                    old, (lambda x, f=factor: f * size(x)) if factor != 1.0 else size,
-                    algorithm=algorithm)
-            except RuntimeError as exc:
-                # e.g. an outline pinched into two bodies (resolve_laps refuses it)
-                failure = f"the deformed outline could not be meshed: {exc}"
-                continue
-            new = build_model(self.problem, mesh_new)
-            j0_new, outside = remesh.transfer_state(old, new)
-            transferred = remesh.state_integrals(new)
-            remesh.transfer_contact(old, new)
-            try:
-                u, out, _, it = self.re_equilibrate(new, loads, stages, number)
-                j_new, angle_new = self.check_handed_on(new, u)
-                return Transfer(new, j0_new, darea, outside, laps, u, out, it, j_new,
-                                angle_new, transferred, factor, new.angle_floor)
-            except NotConverged as exc:
-                s.plastic = plastic_before  # the failed attempt's stages do not count
-                failure = (f"the re-equilibration on the new mesh ({new.ne} elements) "
-                           f"failed: {exc.args[0]}")
+        for mode in ([back] if back is not None else []) + [None]:
+            base = mode.model(old) if mode is not None else old
+            for attempt, (algorithm, stages, factor) in enumerate(REMESH_ATTEMPTS):
+                done, failure = self.attempt(old, base, mode, r, number, algorithm, stages,
+                                             factor)
+                if done is not None:
+                    return done
+                (mode or at_r).restore_accounts(s)
                 if attempt + 1 < len(REMESH_ATTEMPTS):
                     a, _, f = REMESH_ATTEMPTS[attempt + 1]
                     self.writer.log(f"fem: remesh {number}: {failure}; meshing again with "
                                     f"gmsh algorithm {a}, {f:g} x the element size")
+            if mode is not None:
+                self.writer.log(f"fem: remesh {number}: carrying the last increment failed "
+                                "on every mesh; re-equilibrating at the remesh instead")
+                at_r.restore_accounts(s)
         raise PhysicalFailure(f"fem: remesh {number} at reduction {r:.4f} ({reason}): "
                               f"{failure}")
+
+    def attempt(self, old, base, back, r, number, algorithm, stages, factor):
+        """One remesh attempt (transfer); (Transfer, None), or (None, why it failed) with
+        the run's counts as before it (the accounts are the caller's)."""
+        s = self.s
+        start = back.reduction if back is not None else r
+        size = remesh_size(self.problem, self.load_at(r).die_displacement)
+        try:
+            mesh_new, darea, laps = remesh.remesh_mesh(
+                old, (lambda x, f=factor: f * size(x)) if factor != 1.0 else size,
+                algorithm=algorithm)
+            if back is not None:
+                mesh_new = self.pulled_back(mesh_new, old, base)
+        except RuntimeError as exc:
+            # e.g. an outline pinched into two bodies (resolve_laps refuses it)
+            return None, f"the deformed outline could not be meshed: {exc}"
+        new = build_model(self.problem, mesh_new)
+        j0_new, outside = remesh.transfer_state(base, new)
+        transferred = remesh.state_integrals(new)
+        remesh.transfer_contact(base, new)
+        if back is not None:
+            back.restore_accounts(s)  # the old mesh's last increment is redone
+        counts = (s.plastic, s.stats.increments, len(s.stats.iterations))
+        try:
+            u, out, _, it = self.re_equilibrate(new, self.load_at(start), stages, number)
+            if back is not None:
+                u, out, it = self.carry_last_increment(base, new, back, u, out, r)
+            j_new, angle_new = self.check_handed_on(new, u)
+        except NotConverged as exc:
+            # the failed attempt's stages and increments do not count
+            s.plastic, s.stats.increments, n = counts
+            del s.stats.iterations[n:], s.stats.residuals[n:]
+            return None, (f"the re-equilibration on the new mesh ({new.ne} elements) "
+                          f"failed: {exc.args[0]}")
+        return Transfer(new, j0_new, darea, outside, laps, u, out, it, j_new, angle_new,
+                        transferred, factor, new.angle_floor, start, back is not None), None
+
+    def carry_last_increment(self, base, new, back, u, out, r):
+        """The re-equilibrated new mesh (at back.reduction) committed and taken on to r, its
+        energy accounted from back's accounts along this path. Returns (u, out, Newton
+        iterations) at r."""
+        s = self.s
+        self.add_dissipation(out, new)
+        new.commit(u, out)
+        info = out["contact"]
+        for k in self.velocity:
+            s.die_force[k] = info["die_force"][k].copy()
+        ctl = s.controller
+        du = self.moved_increment(base, new, ctl.last_du) if ctl.last_du is not None else None
+        carry = Controller(step=r - back.reduction, last_du=du,
+                           last_step=ctl.last_step if du is not None else None)
+        last = {}
+
+        def accounted(lam, o, it):
+            self.add_dissipation(o, new)
+            if new.contact.mu > 0:
+                s.friction += o["contact"].get("slip_work", 0.0)
+            self.add_die_work(o["contact"])
+            last.update(out=o, it=it)
+
+        advance(new, back.reduction, r, self.load_at, self.p, s.stats, accounted,
+                controller=carry)
+        # the run's step goes on; the predictor is the carried increment
+        s.controller = Controller(step=ctl.step, last_du=carry.last_du,
+                                  last_step=carry.last_step)
+        # the wear a remesh trigger measures counts from the mesh as made (at r)
+        new.meshed_angles = new.quality(new.u)
+        return new.u, last["out"], last["it"]
 
     def check_handed_on(self, new, u):
         """(Jacobian ratio, smallest angle) of the re-equilibrated new mesh. A remesh must hand
@@ -817,7 +1002,8 @@ class FormingRun:
             return remesh.relaxed_equilibrium(new, loads, self.p, self.s.stats, stages,
                                               on_commit=lambda o: self.add_dissipation(o, new))
 
-    def remesh_entry(self, r, reason, old, done: Transfer, last, force_after, t0) -> dict:
+    def remesh_entry(self, r, reason, old, base, done: Transfer, last, force_after,
+                     t0) -> dict:
         """The remesh log's entry: the meshes, the area change and where it went, and the
         jumps of force, eqps and width across the remesh (started at perf_counter t0)."""
         model, p = self.s.model, self.p
@@ -854,16 +1040,19 @@ class FormingRun:
                      wall_s=time.perf_counter() - t0)
         entry["eqps_max_jump"] = entry["eqps_max_after"] - entry["eqps_max_before"]
         entry["width_jump_over_h0"] = (entry["width_after"] - entry["width_before"]) / self.h0
-        entry.update(self.integral_changes(old, model, done.transferred))
+        entry.update(self.integral_changes(old, base, model, done.transferred))
+        entry["transferred_at"] = done.start
         entry.update(size_factor=done.size_factor, angle_floor=done.angle_floor)
         return entry
 
     @staticmethod
-    def integral_changes(old, new, transferred) -> dict:
+    def integral_changes(old, base, new, transferred) -> dict:
         """Area, int eqps dv and int sigma dv before the remesh (old), on the new mesh as
-        transferred, and after its re-equilibration (new, committed), with the relative
-        changes (remesh.relative_change; sigma: the norm over its components)."""
+        transferred, and at the same die positions after it (new, committed), with the
+        relative changes (remesh.relative_change; sigma: the norm over its components). The
+        transfer's own change is against the state it moved (base)."""
         before, after = remesh.state_integrals(old), remesh.state_integrals(new)
+        moved = remesh.state_integrals(base) if base is not old else before
         out = dict(area_before=before["area"], area_after=after["area"],
                    eqps_integral_before=before["eqps"],
                    eqps_integral_transferred=transferred["eqps"],
@@ -874,7 +1063,7 @@ class FormingRun:
                    eqps_max_transferred=transferred["eqps_max"])
         for key in ("eqps", "sigma"):
             out[f"{key}_integral_change_transfer"] = remesh.relative_change(
-                before[key], transferred[key])
+                moved[key], transferred[key])
             out[f"{key}_integral_change"] = remesh.relative_change(before[key], after[key])
         return out
 
@@ -949,6 +1138,8 @@ class FormingRun:
             state.update(contact_ft=c.ft, contact_die_of=c.die_of, contact_weights=c.weights)
             for k, v in c.die_disp.items():
                 state[f"contact_die_disp_{k}"] = v
+        if s.previous is not None:
+            state.update(s.previous.arrays("previous_"))
         self.writer.save_checkpoint(state)
 
     def restore(self, state) -> float:
@@ -1004,6 +1195,7 @@ class FormingRun:
             c.die_of = np.array(state["contact_die_of"], int)
             for k in c.die_disp:
                 c.die_disp[k] = np.array(state[f"contact_die_disp_{k}"], float)
+        s.previous = Previous.from_arrays(state, "previous_", self.velocity, c.die_disp)
         return float(state["reduction"])
 
 

@@ -411,25 +411,26 @@ def test_remesh_keeps_the_contact_discretisation(disk_remeshed_at_30):
     assert d.max() < 1e-9 * problem["loading"]["h0"]
 
 
-@pytest.mark.xfail(strict=True, reason="the re-equilibration unloads the plastic zone "
-                   "elastically by 1.6 % of the force at 3 mm (the next increment recovers "
-                   "it, test_a_remesh_does_not_change_the_force_one_increment_on)")
-def test_re_equilibration_keeps_the_die_force(disk_remeshed_at_30):
-    """After the re-equilibration at the same die positions the die force is within 1 % of
-    the force before. Measured -1.57 % with the local conservative transfer (-0.89 % with
-    the L2 projection and the deviator rescaled to the yield ratio, which the transfer no
-    longer does); -0.01 % when the "new" mesh is the old one itself. The transfer keeps
-    int sigma dv to 0.1 %: the drop is the re-equilibration's, the transferred plastic zone
-    unloading elastically where the map moved its stress off equilibrium (the share of
-    points at yield falls from 0.96 to 0.34); it falls with the mesh size (-1.19 % at 2 mm,
-    -1.02 % at 1.5 mm)."""
-    from fem_reference.solver import Stats, newton
+def test_a_remesh_keeps_the_die_force_at_the_same_die_positions(tmp_path):
+    """The disk on a 3 mm mesh remeshed at 30 % by the run: the die force the new mesh
+    hands on at 30 % is within 1 % of the old mesh's there (remesh_log.csv), and the new
+    mesh's eqps integral within 0.5 %. The run moves the state of the increment before and
+    lets the new mesh carry the last one: a re-equilibration of the state at 30 % itself
+    unloads the transferred plastic zone elastically where the map moved its stress off
+    equilibrium (-1.6 % of the force; the share of points at yield falls from 0.96 to 0.32,
+    the rest left below it), which only further plastic flow takes back."""
+    import pandas as pd
 
-    _, p, loads, _, new, forces = disk_remeshed_at_30
-    trial = new.state.copy()
-    _, out, _, _ = newton(new, loads(0.3), p, Stats())
-    new.state = trial
-    assert out["contact"]["die_force"]["upper"][1] == pytest.approx(forces[-1], rel=1e-2)
+    _, _, extras = run_case(tmp_path / "run", "disk_compression", [
+        "fem.mesh_size=3e-3", "fem.remesh_at=0.3", "loading.reduction=0.31",
+        "loading.snapshots=[0.31]"])
+    assert extras["remeshes"] == 1
+    entry = extras["remesh_log"][0]
+    assert entry["reduction"] == pytest.approx(0.3)
+    assert entry["transferred_at"] < entry["reduction"]  # one increment back
+    log = pd.read_csv(tmp_path / "run" / "remesh_log.csv")
+    assert abs(log["force_after"][0] / log["force_before"][0] - 1) <= 1e-2
+    assert abs(log["eqps_integral_after"][0] / log["eqps_integral_before"][0] - 1) <= 5e-3
 
 
 def test_a_remesh_does_not_change_the_force_one_increment_on(disk_remeshed_at_30):
@@ -539,13 +540,14 @@ def test_coarse_disk_to_70_percent_with_remeshing(tmp_path):
     against the fit of the rows before: the unremeshed 3 mm run's own rows move by -1.6 to
     +2.3 % against it at 15-34 %, as boundary edges roll onto the dies, so at 3 mm it
     resolves 1 % only by luck; a remesh forced at 30 % reads +2.4 %, where the unremeshed
-    run reads +2.1 to +2.3 %.) remesh_log.csv: int eqps dv +5.5e-5 across the remesh; the
-    die force at the same die positions -1.20 % (not asserted at 3 mm: the re-equilibration's
-    elastic unloading, see test_re_equilibration_keeps_the_die_force; -0.76 % at 2 mm)."""
+    run reads +2.1 to +2.3 %.) remesh_log.csv (check_remesh_log): int eqps dv +1.7e-4 and
+    the die force at the same die positions +0.03 % across the remesh (-1.20 % when the
+    state at the remesh itself was re-equilibrated, see
+    test_a_remesh_keeps_the_die_force_at_the_same_die_positions)."""
     problem, writer, extras = run_case(tmp_path / "run", "disk_compression", [
         "fem.mesh_size=3e-3", "loading.reduction=0.7", "loading.snapshots=[0.35, 0.7]"])
     check_remeshed_run(problem, writer.rows, extras, 1)
-    check_remesh_log(tmp_path / "run", extras, force_jump=None)
+    check_remesh_log(tmp_path / "run", extras)
 
 
 @pytest.mark.slow
@@ -554,7 +556,9 @@ def test_disk_to_70_percent_with_remeshing(tmp_path):
     57.4 %, smallest angle), history jump +0.29 %, width jump -2.8e-5 h0, die force after
     the re-equilibration -0.49 %, outline offset 4e-6 h; 38 s CPU. With the local
     conservative transfer: remesh at 57.3 %, history jump +0.33 %, die force after the
-    re-equilibration -0.76 %, int eqps dv +4.0e-5 (remesh_log.csv, within 1 % and 0.5 %)."""
+    re-equilibration -0.76 %, int eqps dv +4.0e-5 (remesh_log.csv, within 1 % and 0.5 %).
+    With the increment before the remesh carried by the new mesh: die force +0.001 %, int
+    eqps dv +5.9e-6."""
     problem, writer, extras = run_case(tmp_path / "run", "disk_compression", [
         "fem.mesh_size=2e-3", "loading.reduction=0.7", "loading.snapshots=[0.35, 0.7]"])
     check_remeshed_run(problem, writer.rows, extras, 1)
@@ -588,24 +592,26 @@ def test_shipped_forging_case_reaches_70_percent():
     57.1 %, one of them on a half-size mesh); remesh_log.csv: int eqps dv within 0.06 %
     across every remesh (the transfer's 7e-6), the force at fixed dies -0.7 to -3.9 %
     (rms 2.5 %), not asserted; every row's Jacobian ratio >= 0.088, penetration <= 0.29 %
-    of h."""
+    of h. With the new mesh carrying the increment before each remesh (22 remeshes to 70 %):
+    the force at the same die positions within -0.81 to +0.16 % (rms 0.22 %), int eqps dv
+    within 0.048 %, asserted by check_remesh_log."""
     directory = verify_run("die_forging", "fem")
     summary, _, hist = read_run(directory)
     assert summary["status"] == "completed", summary.get("reason")
     problem = load_case("die_forging").problem()
     check_remeshed_run(problem, hist.to_dict("records"), summary, 1, force_continuity=False)
-    check_remesh_log(directory, summary, force_jump=None)
+    check_remesh_log(directory, summary)
 
 
 @pytest.mark.slow
 def test_coarse_forging_remesh_log_conserves_eqps():
     """The forging case at its coarse rung (2 mm; the run `make verify` makes, from its
     cache) reaches 70 % at the run's own element size (no size fallback), and across every
-    remesh int eqps dv changes by at most 0.5 % (remesh_log.csv; measured at most 0.35 %,
-    of it the transfer's under 2.2e-5, the rest plastic flow in the re-equilibration). The
-    force at the same die positions is not asserted: it drops by 2.0 to 13.4 % (rms 7.5 %,
-    11 remeshes) across the re-equilibration, the next row back near the force history
-    before (-4.5 % to +0.3 % of its fit)."""
+    remesh int eqps dv changes by at most 0.5 % (remesh_log.csv; measured at most 0.22 %).
+    The force at the same die positions is not asserted at this rung: with the new mesh
+    carrying the increment before each remesh it moves by -1.22 to +0.61 % (12 remeshes,
+    11 within 1 %), against -2.0 to -13.4 % when the state at the remesh itself was
+    re-equilibrated."""
     directory = verify_run("die_forging", "fem", rung="coarse")
     summary, _, _ = read_run(directory)
     assert summary["status"] == "completed", summary.get("reason")
