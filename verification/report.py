@@ -58,6 +58,8 @@ class CaseReport:
     checks: list = field(default_factory=list)
     sections: list = field(default_factory=list)  # (title, html)
     tables: dict = field(default_factory=dict)
+    # the FEM's remesh-path spread (uncertainty.Perturbation), which widens its bands
+    perturbation: object = None
     environment: list = field(default_factory=list)  # the runs whose versions the footer lists
 
 
@@ -314,6 +316,8 @@ def build(root: Path, reports: Path, allow_stale: bool = False,
                 guarded(report, f"[{study}] snapshots", snapshot_checks, report, pair, study)
         guarded(report, "[ladder] error against run time", ladder_section, report, entries,
                 case, out)
+        guarded(report, "[perturbation] remesh path", perturbation_section, report, entries,
+                case)
         guarded(report, "[uncertainty] reference bands", uncertainty_section, report, entries,
                 case)
         guarded(report, "[stability] matrix", stability_section, report, entries, case)
@@ -348,7 +352,7 @@ def expected_check_names(entries, case: str) -> dict[str, list[str]]:
     """study -> the names of the checks a case must produce, from its [compare] keys and the
     studies its index entries plan (not from what the runs wrote)."""
     from .case import load_case
-    from .studies import stability_variants
+    from .studies import stability_variants, unperturbed_sets
 
     mine = [e for e in entries if e["case"] == case]
     studies = {e["study"] for e in mine}
@@ -366,7 +370,23 @@ def expected_check_names(entries, case: str) -> dict[str, list[str]]:
     if "stability" in studies:
         expected["stability"] = [f"[stability] {v.name} ({s})"
                                  for v, _ in stability_variants(base) for s in v.solvers]
+    if "perturbation" in studies or (studies & set(FULL_STUDIES)
+                                     and base.resolved["compare"]["fem_perturbation"]):
+        sets = next((e.get("sets", []) for e in mine if e["study"] == "perturbation"), [])
+        expected["perturbation"] = perturbation_check_names(load_case(case,
+                                                                      unperturbed_sets(sets)))
     return expected
+
+
+def perturbation_check_names(case) -> list[str]:
+    """The checks perturbation_section makes: each run reaches the target, and the spread is
+    measured there."""
+    from .studies import PERTURBED_KEY, perturbation_values
+
+    target = case.resolved["loading"]["reduction"]
+    return ([f"[perturbation] fem {PERTURBED_KEY}={v:g} reaches {target:g}"
+             for v in perturbation_values(case)]
+            + [f"[perturbation] spread at {target:g} measured"])
 
 
 def pair_check_names(resolved: dict, study: str) -> list[str]:
@@ -952,6 +972,154 @@ def sooner(table: pd.DataFrame, column: str, band: float = 0.0) -> str:
             f"{times[winner]:.1f} s against {times[[s for s in times if s != winner][0]]:.1f} s.")
 
 
+def perturbation_section(report: CaseReport, entries, case) -> None:
+    """The FEM's remesh-path perturbation (studies.perturbation_specs, coarse rung): each run's
+    force, bulge, eqps and remesh count at the target, their spread (report.perturbation,
+    which uncertainty_section adds to the FEM's bands), and the FEM's differences between
+    ladder rungs beside it. A planned run that is missing or did not reach the target fails
+    its check, by name."""
+    from . import uncertainty as unc
+    from .case import load_case
+    from .studies import PERTURBED_KEY, unperturbed_sets
+
+    planned = [e for e in entries if e["case"] == case and e["study"] == "perturbation"]
+    if not planned:
+        return
+    base = load_case(case, unperturbed_sets(planned[0].get("sets", [])))
+    target, own = base.resolved["loading"]["reduction"], base.resolved["fem"][PERTURBED_KEY]
+    rungs, rows = {}, []
+    for e in planned:
+        value = float(dict(map(tuple, e.get("meta", []))).get(PERTURBED_KEY, math.nan))
+        rung = perturbation_run(report, e, value, target)
+        rows.append(dict(remesh_min_jacobian_ratio=value, run=e["label"],
+                         status=run_state(rung.run.summary) if rung else "missing"))
+        if rung is not None and rung.run.completed:
+            rungs[value] = rung
+    spread = unc.perturbation_spread(list(rungs.values()), target)
+    reference = rungs.get(own)
+    for row in rows:
+        rung = rungs.get(row["remesh_min_jacobian_ratio"])
+        if rung is not None:
+            row.update(perturbation_values_row(rung, reference, target, base.h0))
+    rows.append(dict(remesh_min_jacobian_ratio=math.nan, run="spread (max - min; distances: "
+                     "largest pairwise)", status=f"{len(rungs)} of {len(planned)} runs",
+                     **spread_row(spread, base.h0)))
+    report.perturbation = spread if len(rungs) >= 2 else None
+    report.checks.append(spread_check(case, spread, target, base.h0, reference))
+    report.tables["perturbation"] = table = pd.DataFrame(rows)
+    values = "/".join(f"{v:g}" for v in sorted(r["remesh_min_jacobian_ratio"] for r in rows[:-1]))
+    text = (f"<h3>FEM remesh-path perturbation (coarse rung, fem.{PERTURBED_KEY} = {values})"
+            f"</h3><p>The FEM at the coarse rung, remeshing on another trigger, at reduction "
+            f"{target:g}. Distances (<code>_vs_own</code>) are against the run at the case's own "
+            f"{own:g}. The spread row is added to the FEM's band at {target:g} in the "
+            "uncertainty tables (at the coarse rung's value, for every rung).</p>")
+    parts = [text + table_html(table)] + rung_differences(report, entries, case, target,
+                                                         base.h0, spread, reference)
+    report.sections.append(("FEM-to-FEM differences: rungs and remesh path", "".join(parts)))
+
+
+def perturbation_run(report: CaseReport, entry: dict, value: float, target: float):
+    """The Rung of one planned perturbation run, or None; its check: it reaches `target`."""
+    from . import uncertainty as unc
+    from .rundir import read_summary
+    from .studies import PERTURBED_KEY
+
+    name = f"[perturbation] fem {PERTURBED_KEY}={value:g} reaches {target:g}"
+    if read_summary(entry["directory"]) is None:
+        report.checks.append(Check(report.name, name, "target - reached", 1e-3, math.inf,
+                                   f"{entry['directory']}: no run (no readable summary.json)"))
+        return None
+    run = metrics.Run(Path(entry["directory"]))
+    short, why = math.inf, f"{run_state(run.summary)}: {run.summary.get('reason', '')}"
+    if run.completed:
+        short, why = max(0.0, target - float(run.history["reduction"].max())), ""
+    report.checks.append(Check(report.name, name, "target - reached", 1e-3, short,
+                               why if why else str(run.directory)))
+    return unc.Rung(run, entry["label"])
+
+
+def perturbation_values_row(rung, reference, target: float, h0: float) -> dict:
+    """One perturbation run's quantities at `target`, distances against `reference`."""
+    from . import uncertainty as unc
+
+    v = unc.scalars(rung, [target], -math.inf)
+    field, outline = (unc.distances(rung, reference, target) if reference is not None
+                      else (math.nan, math.nan))
+    return dict(remeshes=rung.run.summary.get("remeshes", math.nan),
+                force_N=v.get(("force", target), math.nan),
+                width_change_over_h0=v.get(("width_change", target), math.nan) / h0,
+                height_change_over_h0=v.get(("height_change", target), math.nan) / h0,
+                eqps_max=v.get(("eqps_max", target), math.nan),
+                eqps_mean=v.get(("eqps_mean", target), math.nan),
+                eqps_rel_l2_vs_own=field, outline_hausdorff_vs_own_m=outline)
+
+
+def spread_row(spread, h0: float) -> dict:
+    s = spread.scalars
+    return dict(force_N=s.get("force", math.nan),
+                width_change_over_h0=s.get("width_change", math.nan) / h0,
+                height_change_over_h0=s.get("height_change", math.nan) / h0,
+                eqps_max=s.get("eqps_max", math.nan), eqps_mean=s.get("eqps_mean", math.nan),
+                eqps_rel_l2_vs_own=spread.field, outline_hausdorff_vs_own_m=spread.outline)
+
+
+SPREAD_QUANTITIES = ("force", "width_change", "height_change", "eqps_max")
+
+
+def spread_check(case: str, spread, target: float, h0: float, reference) -> Check:
+    """The spread is measured at the target: every quantity it widens a band with is finite
+    (a lost run or snapshot leaves it unmeasured, and the band would silently lack it)."""
+    got = [spread.scalars.get(k, math.nan) for k in SPREAD_QUANTITIES]
+    got += [spread.field, spread.outline]
+    missing = sum(not math.isfinite(v) for v in got)
+    force = spread.scalars.get("force", math.nan)
+    own = (force_at(reference, target) if reference is not None else math.nan)
+    note = (f"over {spread.runs} runs: force {force / abs(own):.3g} of the own run's, bulge "
+            f"{spread.bulge(h0):.3g} h0, eqps max {spread.scalars.get('eqps_max', math.nan):.3g}, "
+            f"eqps field rel_l2 {spread.field:.3g}, outline {spread.outline:.3g} m")
+    return Check(case, f"[perturbation] spread at {target:g} measured",
+                 "quantities without a spread", 0.0, float(missing), note)
+
+
+def force_at(rung, reduction: float) -> float:
+    """A Rung's force at `reduction` (N)."""
+    from . import uncertainty as unc
+
+    return unc.at(rung.run.history, "force", reduction)
+
+
+def rung_differences(report: CaseReport, entries, case, target: float, h0: float, spread,
+                     reference) -> list[str]:
+    """The FEM's ladder rungs against each other at `target`, with the remesh-path spread as
+    the last row in the same units (force relative to the own run's)."""
+    from . import uncertainty as unc
+    from .reference import shipped_for
+
+    runs = [(e, r) for e, r in runs_of(entries, case)
+            if e["study"] in ("ladder", "default", "coarse")]
+    fem = [r for _, r in runs if r.completed and r.solver == "fem"]
+    if not fem:
+        return []
+    shipped, _ = shipped_for(case, min(fem, key=lambda r: r.spacing))
+    rows = unc.fem_differences(unc.ladder_rungs(runs, shipped)["fem"], target, h0)
+    own = force_at(reference, target) if reference is not None else math.nan
+    s = spread.scalars
+    rows.append(dict(rungs="remesh path, coarse rung (spread)",
+                     coarse_spacing=reference.spacing if reference else math.nan,
+                     fine_spacing=reference.spacing if reference else math.nan,
+                     force_rel=s.get("force", math.nan) / abs(own),
+                     width_change_over_h0=s.get("width_change", math.nan) / h0,
+                     height_change_over_h0=s.get("height_change", math.nan) / h0,
+                     bulge_max_over_h0=spread.bulge(h0), eqps_max=s.get("eqps_max", math.nan),
+                     eqps_rel_l2=spread.field, outline_hausdorff_m=spread.outline))
+    report.tables["fem_differences"] = table = pd.DataFrame(rows)
+    return [f"<h3>FEM against FEM at reduction {target:g}</h3><p>Each FEM rung against the "
+            "next finer one (coarser - finer; force relative to the finer rung's, lengths over "
+            "h0, eqps field rel_l2 against the finer rung, outline Hausdorff in m), and the "
+            "remesh-path spread at the coarse rung in the same units (scalars max - min, "
+            "distances the largest pairwise).</p>" + table_html(table)]
+
+
 def uncertainty_section(report: CaseReport, entries, case) -> None:
     """The reference's own uncertainty (verification/uncertainty.py): per compared quantity
     SPH - FEM beside each solver's band (uncertainty.csv, coarse_uncertainty.csv), and each
@@ -973,6 +1141,12 @@ def uncertainty_section(report: CaseReport, entries, case) -> None:
              "(gci3, Fs 1.25; two rungs: gci2, Fs 3, assumed order 1), else the spread of the "
              "rungs; field and outline distances get the distance between the two finest rungs "
              "(spread). Each band is that of the compared rung's value.</p>"]
+    if report.perturbation is not None:
+        parts.append(f"<p>At reduction {report.perturbation.reduction:g} the FEM's band also "
+                     "holds its remesh-path spread, measured at the coarse rung (method "
+                     f"<code>...{unc.PERTURBED}</code>; see FEM remesh-path perturbation): the "
+                     "band of a scalar plus its max - min over the perturbed runs, of a "
+                     "distance plus their largest pairwise distance.</p>")
     for study in ("default", "coarse"):
         pair = pair_of(entries, case, study)
         if not pair or not all(r.completed for r in pair):
@@ -985,10 +1159,11 @@ def uncertainty_section(report: CaseReport, entries, case) -> None:
         measured = ({} if fields is None or "hausdorff_spacings" not in fields else {
             r: (e, d) for r, e, d in zip(fields["reduction"], fields["eqps_rel_l2"],
                                          fields["hausdorff_spacings"], strict=True)})
-        rows = (unc.scalar_rows(rungs, ladders, h0, snaps, start)
-                + unc.distance_rows(rungs, ladders, snaps, measured)
+        rows = (unc.scalar_rows(rungs, ladders, h0, snaps, start, report.perturbation)
+                + unc.distance_rows(rungs, ladders, snaps, measured, report.perturbation)
                 + [unc.force_curve_row(rungs, ladders, start)])
-        unc.attach(report.checks, f"[{study}]", rows, rungs, ladders, h0, start)
+        unc.attach(report.checks, f"[{study}]", rows, rungs, ladders, h0, start,
+                   report.perturbation)
         table = pd.DataFrame(rows, columns=unc.COLUMNS)
         report.tables[f"{prefix}uncertainty"] = table
         parts.append(f"<h3>{study} rung</h3>" + table_html(table))

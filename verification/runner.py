@@ -195,7 +195,7 @@ class RunSpec:
     solver: str
     sets: tuple = ()
     label: str = "default"
-    study: str = "default"  # "default" | "coarse" | "ladder" | "stability"
+    study: str = "default"  # "default" | "coarse" | "ladder" | "stability" | "perturbation"
     meta: tuple = field(default=(), compare=False)
 
     def key(self, environment: RunEnvironment | None = None) -> str:

@@ -251,6 +251,10 @@ SECTIONS: list[Section] = [
             Key("ladder", "floats", [2.0, 1.5, 1.0, 0.75], "",
                 "resolution ladder: spacing and mesh size times each factor"),
             Key("stability", "bool", False, "", "run the stability matrix on this case"),
+            Key("fem_perturbation", "bool", False, "",
+                "run the FEM at the coarse rung with fem.remesh_min_jacobian_ratio 0.05 either "
+                "side of the case's own (`verify`, full set): the spread of the three widens "
+                "the FEM's band at the final reduction (for a case whose FEM remeshes)"),
             Key("quick", "bool", True, "",
                 "part of the reduced set of `verify --quick` (`make verify QUICK=1`)"),
             Key("full", "bool", True, "",

@@ -1,5 +1,6 @@
 """Which runs `verify` makes for a case: the default pair, the coarse rung, the resolution
-ladder and the stability matrix. Each is a RunSpec: a case plus `--set` overrides."""
+ladder, the stability matrix and the FEM's remesh-path perturbation. Each is a RunSpec: a
+case plus `--set` overrides."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from dataclasses import dataclass
 
 from .case import Case, load_case
 from .runner import RunSpec
+from .schema import CaseError
 
 SOLVERS = ("sph", "fem")
 
@@ -51,6 +53,44 @@ def ladder_specs(name: str, sets=()) -> list[RunSpec]:
             specs.append(RunSpec(name, s, tuple(sets) + reference_sets(case, s) + extra, label,
                                  study, (("scale", f),)))
     return specs
+
+
+# The remesh trigger the perturbation study moves, and by how much either side of the case's
+# own value: which remeshes the FEM takes must not decide the answer.
+PERTURBED_KEY = "remesh_min_jacobian_ratio"
+PERTURBATION_STEP = 0.05
+
+
+def perturbation_values(case: Case) -> tuple[float, float, float]:
+    """The trigger's values the study runs at: the case's own and PERTURBATION_STEP either side,
+    each within what the FEM accepts (at least fem.min_jacobian_ratio, at most 1)."""
+    fem = case.resolved["fem"]
+    own = float(fem[PERTURBED_KEY])
+    values = (round(own - PERTURBATION_STEP, 9), own, round(own + PERTURBATION_STEP, 9))
+    low, high = float(fem["min_jacobian_ratio"]), 1.0
+    if values[0] < low or values[-1] > high:
+        raise CaseError(case.source, f"fem.{PERTURBED_KEY}", f"with [compare] "
+                        f"fem_perturbation, {own:g} +- {PERTURBATION_STEP:g} must lie in "
+                        f"[{low:g}, {high:g}] (fem.min_jacobian_ratio to 1)", own)
+    return values
+
+
+def perturbation_specs(name: str, sets=()) -> list[RunSpec]:
+    """The FEM at the coarse rung with the remesh trigger at each perturbation value; the run
+    at the case's own value resolves to the coarse rung's FEM run and shares its folder."""
+    case = load_case(name, list(sets))
+    f = case.resolved["compare"]["coarse_factor"]
+    base = tuple(sets) + reference_sets(case, "fem") + resolution_sets(case, "fem", f)
+    return [RunSpec(name, "fem", base + (f"fem.{PERTURBED_KEY}={v!r}",), f"perturb_jac{v:g}",
+                    "perturbation", (("scale", f), (PERTURBED_KEY, v)))
+            for v in perturbation_values(case)]
+
+
+def unperturbed_sets(sets) -> list:
+    """A perturbation run's overrides without the trigger perturbation_specs appended last
+    (the case the study perturbs)."""
+    sets = list(sets)
+    return sets[:-1] if sets and sets[-1].startswith(f"fem.{PERTURBED_KEY}=") else sets
 
 
 @dataclass(frozen=True)
@@ -123,8 +163,9 @@ def stability_specs(name: str, sets=()) -> list[RunSpec]:
 
 def specs_for(name: str, quick: bool, sets=(), named: bool = False) -> list[RunSpec]:
     """The runs of one case: the coarse rung only when `quick` (nothing for a case whose
-    `[compare] quick` is false, unless the user `named` it), else coarse rung, ladder and the
-    stability matrix (nothing for a case whose `[compare] full` is false, unless named)."""
+    `[compare] quick` is false, unless the user `named` it), else coarse rung, ladder, the
+    stability matrix and the remesh perturbation where the case asks for them (nothing for a
+    case whose `[compare] full` is false, unless named)."""
     case = load_case(name, list(sets))
     if not (named or case.resolved["compare"]["quick" if quick else "full"]):
         return []
@@ -133,4 +174,6 @@ def specs_for(name: str, quick: bool, sets=(), named: bool = False) -> list[RunS
     specs = coarse_specs(name, sets) + ladder_specs(name, sets)
     if case.resolved["compare"]["stability"]:
         specs += stability_specs(name, sets)
+    if case.resolved["compare"]["fem_perturbation"]:
+        specs += perturbation_specs(name, sets)
     return specs

@@ -30,6 +30,11 @@ What gets which band, and why:
   1 / (r^p - 1), which is about one for the first-order convergence plasticity with contact
   allows.
 
+- Where the FEM remeshes, which remeshes it takes is a threshold's choice, not a convergence
+  property: runs with the remesh trigger perturbed (Perturbation) give a spread at the final
+  reduction (max - min of a scalar, the largest pairwise distance of a field or outline),
+  added to the ladder's band there (method "...+perturbation").
+
 Every band is absolute, in the quantity's own units. The band of a coarser rung's value
 (the comparison's FEM rung when a finer reference exists) is its distance from the finest rung
 plus the finest rung's band: the triangle inequality on the interval that holds the converged
@@ -310,6 +315,76 @@ def ladder_distance(rungs: list[Rung], of: Rung, reduction: float) -> tuple[floa
     return own[0] + finest[0], own[1] + finest[1]
 
 
+# --------------------------------------------------------------------------- remesh path
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    """What the remesh path alone changes: FEM runs at one resolution that differ only in the
+    remesh trigger, at one reduction. Scalars (scalars()' names) get max - min over the runs in
+    their own units; the eqps field and the outline the largest distance between two of the
+    runs (rel_l2 each way; Hausdorff in m), as the ladder's distance bands are measured."""
+
+    reduction: float
+    scalars: dict  # name -> spread (nan where a run lacks the quantity)
+    field: float
+    outline: float
+    runs: int
+
+    def at(self, reduction: float) -> bool:
+        return abs(reduction - self.reduction) <= SNAPSHOT_MATCH
+
+    def bulge(self, h0: float) -> float:
+        """The largest spread of the bulge check's components (widths, heights, markers), / h0."""
+        parts = [v for k, v in self.scalars.items()
+                 if k in ("width_change", "height_change") or k.startswith("marker")]
+        return max(parts) / h0 if parts and all(map(math.isfinite, parts)) else math.nan
+
+
+def perturbation_spread(rungs: list[Rung], reduction: float) -> Perturbation:
+    """The spread of `rungs` (two or more runs) at `reduction`; nan throughout with fewer."""
+    if len(rungs) < 2:
+        return Perturbation(reduction, {}, math.nan, math.nan, len(rungs))
+    values = [scalars(g, [reduction], -math.inf) for g in rungs]
+    spread = {}
+    for key in sorted(set().union(*values)):
+        got = [v.get(key, math.nan) for v in values]
+        spread[key[0]] = (max(got) - min(got) if all(map(math.isfinite, got)) else math.nan)
+    pairs = [distances(a, b, reduction) for a in rungs for b in rungs if a is not b]
+    worst = [max(d[k] for d in pairs) if all(math.isfinite(d[k]) for d in pairs) else math.nan
+             for k in (0, 1)]
+    return Perturbation(reduction, spread, worst[0], worst[1], len(rungs))
+
+
+def widened(band: float, extra: float) -> tuple[float, bool]:
+    """A band plus the remesh-path spread where there is one (and whether it was added)."""
+    return (band + extra, True) if math.isfinite(extra) else (band, False)
+
+
+def fem_differences(rungs: list[Rung], reduction: float, h0: float) -> list[dict]:
+    """Each FEM rung against the next finer one at `reduction`: force relative to the finer
+    rung's, width and height changes and the largest bulge component over h0, eqps max, and
+    the eqps field's rel_l2 and the outlines' Hausdorff distance (m)."""
+    rungs = sorted(rungs, key=lambda g: g.spacing)
+    rows = []
+    for fine, coarse in zip(rungs, rungs[1:], strict=False):
+        a, b = (scalars(g, [reduction], -math.inf) for g in (coarse, fine))
+        diff = {k[0]: a[k] - b[k] for k in set(a) & set(b)}
+        bulge = [abs(v) for k, v in diff.items()
+                 if k in ("width_change", "height_change") or k.startswith("marker")]
+        field, outline = distances(coarse, fine, reduction)
+        force = b.get(("force", reduction), math.nan)
+        rows.append(dict(rungs=f"{coarse.label} - {fine.label}", coarse_spacing=coarse.spacing,
+                         fine_spacing=fine.spacing,
+                         force_rel=diff.get("force", math.nan) / abs(force),
+                         width_change_over_h0=diff.get("width_change", math.nan) / h0,
+                         height_change_over_h0=diff.get("height_change", math.nan) / h0,
+                         bulge_max_over_h0=max(bulge) / h0 if bulge else math.nan,
+                         eqps_max=diff.get("eqps_max", math.nan), eqps_rel_l2=field,
+                         outline_hausdorff_m=outline))
+    return rows
+
+
 # --------------------------------------------------------------------------- the table
 
 
@@ -318,6 +393,7 @@ COLUMNS = ["metric", "snapshot", "sph_minus_fem", "fem_uncertainty", "sph_uncert
 FIELD_METRIC = "eqps field rel_l2"
 OUTLINE_METRIC = "outline hausdorff / spacing"
 FORCE_CURVE_METRIC = "force curve rel_l2"
+PERTURBED = "+perturbation"  # the method's suffix where the remesh-path spread is in the band
 
 
 def metric_name(key: str) -> str:
@@ -337,9 +413,10 @@ def order_of(e: Estimate) -> float:
 
 
 def scalar_rows(pair: tuple[Rung, Rung], ladders: dict, h0: float, reductions,
-                start: float) -> list[dict]:
+                start: float, perturbation: Perturbation | None = None) -> list[dict]:
     """One row per scalar and snapshot: SPH - FEM of the pair and each side's band, scaled to
-    the metric's unit (force relative to the FEM's, lengths over h0)."""
+    the metric's unit (force relative to the FEM's, lengths over h0); at the `perturbation`'s
+    reduction the FEM's band also holds its remesh-path spread (method "...+perturbation")."""
     values = {s: {g.spacing: scalars(g, reductions, start) for g in ladders[s]} for s in ladders}
     own = {r.solver: scalars(r, reductions, start) for r in pair}
     rows = []
@@ -352,20 +429,26 @@ def scalar_rows(pair: tuple[Rung, Rung], ladders: dict, h0: float, reductions,
                                                   else 1.0)
         if not (math.isfinite(scale) and scale > 0):
             continue
+        extra = (perturbation.scalars.get(name, math.nan)
+                 if perturbation is not None and perturbation.at(r) else math.nan)
+        band, added = widened(est["fem"].band_at(fem), extra)
         rows.append(dict(metric=metric_name(name), snapshot=r,
                          sph_minus_fem=(own["sph"][key] - fem) / scale,
-                         fem_uncertainty=est["fem"].band_at(fem) / scale,
+                         fem_uncertainty=band / scale,
                          sph_uncertainty=est["sph"].band_at(own["sph"][key]) / scale,
                          sampling_floor=math.nan, observed_order_fem=order_of(est["fem"]),
-                         observed_order_sph=order_of(est["sph"]), method=est["fem"].method))
+                         observed_order_sph=order_of(est["sph"]),
+                         method=est["fem"].method + PERTURBED * added))
     return rows
 
 
 def distance_rows(pair: tuple[Rung, Rung], ladders: dict, reductions,
-                  measured: dict | None = None) -> list[dict]:
+                  measured: dict | None = None,
+                  perturbation: Perturbation | None = None) -> list[dict]:
     """One eqps-field row and one outline row per snapshot: the pair's distance and each side's
     distance band. `measured`: reduction -> (rel_l2, hausdorff / spacing) the comparison
-    already computed, used as they are so that the table and the checks agree."""
+    already computed, used as they are so that the table and the checks agree. At the
+    `perturbation`'s reduction the FEM's band also holds its remesh-path spread."""
     sph, fem = pair
     rows = []
     for r in reductions:
@@ -374,13 +457,17 @@ def distance_rows(pair: tuple[Rung, Rung], ladders: dict, reductions,
             d = distances(sph, fem, r)
             got = (d[0], d[1] / sph.spacing)
         band = {s: ladder_distance(ladders[s], pair[i], r) for i, s in enumerate(("sph", "fem"))}
+        spread = ((perturbation.field, perturbation.outline)
+                  if perturbation is not None and perturbation.at(r) else (math.nan, math.nan))
         for k, metric, scale in ((0, FIELD_METRIC, 1.0), (1, OUTLINE_METRIC, sph.spacing)):
             fem_band = distance_estimate(band["fem"][k] / scale)
+            value, added = widened(fem_band.band, spread[k] / scale)
             rows.append(dict(metric=metric, snapshot=r, sph_minus_fem=got[k],
-                             fem_uncertainty=fem_band.band,
+                             fem_uncertainty=value,
                              sph_uncertainty=band["sph"][k] / scale,
                              sampling_floor=math.nan, observed_order_fem=math.nan,
-                             observed_order_sph=math.nan, method=fem_band.method))
+                             observed_order_sph=math.nan,
+                             method=fem_band.method + PERTURBED * added))
     return rows
 
 
@@ -421,24 +508,40 @@ def scalar_band(ladder: list[Rung], key: str, reduction: float, value: float) ->
     return estimate(got, [g.spacing for g in ladder]).band_at(value)
 
 
-def force_check_band(pair: tuple[Rung, Rung], ladder: list[Rung], start: float) -> float:
+def perturbed_reductions(reductions, perturbation: Perturbation | None) -> list[float]:
+    """The reductions a max-norm band is sampled at: every fourth compared one, and the
+    perturbation's where it lies within the compared range (its spread is known there only)."""
+    out = [float(r) for r in reductions[::4]]
+    if perturbation is not None and len(reductions) and (
+            reductions[0] - 1e-9 <= perturbation.reduction <= reductions[-1] + 1e-9):
+        out = [r for r in out if not perturbation.at(r)] + [perturbation.reduction]
+    return out
+
+
+def force_check_band(pair: tuple[Rung, Rung], ladder: list[Rung], start: float,
+                     perturbation: Perturbation | None = None) -> float:
     """The FEM's band, relative to its force, largest over the compared reductions: a max-norm
-    difference is bounded by the reference's largest error, wherever that lies."""
+    difference is bounded by the reference's largest error, wherever that lies (with the
+    remesh-path spread at the perturbation's reduction)."""
     from . import metrics
 
     sph, fem = pair
     d = metrics.curve_difference(sph.run.history, fem.run.history, "force", start=start,
                                  relative=True)
     bands = []
-    for r in d["reduction"][::4]:
-        value = at(fem.run.history, "force", float(r))
-        bands.append(scalar_band(ladder, "force", float(r), value) / abs(value))
+    for r in perturbed_reductions(d["reduction"], perturbation):
+        value = at(fem.run.history, "force", r)
+        extra = perturbation.scalars.get("force", math.nan) if (
+            perturbation is not None and perturbation.at(r)) else math.nan
+        band = widened(scalar_band(ladder, "force", r, value), extra)[0]
+        bands.append(band / abs(value))
     return float(np.nanmax(bands)) if bands and np.isfinite(bands).any() else math.nan
 
 
-def bulge_check_band(pair: tuple[Rung, Rung], ladder: list[Rung], h0: float) -> float:
+def bulge_check_band(pair: tuple[Rung, Rung], ladder: list[Rung], h0: float,
+                     perturbation: Perturbation | None = None) -> float:
     """The FEM's band, over h0, largest over the bulge check's components and reductions (as
-    for the force: the check is a max norm)."""
+    for the force: the check is a max norm; the remesh-path spread as there)."""
     from . import metrics
 
     sph, fem = pair
@@ -448,17 +551,19 @@ def bulge_check_band(pair: tuple[Rung, Rung], ladder: list[Rung], h0: float) -> 
         return math.nan
     bands = []
     for key, part in parts.items():
-        for r in part["reduction"][::4]:
-            r = float(r)
+        for r in perturbed_reductions(part["reduction"], perturbation):
             value = scalars(fem, [r], math.inf, fields=False).get((key, r), math.nan)
-            bands.append(scalar_band(ladder, key, r, value) / h0)
+            extra = perturbation.scalars.get(key, math.nan) if (
+                perturbation is not None and perturbation.at(r)) else math.nan
+            bands.append(widened(scalar_band(ladder, key, r, value), extra)[0] / h0)
     return float(np.nanmax(bands)) if bands and np.isfinite(bands).any() else math.nan
 
 
 def attach(checks, tag: str, rows: list[dict], pair, ladders: dict, h0: float,
-           start: float) -> None:
+           start: float, perturbation: Perturbation | None = None) -> None:
     """Give each SPH-vs-FEM check of one study (`tag`, e.g. "[default]") the FEM's band in the
-    check's own units, and copy the check's sampling floor into its table row."""
+    check's own units (the rows' and the max-norm bands hold the `perturbation`'s spread at
+    its reduction), and copy the check's sampling floor into its table row."""
     fields = [row for row in rows if row["metric"] == FIELD_METRIC]
     outlines = [row for row in rows if row["metric"] == OUTLINE_METRIC]
     for c in checks:
@@ -466,9 +571,9 @@ def attach(checks, tag: str, rows: list[dict], pair, ladders: dict, h0: float,
             continue
         row = None
         if "force SPH vs FEM" in c.name and c.norm == "max_abs relative":
-            c.reference_band = force_check_band(pair, ladders["fem"], start)
+            c.reference_band = force_check_band(pair, ladders["fem"], start, perturbation)
         elif "bulge" in c.name:
-            c.reference_band = bulge_check_band(pair, ladders["fem"], h0)
+            c.reference_band = bulge_check_band(pair, ladders["fem"], h0, perturbation)
         elif "eqps field" in c.name and fields:
             row = max(fields, key=lambda x: x["sph_minus_fem"]
                       if math.isfinite(x["sph_minus_fem"]) else -math.inf)
