@@ -1144,7 +1144,7 @@ def uncertainty_section(report: CaseReport, entries, case) -> None:
     if report.perturbation is not None:
         parts.append(f"<p>At reduction {report.perturbation.reduction:g} the FEM's band also "
                      "holds its remesh-path spread, measured at the coarse rung (method "
-                     f"<code>...{unc.PERTURBED}</code>; see FEM remesh-path perturbation): the "
+                     f"<code>...{unc.PERTURBED}</code>; see FEM-to-FEM differences): the "
                      "band of a scalar plus its max - min over the perturbed runs, of a "
                      "distance plus their largest pairwise distance.</p>")
     for study in ("default", "coarse"):
