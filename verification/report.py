@@ -1074,9 +1074,10 @@ def spread_check(case: str, spread, target: float, h0: float, reference) -> Chec
     missing = sum(not math.isfinite(v) for v in got)
     force = spread.scalars.get("force", math.nan)
     own = (force_at(reference, target) if reference is not None else math.nan)
-    note = (f"over {spread.runs} runs: force {force / abs(own):.3g} of the own run's, bulge "
-            f"{spread.bulge(h0):.3g} h0, eqps max {spread.scalars.get('eqps_max', math.nan):.3g}, "
-            f"eqps field rel_l2 {spread.field:.3g}, outline {spread.outline:.3g} m")
+    note = (f"at the coarse rung, over {spread.runs} runs: force {force / abs(own):.3g} of "
+            f"the own run's, bulge {spread.bulge(h0):.3g} h0, eqps max "
+            f"{spread.scalars.get('eqps_max', math.nan):.3g}, eqps field rel_l2 "
+            f"{spread.field:.3g}, outline {spread.outline:.3g} m")
     return Check(case, f"[perturbation] spread at {target:g} measured",
                  "quantities without a spread", 0.0, float(missing), note)
 
