@@ -373,3 +373,34 @@ def test_marker_fit_floor_zero_for_linear_motion_and_the_fit_error_for_quadratic
                    zip(weights, markers, strict=True))
     got = floors.marker_floor(sph, fem, h0)[0]["marker_floor_max_abs_h0"]
     assert expected > 1e-6 and got == pytest.approx(expected / h0, rel=1e-9)
+
+
+def test_force_floor_is_the_window_mean_of_an_exact_curve():
+    """The force check's floor on exact data: a linear force curve written as SPH writes its
+    rows (means over windows centred on each row) reads zero beyond the first window; a
+    quadratic F = r^2 on rows dr apart reads the window mean's dr^2/12 plus the row
+    interpolation's dr^2/4 at the first mid-row point past the start, relative to F there
+    (max_abs relative, to 2 % of itself: the check samples 200 common reductions)."""
+    import pandas as pd
+
+    from verification import floors
+
+    fem_r = np.linspace(0.0, 0.5, 2001)
+    rows = np.linspace(0.0, 0.5, 51)
+    dr = rows[1] - rows[0]
+    linear = pd.DataFrame(dict(reduction=fem_r, force=3.0 + 7.0 * fem_r))
+    sph = pd.DataFrame(dict(reduction=rows))
+    assert floors.force_floor(sph, linear, start=0.05) < 1e-12
+    quadratic = pd.DataFrame(dict(reduction=fem_r, force=fem_r**2))
+    start = 0.2
+    mid = rows[rows > start][0] - 0.5 * dr
+    mid = mid if mid >= start else mid + dr
+    expected = (dr**2 / 3.0) / mid**2
+    got = floors.force_floor(sph, quadratic, start=start)
+    assert got == pytest.approx(expected, rel=2e-2)
+    # interior windows: the mean of r^2 over [r - dr/2, r + dr/2], plus the FEM rows' own
+    # piecewise-linear excess (their spacing squared / 6)
+    means = floors.window_means(rows, quadratic)
+    excess = (fem_r[1] - fem_r[0]) ** 2 / 6.0
+    error = means[1:-1] - (rows[1:-1] ** 2 + dr**2 / 12.0 + excess)
+    assert np.abs(error).max() < 1e-3 * excess

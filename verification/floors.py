@@ -18,6 +18,7 @@ import math
 
 import meshio
 import numpy as np
+import pandas as pd
 
 from . import metrics
 
@@ -152,3 +153,42 @@ def marker_floor(sph_run, fem_run, h0: float) -> list[dict]:
             row[f"marker{k}_uy_fit_minus_exact_h0"] = float(uy)
         rows.append(row)
     return rows
+
+
+def window_means(rows: np.ndarray, ref: pd.DataFrame, column: str = "force") -> np.ndarray:
+    """A reference curve (piecewise linear through its rows) as an SPH run writes its force
+    at reductions `rows`: the mean over each row's window, from the mid reduction before the
+    row to the one after (the first from the row itself), the last row's half window carried
+    to the row along the line from the row before (sph.runner: final_forces). The dies move
+    at constant speed, so the travel-weighted mean is the mean over reduction."""
+    r = np.asarray(rows, float)
+    mids = 0.5 * (r[1:] + r[:-1])
+    lo = np.concatenate([r[:1], mids])
+    hi = np.concatenate([mids, r[-1:]])
+    grid = np.union1d(np.asarray(ref["reduction"], float), np.concatenate([lo, hi]))
+    values = np.interp(grid, ref["reduction"], ref[column])
+    integral = np.concatenate([[0.0], np.cumsum(0.5 * (values[1:] + values[:-1])
+                                                 * np.diff(grid))])
+
+    def mean(a, b):
+        return (np.interp(b, grid, integral) - np.interp(a, grid, integral)) / (b - a)
+
+    width = hi - lo
+    out = np.where(width > 0, mean(lo, np.where(width > 0, hi, lo + 1.0)),
+                   np.interp(r, ref["reduction"], ref[column]))
+    if len(r) > 1 and width[-1] > 0:
+        centre = 0.5 * (lo[-1] + hi[-1])
+        out[-1] = out[-1] + (out[-1] - out[-2]) * (r[-1] - centre) / (centre - r[-2])
+    return out
+
+
+def force_floor(sph_history: pd.DataFrame, fem_history: pd.DataFrame, start: float) -> float:
+    """The force check's value (max_abs relative, beyond `start`) when SPH is exact: the FEM
+    force written as SPH writes its rows (window_means at the SPH row reductions), compared
+    back through the check's own path (metrics.curve_difference)."""
+    rows = np.asarray(sph_history["reduction"], float)
+    if len(rows) < 2:
+        return math.nan
+    exact = pd.DataFrame(dict(reduction=rows, force=window_means(rows, fem_history)))
+    return metrics.curve_difference(exact, fem_history, "force", start=start,
+                                    relative=True)["max_abs"]

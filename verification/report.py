@@ -16,7 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from . import metrics  # noqa: E402
+from . import floors, metrics  # noqa: E402
 from .rundir import run_state  # noqa: E402
 from .runner import code_version  # noqa: E402
 
@@ -511,7 +511,9 @@ def compare_pair(report: CaseReport, pair, study: str, out: Path) -> None:
                                "max_abs relative", tol("force_tolerance"), force["max_abs"],
                                f"rel_l2 {norms['sampled_rel_l2']:.3g}; impulse-averaged SPH "
                                f"force: max_abs {norms['impulse_max_abs']:.3g}, rel_l2 "
-                               f"{norms['impulse_rel_l2']:.3g}"))
+                               f"{norms['impulse_rel_l2']:.3g}",
+                               sampling_floor=floors.force_floor(sph.history, fem.history,
+                                                                 start)))
     if compare["exact"] == "homogeneous_compression":
         for run in pair:
             err = exact_force_error(run, start)
