@@ -318,6 +318,11 @@ def ladder_distance(rungs: list[Rung], of: Rung, reduction: float) -> tuple[floa
 # --------------------------------------------------------------------------- remesh path
 
 
+def is_bulge_part(key: str) -> bool:
+    """A scalar the bulge check reads: the width and height changes and the markers."""
+    return key in ("width_change", "height_change") or key.startswith("marker")
+
+
 @dataclass(frozen=True)
 class Perturbation:
     """What the remesh path alone changes: FEM runs at one resolution that differ only in the
@@ -336,8 +341,7 @@ class Perturbation:
 
     def bulge(self, h0: float) -> float:
         """The largest spread of the bulge check's components (widths, heights, markers), / h0."""
-        parts = [v for k, v in self.scalars.items()
-                 if k in ("width_change", "height_change") or k.startswith("marker")]
+        parts = [v for k, v in self.scalars.items() if is_bulge_part(k)]
         return max(parts) / h0 if parts and all(map(math.isfinite, parts)) else math.nan
 
 
@@ -371,7 +375,7 @@ def fem_differences(rungs: list[Rung], reduction: float, h0: float) -> list[dict
         a, b = (scalars(g, [reduction], -math.inf) for g in (coarse, fine))
         diff = {k[0]: a[k] - b[k] for k in set(a) & set(b)}
         bulge = [abs(v) for k, v in diff.items()
-                 if k in ("width_change", "height_change") or k.startswith("marker")]
+                 if is_bulge_part(k)]
         field, outline = distances(coarse, fine, reduction)
         force = b.get(("force", reduction), math.nan)
         rows.append(dict(rungs=f"{coarse.label} - {fine.label}", coarse_spacing=coarse.spacing,
