@@ -276,14 +276,15 @@ def momentum(body, nb, im, mat, h, kind, alpha, beta, reconstruct, want_art, use
              hourglass):
     """Pass 2: momentum equation, Monaghan viscosity and artificial stress.
 
-    dv_i/dt = (1/rho_i) sum_j m_j (T_i + T_j) . grad_i W_ij                       (a_phys)
+    dv_i/dt = (1/rho_i) sum_j V_j (S_i + S_j) . grad_i W_ij                       (a_phys)
             + sum_j m_j (R_ij f_ij^n - Pi_ij I) . grad_i W_ij                      (a_num)
 
-    T_i = sigma_i B_i / rho_i. This is the force that does exactly the work
-    -sum_i V_i sigma_i : L_i of the pass-1 velocity gradient L_i = sum_j V_j (v_j - v_i) (x)
-    B_i grad_i W_ij (Bonet & Lok 1999), so energy is conserved with or without the
-    correction; it is symmetric in i, j, so momentum is conserved. With B = I it is the
-    symmetric form sum_j m_j (sigma_i + sigma_j) / (rho_i rho_j) . grad_i W_ij.
+    S_i = sigma_i B_i = rho_i T_i, V_j = m_j / rho_j. The pair force V_i V_j (S_i + S_j) .
+    grad_i W_ij does exactly the work -sum_i V_i sigma_i : L_i of the pass-1 velocity gradient
+    L_i = sum_j V_j (v_j - v_i) (x) B_i grad_i W_ij (Bonet & Lok 1999), so energy is conserved
+    with or without the correction, and it is antisymmetric in i, j, so momentum is conserved
+    to round-off whatever the densities (a factor m_j S_i / rho_i^2 in place of V_j S_i /
+    rho_i leaves a force sigma grad(rho) / rho on each particle).
     Pi_ij = (-alpha c mu + beta mu^2) / rho_bar for mu < 0,
     mu = h u_ij . x_ij / (r^2 + 0.01 h^2), u_ij = v_i - v_j (minus (L_i + L_j)/2 . x_ij when
     `reconstruct`, so a linear velocity field is not damped).
@@ -370,8 +371,9 @@ def momentum(body, nb, im, mat, h, kind, alpha, beta, reconstruct, want_art, use
                     wx = g * dx0
                     wy = g * dx1
                     mj = m[j]
-                    ax += mj * ((tixx + T[j, 0]) * wx + (tixy + T[j, 1]) * wy)
-                    ay += mj * ((tiyx + T[j, 2]) * wx + (tiyy + T[j, 3]) * wy)
+                    rij = rho[i] / rho[j]  # V_j S_i = m_j (rho_i / rho_j) T_i
+                    ax += mj * ((rij * tixx + T[j, 0]) * wx + (rij * tixy + T[j, 1]) * wy)
+                    ay += mj * ((rij * tiyx + T[j, 2]) * wx + (rij * tiyy + T[j, 3]) * wy)
                     u0 = v[i, 0] - v[j, 0]
                     u1 = v[i, 1] - v[j, 1]
                     if reconstruct:
@@ -434,8 +436,9 @@ def momentum(body, nb, im, mat, h, kind, alpha, beta, reconstruct, want_art, use
             s10 = a10 * q00 + a11 * q01
             s11 = a10 * q01 + a11 * q11
             c0 = m[i] * gw[j] * m[j] * ri
-            fg[gdie[j], i, 0] += c0 * ((tixx + s00) * wx + (tixy + s01) * wy)
-            fg[gdie[j], i, 1] += c0 * ((tiyx + s10) * wx + (tiyy + s11) * wy)
+            rij = rho[i] / rho[j]
+            fg[gdie[j], i, 0] += c0 * ((rij * tixx + s00) * wx + (rij * tixy + s01) * wy)
+            fg[gdie[j], i, 1] += c0 * ((rij * tiyx + s10) * wx + (rij * tiyy + s11) * wy)
         a_phys[i, 0] = ax * ri
         a_phys[i, 1] = ay * ri
         a_num[i, 0] = nx

@@ -46,14 +46,22 @@ def test_forging_coarse_to_70_percent(tmp_path):
     """Forging between the filleted boss/recess dies at twice the default spacing (2.28 mm,
     above the 2 mm fillet radius) to the full 70 % without a particle entering a die (the run
     would stop); |energy error| < 2 % after the ramp (energy fed in at the recess corners
-    is what breaks it); the slow test runs the default spacing."""
+    is what breaks it); the slow test runs the default spacing. The billet is quasi-static
+    (kinetic / internal energy well under 1 %), so the upper and lower dies' normal forces
+    balance: their difference over their mean, rms over the rows from 10 % reduction on, is
+    under 1 % (a spurious body force, such as the sigma grad(rho) / rho of a momentum
+    equation that is not antisymmetric in the pair, shows as a sustained imbalance)."""
     case, problem = problem_of("die_forging", ["sph.spacing=2.28e-3"])
     extras, h = run_problem(case, problem, tmp_path)
     late = h[h.time > problem["sph"]["ramp_time"]]
     assert h.reduction.iloc[-1] == pytest.approx(0.7, abs=1e-9)
     assert np.abs(late.energy_error).max() < 0.02
     assert extras["max_penetration"] < 0.05 * problem["sph"]["spacing"]
-    assert h.force.iloc[-1] > h.force[np.isclose(h.reduction, 0.2)].iloc[0]
+    rows = h[h.reduction >= 0.1]
+    upper, lower = rows.force_normal_upper, rows.force_normal_lower
+    imbalance = (upper - lower) / (0.5 * (upper + lower))
+    assert rows.kinetic_ratio.max() < 0.01
+    assert np.sqrt(np.mean(imbalance ** 2)) < 0.01, imbalance.to_numpy()
 
 
 def single_particle_geometry(y, vx=0.0):

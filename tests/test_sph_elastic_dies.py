@@ -201,11 +201,11 @@ def test_elastic_die_conserves_momentum_but_for_the_drive():
     die's force on the workpiece, images included (relative 1e-12 of its largest component);
     the forces between the bodies (f_c of all particles, the drive on the die's back rows
     included) sum to the drive's and the rigid die's force (1e-12 of the sum of |f_c|); and
-    the change of the total momentum of the workpiece and the die body is the impulse
-    (dt_{n-1} + dt_n)/2 of those forces and of the bodies' own pair forces (1e-12 of the
-    impulse of the sum of |m a| + |f_c|, plus 1e-14 of the sum of |m v|: round-off). The pair
-    forces are left out of the balance: the momentum pass's 1/rho_i factor makes them sum
-    to zero only to about the density variation times their size."""
+    the bodies' own pair forces (stress, viscosity, artificial stress) sum to zero (1e-12 of
+    the sum of their sizes |m a|, whatever the densities); and the change of the total
+    momentum of the workpiece and the die body is the impulse (dt_{n-1} + dt_n)/2 of the
+    drive and the rigid die alone (1e-12 of the impulse of the sum of |m a| + |f_c|, plus
+    1e-14 of the sum of |m v|: round-off)."""
     problem = load_case("block_sliding", ["contact.friction=0.3", "dies.upper.model=elastic",
                                           *STEEL, "dies.upper.material=steel"]).problem()
     sph.check(problem)
@@ -228,8 +228,9 @@ def test_elastic_die_conserves_momentum_but_for_the_drive():
         assert np.abs(fc - die.drive_force - external).max() <= 1e-12 * fc_size, (
             fc, die.drive_force, external)
         pair = sum((b.m[:, None] * (b.a_phys + b.a_num)).sum(axis=0) for b in sim.bodies)
-        change = total_momentum(sim) - p0 - dt_kick * (pair + die.drive_force + external)
         scale = sum(float(np.abs(b.m[:, None] * (b.a_phys + b.a_num)).sum()) for b in sim.bodies)
+        assert np.abs(pair).max() <= 1e-12 * scale, (pair, scale)
+        change = total_momentum(sim) - p0 - dt_kick * (die.drive_force + external)
         size = sum(float(np.abs(b.m[:, None] * b.v).sum()) for b in sim.bodies)
         bound = 1e-12 * dt_kick * (scale + fc_size) + 1e-14 * size
         worst = max(worst, float(np.abs(change).max()) / max(bound, 1e-300))
