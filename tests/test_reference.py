@@ -131,3 +131,24 @@ def test_generate_runs_the_fine_rung_and_packages_it(tmp_path):
     assert shipped.history["reduction"].max() == pytest.approx(0.5, abs=1e-9)
     assert shipped.snapshot(0.5)[1].point_data["eqps"].max() > 0
     assert not Path(summary["packaged_from"]).exists()
+
+
+@pytest.mark.parametrize("case", sorted(p.name for p in reference.REFERENCE_DIR.iterdir()
+                                        if (p / "summary.json").exists()))
+def test_each_shipped_reference_reached_its_target_and_kept_its_remeshes_clean(case):
+    """A shipped reference is a completed FEM run of its case that reached the case's target
+    reduction (1e-9) with every snapshot on disk; where it remeshed, its recorded largest
+    force change across a remesh (at the same die positions) is within 1 % and its largest
+    change of int eqps dV within 0.5 % (relative, the remesh log's max-norm)."""
+    from verification.case import load_case
+
+    shipped = reference.ReferenceRun(reference.REFERENCE_DIR / case)
+    summary = shipped.summary
+    assert summary["status"] == "completed" and summary["solver"] == "fem"
+    target = load_case(case).resolved["loading"]["reduction"]
+    assert shipped.history["reduction"].max() == pytest.approx(target, abs=1e-9)
+    for snap in summary["snapshots"]:
+        assert (shipped.directory / snap["file"]).exists(), snap
+    if summary.get("remeshes", 0) > 0:
+        assert summary["remesh_force_jump_max"] <= 0.01
+        assert summary["remesh_eqps_integral_change_max"] <= 0.005
