@@ -53,10 +53,36 @@ def one_d_answer(sim):
     return sim.stroke(sim.t) / compliance
 
 
+def test_rigid_dies_block_matches_1d():
+    """The same elastic block between rigid frictionless dies (no steel body): the die force
+    within 0.5 % of E' stroke / H * width and the mid-height pressure within 0.5 % of
+    E' stroke / H (relative, final row; E' = E / (1 - nu^2); the margin is the loading's own
+    dynamics, kinetic / internal energy under 1e-4). It pins the block, its mirror images and
+    the force row down, so what the elastic-die test below leaves is the steel body's."""
+    ov = ["dies.upper.velocity=[0.0, -0.05]", "dies.lower.velocity=[0.0, 0.05]",
+          "loading.reduction=0.002", "loading.snapshots=[0.002]", "sph.spacing=1e-3",
+          "sph.ramp_time=1e-4", "sph.output_interval=2e-4"]
+    problem = load_case("homogeneous_compression", ov).problem()
+    problem["workpiece"]["material"].update(yield_stress=None, plastic=False, hardening="none")
+    runner = Runner(problem)
+    runner.run()
+    sim = runner.sim
+    w = sim.workpiece
+    sigma = w.mat.E / (1.0 - w.mat.nu ** 2) * sim.stroke(sim.t) / 0.02
+    assert abs(runner.rows[-1]["force"] / (sigma * 0.02) - 1.0) < 0.005
+    mid = np.abs(w.x[:, 1]) < 0.5 * sim.spacing
+    assert abs(-float(w.stress[mid, 1].mean()) / sigma - 1.0) < 0.005
+
+
 def test_blocks_contact_force_and_pressure_match_1d(blocks):
     """Die force (sum of contact forces on the steel block, history's `force`) within 3 % of
     sigma_1D * width (relative, final row); interface pressure (mean -sigma_yy of the
-    workpiece's row touching the die) within 3 % of sigma_1D (relative)."""
+    workpiece's row touching the die) within 3 % of sigma_1D (relative). The steel body is
+    what keeps this at 3 %: its rows within about 2h of its contact face and of its driven
+    back row have a truncated kernel that no image completes, and they strain less than
+    sigma / E' (hourglass control removes their row-to-row zig-zag, not the stiffening), so
+    the body is stiffer than its 1D compliance; with rigid dies the block alone meets 0.5 %
+    (the test above)."""
     problem, runner, extras = blocks
     sim = runner.sim
     sigma = one_d_answer(sim)
