@@ -14,14 +14,16 @@ STEEL = ["materials.steel.youngs_modulus=206e9", "materials.steel.poisson_ratio=
          "materials.steel.density=7800.0"]
 
 
-def blocks_problem(spacing):
+def blocks_problem(spacing, steel_die=True):
     """An elastic aluminium block (20 x 20 mm) on a rigid frictionless die, pressed by an
-    elastic steel block (20 x 10 mm, the upper die's body) driven through its back row, to a
-    stroke of 40 um at 0.1 m/s closing speed (quasi-static: kinetic / internal < 1e-4), a
-    history row every 0.02 % (ten: a row's force is the die's impulse over a window around
-    it, so a single row would average the whole loading)."""
-    ov = ["dies.upper.model=elastic", *STEEL, "dies.upper.material=steel",
-          "dies.upper.thickness=0.01", "dies.upper.profile=[[-0.01, 0.01], [0.01, 0.01]]",
+    elastic steel block (20 x 10 mm, the upper die's body) driven through its back row (or,
+    without `steel_die`, by the case's rigid upper die), to a stroke of 40 um at 0.1 m/s
+    closing speed (quasi-static: kinetic / internal < 1e-4), a history row every 0.02 % (ten:
+    a row's force is the die's impulse over a window around it, so a single row would
+    average the whole loading)."""
+    steel = ["dies.upper.model=elastic", *STEEL, "dies.upper.material=steel",
+             "dies.upper.thickness=0.01", "dies.upper.profile=[[-0.01, 0.01], [0.01, 0.01]]"]
+    ov = [*(steel if steel_die else []),
           "dies.upper.velocity=[0.0, -0.05]", "dies.lower.velocity=[0.0, 0.05]",
           "loading.reduction=0.002", "loading.snapshots=[0.002]", f"sph.spacing={spacing}",
           "sph.ramp_time=1e-4", "sph.output_interval=2e-4"]
@@ -59,12 +61,7 @@ def test_rigid_dies_block_matches_1d():
     E' stroke / H (relative, final row; E' = E / (1 - nu^2); the margin is the loading's own
     dynamics, kinetic / internal energy under 1e-4). It pins the block, its mirror images and
     the force row down, so what the elastic-die test below leaves is the steel body's."""
-    ov = ["dies.upper.velocity=[0.0, -0.05]", "dies.lower.velocity=[0.0, 0.05]",
-          "loading.reduction=0.002", "loading.snapshots=[0.002]", "sph.spacing=1e-3",
-          "sph.ramp_time=1e-4", "sph.output_interval=2e-4"]
-    problem = load_case("homogeneous_compression", ov).problem()
-    problem["workpiece"]["material"].update(yield_stress=None, plastic=False, hardening="none")
-    runner = Runner(problem)
+    runner = Runner(blocks_problem(1e-3, steel_die=False))
     runner.run()
     sim = runner.sim
     w = sim.workpiece
