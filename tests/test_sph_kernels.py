@@ -28,24 +28,46 @@ DEFAULTS = {p["name"]: p["default"] for p in PARAMETERS}
 RATIO = DEFAULTS["smoothing_ratio"]  # 1.5: the h every shipped case runs with
 LAM_MIN = DEFAULTS["correction_min_eigenvalue"]
 
-# (kernel, h/dx, tolerance of sum V W - 1, of the first moment + I), max-norm over the interior
-# particles of a square lattice, uncorrected. The issue asks for 1e-3 in every moment; the
-# cubic spline meets that only at h = 2 dx (measured: 4.2e-5 and 9.0e-4). At the default
-# h = 1.5 dx its lattice error is 3.44e-3 in sum V W and 6.72e-3 in the first moment (at the
-# issue's 1.3 dx: 5.3e-5 and 1.05e-2; at 1.7 dx: 1.7e-3 and 7.8e-3 — not monotone in h,
-# the B-spline's lattice sums oscillate with h/dx). So at the default ratio the uncorrected
-# moments are asserted at what the kernel truly gives there (the measured value, rounded up
-# by under 5 %), and the 1e-3 of the issue is met with `kernel_correction` on (default; next
-# test). sum V grad W = 0 holds to round-off inside at every h (lattice symmetry). Wendland
-# C2 has a zeroth-moment error of 1.2e-3 even at 2 dx (a known property of the Wendland
-# kernels).
-MOMENT_CASES = [("cubic_spline", 2.0, 1e-3, 1e-3), ("cubic_spline", RATIO, 3.5e-3, 7e-3),
-                ("cubic_spline", 1.3, 1e-4, 1.1e-2), ("wendland_c2", 2.0, 1.3e-3, 1e-3)]
+def textbook_kernel(r, h, kind):
+    """W and dW/dr of the 2D cubic spline (Monaghan & Lattanzio, 10 / (7 pi h^2)) and
+    Wendland C2 (7 / (4 pi h^2) (1 - q/2)^4 (2q + 1)), support 2h, written out here apart
+    from sph.kernels so the lattice sums below are an independent expectation."""
+    q = np.asarray(r, float) / h
+    if kind == "cubic_spline":
+        s = 10.0 / (7.0 * np.pi * h * h)
+        w = np.where(q < 1, 1 - 1.5 * q**2 + 0.75 * q**3, np.where(q < 2, 0.25 * (2 - q)**3, 0))
+        dw = np.where(q < 1, -3 * q + 2.25 * q**2, np.where(q < 2, -0.75 * (2 - q)**2, 0))
+        return s * w, s * dw / h
+    s = 7.0 / (4.0 * np.pi * h * h)
+    t = np.clip(1 - 0.5 * q, 0, None)
+    return s * t**4 * (2 * q + 1), s * (-5.0 * q * t**3) / h
 
 
-@pytest.mark.parametrize("kind,ratio,tol0,tol1", MOMENT_CASES)
-def test_lattice_moments_inside(kind, ratio, tol0, tol1):
-    """Inside: sum V W = 1, sum V grad W = 0 (1e-12 h^-1), sum V x_ij (x) grad W = -I."""
+def lattice_sums(kind, ratio, dx=DX):
+    """Exact sums over the infinite square lattice of spacing dx, about a lattice point:
+    sum V W (the point itself included) and sum V d (x) d W'(r)/r (= sum V x_ij (x) grad W)."""
+    n = int(np.ceil(2 * ratio)) + 1
+    i, j = np.meshgrid(np.arange(-n, n + 1), np.arange(-n, n + 1))
+    d = np.column_stack([i.ravel(), j.ravel()]) * dx
+    r = np.hypot(*d.T)
+    w, dw = textbook_kernel(r, ratio * dx, kind)
+    g = np.divide(dw, r, out=np.zeros_like(r), where=r > 0)
+    vol = dx * dx
+    first = vol * np.einsum("n,ni,nj->ij", g, d, d)
+    return vol * w.sum(), first.ravel()
+
+
+# (kernel, h/dx): the shipped ratio, the issue's 1.3 and 2 dx, and Wendland C2 at 2 dx
+MOMENT_CASES = [("cubic_spline", 2.0), ("cubic_spline", RATIO), ("cubic_spline", 1.3),
+                ("wendland_c2", 2.0)]
+
+
+@pytest.mark.parametrize("kind,ratio", MOMENT_CASES)
+def test_lattice_moments_inside(kind, ratio):
+    """Inside a square lattice (uncorrected): sum V W and sum V x_ij (x) grad W equal the
+    exact infinite-lattice sums of the textbook kernel (`lattice_sums`), max-norm 1e-12
+    (round-off), and sum V grad W = 0 (1e-12 h^-1, lattice symmetry). How far those exact
+    sums are from 1 and -I is the kernel's own property (next test), not a tolerance here."""
     x, poly = block()
     h = ratio * DX
     code = kernels.KERNEL_CODES[kind]
@@ -54,13 +76,33 @@ def test_lattice_moments_inside(kind, ratio, tol0, tol1):
     zeroth, grad0, first = passes.kernel_moments(x, vol, nbr, count, h, code, False, LAM_MIN)
     inner = interior(x, poly, 2 * h + 1e-12)
     assert inner.sum() > 50
-    assert np.max(np.abs(zeroth[inner] - 1.0)) < tol0
+    exact_zeroth, exact_first = lattice_sums(kind, ratio)
+    assert np.max(np.abs(zeroth[inner] - exact_zeroth)) < 1e-12
     assert np.max(np.abs(grad0[inner])) * h < 1e-12
+    assert np.max(np.abs(first[inner] - exact_first)) < 1e-12
     minus_identity = np.array([-1.0, 0.0, 0.0, -1.0])
-    assert np.max(np.abs(first[inner] - minus_identity)) < tol1
     # and the truncated kernel at the free surface really is off (so the correction matters)
     edge = ~interior(x, poly, 0.6 * DX)
     assert np.max(np.abs(first[edge] - minus_identity)) > 0.1
+
+
+def test_cubic_spline_lattice_error_meets_a_thousandth_at_2h_only():
+    """The exact infinite-lattice sums (`lattice_sums`): the cubic spline meets 1e-3 in both
+    moments (|sum V W - 1| and the first moment's max-norm distance from -I) at h = 2 dx, and
+    not at the shipped h = 1.5 dx nor at 1.3 dx, where the first moment is off by more (so
+    the shipped runs renormalise the gradient, `kernel_correction`, whose result the next
+    test bounds at 1e-3); Wendland C2 at 2 dx meets it in the first moment only."""
+    minus_identity = np.array([-1.0, 0.0, 0.0, -1.0])
+
+    def errors(kind, ratio):
+        zeroth, first = lattice_sums(kind, ratio)
+        return abs(zeroth - 1.0), np.abs(first - minus_identity).max()
+
+    assert max(errors("cubic_spline", 2.0)) < 1e-3
+    for ratio in (RATIO, 1.3):
+        assert errors("cubic_spline", ratio)[1] > 1e-3
+    zeroth, first = errors("wendland_c2", 2.0)
+    assert first < 1e-3 < zeroth
 
 
 @pytest.mark.parametrize("jitter", [0.0, 0.1])
