@@ -328,7 +328,7 @@ def build(root: Path, reports: Path, allow_stale: bool = False,
         write_case_html(report, out, runs)
         all_checks += report.checks
         case_reports.append(report)
-    write_summary_html(case_reports, reports)
+    write_summary_html(case_reports, reports, entries)
     return all_checks
 
 
@@ -1354,15 +1354,20 @@ def environment_html(runs) -> str:
             f"<p>Threads per run: {html.escape(counted)}.</p></footer>")
 
 
-def write_summary_html(reports_list, reports: Path) -> None:
+def write_summary_html(reports_list, reports: Path, entries=()) -> None:
+    """reports/index.html (every check, the sweep's run time), summary.csv, run_times.csv."""
     from .rundir import atomic_write
+    from .runner import usable_cores
+    from .runtimes import run_time_html, run_time_table
 
+    times = run_time_table(entries)
     checks = [c for r in reports_list for c in r.checks]
     failed = [c for c in checks if not c.passed]
     links = " ".join(f'<a href="{report_folder(r.name)}/index.html">{r.name}</a>'
                      for r in reports_list)
     body = (f"<h1>SPH / FEM verification</h1><p>{len(checks) - len(failed)} of {len(checks)} "
             f"checks pass. Cases: {links}</p>{checks_html(checks)}"
+            + run_time_html(times, usable_cores())
             + environment_html([run for r in reports_list for run in r.environment]))
     atomic_write(reports / "index.html",
                  f"<!doctype html><meta charset=utf-8>{STYLE}<title>verification</title>{body}")
@@ -1370,3 +1375,4 @@ def write_summary_html(reports_list, reports: Path) -> None:
         [dict(case=c.case, check=c.name, norm=c.norm, tolerance=c.tolerance,
               measured=c.measured, passed=c.passed, note=c.note) for c in checks]
     ).to_csv(index=False))
+    atomic_write(reports / "run_times.csv", times.to_csv(index=False))
