@@ -354,3 +354,20 @@ def test_an_energy_judged_stability_check_measures_the_energy_error():
     ok = report.stability_check("disk", refused, "sph",
                                 dict(status="refused", reason="above the bound"), float("nan"))
     assert ok.passed and ok.measured == 0.0
+
+
+@pytest.mark.parametrize("shape, factor", [("die_forging", 1.0), ("die_forging", 2.0),
+                                           ("disk_compression", 1.0)])
+def test_initial_area_error_is_the_bodys_material_against_the_exact_outline(tmp_path, shape,
+                                                                            factor):
+    """The ladder's initial_area_error reads the first history row's area against the exact
+    area of the outline in the resolved case: an area scaled by (1 + e) reads e (1e-12)."""
+    case = load_case(shape)
+    spacing = case.resolved["sph"]["spacing"] * factor
+    case = load_case(shape, [f"sph.spacing={spacing!r}"])
+    (tmp_path / "resolved_case.toml").write_text(case.resolved_toml())
+    exact = case.problem()["workpiece"]["area"]
+    for e in (0.0, 0.0533, -0.0072):
+        pd.DataFrame({"reduction": [0.0, 0.1], "area": [exact * (1 + e), exact]}).to_csv(
+            tmp_path / "history.csv", index=False)
+        assert report.initial_area_error(tmp_path) == pytest.approx(e, abs=1e-12)

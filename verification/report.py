@@ -885,12 +885,25 @@ def ladder_reference(fem_rungs, start: float, n: int = 200) -> dict:
     return out
 
 
+def initial_area_error(directory: Path) -> float:
+    """The body's area at t = 0 (its history's first row) against the exact area of the
+    outline in its resolved case, relative: the material a rung starts with, apart from the
+    method (an SPH lattice that does not tile the outline starts with more or less)."""
+    from .case import load_case_text
+
+    directory = Path(directory)
+    exact = load_case_text(directory / "resolved_case.toml").outline.exact_area
+    area = pd.read_csv(directory / "history.csv", usecols=["area"])["area"].iloc[0]
+    return float(area / exact - 1.0)
+
+
 def ladder_row(rung, ref: dict, compare: dict, start: float) -> dict:
     run = rung.run
     row = dict(solver=run.solver, rung=rung.label, resolution=run.spacing,
                size=run.summary.get("n_particles") or run.summary.get("n_nodes"),
                wall_time_s=run.summary.get("wall_time_s"),
-               compile_s=run.summary.get("compile_s"))
+               compile_s=run.summary.get("compile_s"),
+               initial_area_error=initial_area_error(run.directory))
     for column in ("force", "width"):
         r = ref["reduction"]
         ok = r <= run.history["reduction"].max() + 1e-12
@@ -938,7 +951,10 @@ def ladder_section(report: CaseReport, entries, case, out: Path) -> None:
             f"are against {html.escape(ref['label'])} (relative uncertainty "
             f"{ref['force_band']:.3g} on the force). {html.escape(note)} Run times are "
             "<code>wall_time_s</code>, compiling kernels excluded (the shipped reference's, "
-            "measured once elsewhere, is listed but not compared). Observed order of "
+            "measured once elsewhere, is listed but not compared). "
+            "<code>initial_area_error</code>: the body's area at the start against the "
+            "outline's exact area; a rung whose particles do not tile the outline starts with "
+            "more or less material, and its errors carry that. Observed order of "
             f"convergence (errors above the band): SPH {orders['sph']:.2f}, "
             f"FEM {orders['fem']:.2f}. {html.escape(verdict)}</p>")
     if left_out:
