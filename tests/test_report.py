@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 from test_metrics import lattice, p2_rectangle
 
-from verification import report
+from verification import metrics, report
 from verification.case import load_case
 from verification.exact import homogeneous_compression
 from verification.rundir import HISTORY_COLUMNS, RunWriter
@@ -370,4 +370,5 @@ def test_initial_area_error_is_the_bodys_material_against_the_exact_outline(tmp_
     for e in (0.0, 0.0533, -0.0072):
         pd.DataFrame({"reduction": [0.0, 0.1], "area": [exact * (1 + e), exact]}).to_csv(
             tmp_path / "history.csv", index=False)
-        assert report.initial_area_error(tmp_path) == pytest.approx(e, abs=1e-12)
+        run = metrics.Run(tmp_path)  # a new one each time: Run caches its history
+        assert report.initial_area_error(run) == pytest.approx(e, abs=1e-12)

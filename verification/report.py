@@ -885,16 +885,14 @@ def ladder_reference(fem_rungs, start: float, n: int = 200) -> dict:
     return out
 
 
-def initial_area_error(directory: Path) -> float:
+def initial_area_error(run: metrics.Run) -> float:
     """The body's area at t = 0 (its history's first row) against the exact area of the
     outline in its resolved case, relative: the material a rung starts with, apart from the
     method (an SPH lattice that does not tile the outline starts with more or less)."""
     from .case import load_case_text
 
-    directory = Path(directory)
-    exact = load_case_text(directory / "resolved_case.toml").outline.exact_area
-    area = pd.read_csv(directory / "history.csv", usecols=["area"])["area"].iloc[0]
-    return float(area / exact - 1.0)
+    exact = load_case_text(run.directory / "resolved_case.toml").outline.exact_area
+    return float(run.history["area"].iloc[0] / exact - 1.0)
 
 
 def ladder_row(rung, ref: dict, compare: dict, start: float) -> dict:
@@ -903,7 +901,7 @@ def ladder_row(rung, ref: dict, compare: dict, start: float) -> dict:
                size=run.summary.get("n_particles") or run.summary.get("n_nodes"),
                wall_time_s=run.summary.get("wall_time_s"),
                compile_s=run.summary.get("compile_s"),
-               initial_area_error=initial_area_error(run.directory))
+               initial_area_error=initial_area_error(run))
     for column in ("force", "width"):
         r = ref["reduction"]
         ok = r <= run.history["reduction"].max() + 1e-12
