@@ -23,10 +23,13 @@ the interface work is the die work minus the work done on the particles and the 
 share of the stress power, so it holds the penalty springs' energy, their damping and the
 friction dissipation):
 
-    f_n = max(0, k (d_i - g) - c v_n),  c = 2 zeta sqrt(k m_i)
-    f_t: elastic stick spring of stiffness k_t, capped at mu (f_n + images' normal load),
-         opposing the velocity relative to the die; a stick state per particle and die,
-         on every particle that carries normal load (the images spread it over 2h).
+    f_n = max(0, k_i (d_i - g) - c v_n),  c = 2 zeta sqrt(k_i m_i),  k_i = k m_i / m_cell
+    f_t: elastic stick spring of stiffness k_t m_i / m_cell, capped at mu (f_n + images'
+         normal load), opposing the velocity relative to the die; a stick state per particle
+         and die, on every particle that carries normal load (the images spread it over 2h).
+
+Springs per unit mass (m_cell: a full lattice cell's mass) give a particle whose cell the
+outline clips the contact frequency of a full one, so it does not lower the time step.
 
 A particle whose centre has crossed the surface (g < 0) is reported as inside the die.
 """
@@ -460,7 +463,8 @@ def penalty_contact(body, prox, vx, vy, law, dt, ft, fg):
     vx, vy : float
         Die velocity, m/s.
     law : records.ContactLaw
-        Penalty stiffness, damping, Coulomb coefficient, stick stiffness, friction on/off.
+        Penalty stiffness, damping, Coulomb coefficient, stick stiffness, friction on/off;
+        each particle's springs are scaled by m_i / m_cell.
     dt : float
         Time step (stick-spring increment).
     ft : (N, 2) float array, in/out
@@ -491,6 +495,7 @@ def penalty_contact(body, prox, vx, vy, law, dt, ft, fg):
     mu = law.mu
     kt = law.kt
     friction = law.friction
+    m_cell = law.m_cell
     n = v.shape[0]
     fx_tot = 0.0
     fy_tot = 0.0
@@ -505,6 +510,8 @@ def penalty_contact(body, prox, vx, vy, law, dt, ft, fg):
                 ft[i, 0] = 0.0
                 ft[i, 1] = 0.0
             continue
+        si = m[i] / m_cell
+        ki = k * si
         g = gap[i]
         nxv = nrm[i, 0]
         nyv = nrm[i, 1]
@@ -519,7 +526,7 @@ def penalty_contact(body, prox, vx, vy, law, dt, ft, fg):
                 bad_gap = g
             if deff[i] - g > pen:
                 pen = deff[i] - g
-            fn = k * (deff[i] - g) - 2.0 * zeta * math.sqrt(k * m[i]) * vn
+            fn = ki * (deff[i] - g) - 2.0 * zeta * math.sqrt(ki * m[i]) * vn
             if fn < 0.0:
                 fn = 0.0
             ncon += 1
@@ -532,7 +539,7 @@ def penalty_contact(body, prox, vx, vy, law, dt, ft, fg):
                 ft[i, 1] = 0.0
             else:
                 tx, ty, stuck = coulomb_return(ft[i, 0], ft[i, 1], rvx, rvy, vn, nxv, nyv,
-                                               kt, dt, mu * load)
+                                               kt * si, dt, mu * load)
                 if stuck and touching:
                     nstick += 1
                 ft[i, 0] = tx
@@ -568,9 +575,10 @@ def body_contact(work, die, surf, prox, partner, law, dt, ft, fg):
 
     Each workpiece particle i meets its partner, the nearest surface particle j of the die
     body; the die surface there is the plane through x_j - d_j n_j. Normal force
-    f_n = max(0, k (d_i - g) - 2 zeta sqrt(k m_i) v_n) with v_n the normal velocity relative to
-    j; Coulomb stick spring relative to j, capped at mu (f_n + images' normal load) as for a
-    rigid die (the images carry most of the load); f on i, -f on j. Every image force on a
+    f_n = max(0, k_ij (d_i - g) - 2 zeta sqrt(k_ij m_i) v_n) with v_n the normal velocity
+    relative to j and k_ij = k min(m_i / m_cell, m_j / m_cell_die); Coulomb stick spring
+    (k_t scaled alike) relative to j, capped at mu (f_n + images' normal load) as for a rigid
+    die (the images carry most of the load); f on i, -f on j. Every image force on a
     workpiece particle (fg) is the die's reaction too and goes, reversed, to the particle's
     partner (to the nearest surface particle where it has none), so the two bodies' momentum
     changes only by the drive.
@@ -619,6 +627,9 @@ def body_contact(work, die, surf, prox, partner, law, dt, ft, fg):
     mu = law.mu
     kt = law.kt
     friction = law.friction
+    m_cell = law.m_cell
+    m_cell_die = law.m_cell_die
+    ms = die.m
     n = xw.shape[0]
     fx_tot = 0.0
     fy_tot = 0.0
@@ -644,6 +655,8 @@ def body_contact(work, die, surf, prox, partner, law, dt, ft, fg):
                 ft[i, 1] = 0.0
             continue
         j = partner[i]
+        si = min(mw[i] / m_cell, ms[j] / m_cell_die)
+        ki = k * si
         g = gap[i]
         nxv = nrm[i, 0]
         nyv = nrm[i, 1]
@@ -659,7 +672,7 @@ def body_contact(work, die, surf, prox, partner, law, dt, ft, fg):
                 bad_gap = g
             if di - g > pen:
                 pen = di - g
-            fn = k * (di - g) - 2.0 * zeta * math.sqrt(k * mw[i]) * vn
+            fn = ki * (di - g) - 2.0 * zeta * math.sqrt(ki * mw[i]) * vn
             if fn < 0.0:
                 fn = 0.0
             ncon += 1
@@ -672,7 +685,7 @@ def body_contact(work, die, surf, prox, partner, law, dt, ft, fg):
                 ft[i, 1] = 0.0
             else:
                 tx, ty, stuck = coulomb_return(ft[i, 0], ft[i, 1], rvx, rvy, vn, nxv, nyv,
-                                               kt, dt, mu * load)
+                                               kt * si, dt, mu * load)
                 if stuck and touching:
                     nstick += 1
                 ft[i, 0] = tx

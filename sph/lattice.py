@@ -1,7 +1,10 @@
 """The particle lattice of docs/contracts.md: reproducible counts for a given spacing.
 
 Along each axis m = ceil(extent / dx - 1e-9) nodes centred on the body's bounding box, at
-box_center + (k - (m - 1) / 2) dx; a node is kept when strictly inside the polygon.
+box_center + (k - (m - 1) / 2) dx; a node is kept when strictly inside the polygon. Each
+particle's volume is its dx-square cell clipped to the outline, plus the clipped cells of
+nodes left outside (each to its nearest particle): the volumes sum to the outline's area, so
+the body holds the case's material at any spacing.
 """
 
 from __future__ import annotations
@@ -9,6 +12,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import shapely
+from scipy.spatial import cKDTree
 
 from .contact import polyline_distance
 
@@ -41,6 +46,49 @@ def lattice(polygon: np.ndarray, spacing: float) -> np.ndarray:
     -------
     (N, 2) float array
     """
+    nodes, keep = _nodes(polygon, spacing)
+    return nodes[keep]
+
+
+def lattice_volumes(polygon: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """The lattice of `lattice` and each particle's volume (m^2 per m of thickness).
+
+    A particle gets the area of its cell inside the outline; a cell whose node lies outside
+    (or on the outline) gives its inside area to the nearest particle (split equally where
+    several are equally near). The cells tile a box
+    that covers the outline, so the volumes sum to its area to round-off.
+
+    Returns
+    -------
+    points : (N, 2) float array
+    volumes : (N,) float array
+    """
+    polygon = np.asarray(polygon, dtype=float)
+    nodes, keep = _nodes(polygon, spacing)
+    half = 0.5 * spacing
+    cells = shapely.box(nodes[:, 0] - half, nodes[:, 1] - half,
+                        nodes[:, 0] + half, nodes[:, 1] + half)
+    outline = shapely.Polygon(polygon)
+    shapely.prepare(outline)
+    area = np.full(len(nodes), spacing * spacing)
+    cut = ~shapely.contains(outline, cells)
+    area[cut] = shapely.area(shapely.intersection(cells[cut], outline))
+    points = nodes[keep]
+    volumes = area[keep]
+    lost = ~keep & (area > 0.0)
+    if lost.any() and len(points):
+        # split among equally near particles, so a symmetric outline gets symmetric volumes
+        k = min(8, len(points))
+        dist, near = cKDTree(points).query(nodes[lost], k=k)
+        dist, near = dist.reshape(-1, k), near.reshape(-1, k)
+        tied = dist <= dist[:, :1] * (1.0 + 1e-9) + 1e-12 * spacing
+        share = area[lost][:, None] * tied / tied.sum(axis=1, keepdims=True)
+        np.add.at(volumes, near[tied], share[tied])
+    return points, volumes
+
+
+def _nodes(polygon: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """All nodes of the body's lattice box and which of them lie strictly inside."""
     polygon = np.asarray(polygon, dtype=float)
     lo, hi = polygon.min(axis=0), polygon.max(axis=0)
     center = 0.5 * (lo + hi)
@@ -55,7 +103,7 @@ def lattice(polygon: np.ndarray, spacing: float) -> np.ndarray:
     on_edge = polyline_distance(nodes[keep], closed) <= 1e-9 * spacing
     idx = np.flatnonzero(keep)
     keep[idx[on_edge]] = False
-    return nodes[keep]
+    return nodes, keep
 
 
 def outline_distance(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:

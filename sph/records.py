@@ -396,6 +396,10 @@ class ContactLaw(NamedTuple):
         Tangential stick stiffness.
     friction : bool
         False: frictionless (no tangential state).
+    m_cell, m_cell_die : float
+        A full lattice cell's mass in the workpiece and in the die body (inf: rigid die).
+        A pair's springs are k and kt times the smaller of m_i / m_cell and m_j / m_cell_die,
+        so a particle whose cell the outline clips keeps a full one's contact frequency.
     """
 
     k: float
@@ -403,3 +407,5 @@ class ContactLaw(NamedTuple):
     mu: float
     kt: float
     friction: bool
+    m_cell: float
+    m_cell_die: float

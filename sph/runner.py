@@ -146,8 +146,9 @@ class Runner:
         return dict(
             eqps=b.eqps.copy(), stress_xx=s[:, 0].copy(), stress_yy=s[:, 1].copy(),
             stress_xy=s[:, 2].copy(), stress_zz=s[:, 3].copy(), displacement=b.x - b.X0,
-            velocity=b.v.copy(), density=b.rho.copy(), pressure=-(s[:, 0] + s[:, 1] + s[:, 3]) / 3,
-            stress_mises=von_mises(s), contact_distance=self.sim.dcon.copy(),
+            velocity=b.v.copy(), density=b.rho.copy(), volume=b.m / b.rho,
+            pressure=-(s[:, 0] + s[:, 1] + s[:, 3]) / 3, stress_mises=von_mises(s),
+            contact_distance=self.sim.dcon.copy(),
         )
 
     def fill_forces(self, row: dict, forces) -> None:

@@ -156,8 +156,8 @@ class ElasticDie:
         self.V = np.asarray(d["velocity"], dtype=float)
         self.ramp = ramp
         poly = np.asarray(d["body"], dtype=float)
-        pts = elastic_die_particles(d, spacing)
-        self.body = Body(d["name"], pts, Material(d["material"]), spacing, h, skin)
+        pts, volumes = lattice.lattice_volumes(np.asarray(d["body"], dtype=float), spacing)
+        self.body = Body(d["name"], pts, Material(d["material"]), spacing, h, skin, volumes)
         surface = np.asarray(d["surface"], dtype=float)
         dist = contact.polyline_distance(pts, surface)
         thickness = float(d["thickness"])
@@ -202,7 +202,7 @@ class Body:
     """One particle body: state arrays, its neighbour table and per-entry pass factors."""
 
     def __init__(self, name: str, positions: np.ndarray, mat: Material, spacing: float,
-                 h: float, skin: float):
+                 h: float, skin: float, volumes: np.ndarray):
         n = len(positions)
         self.name = name
         self.mat = mat
@@ -213,7 +213,10 @@ class Body:
         self.x = self.X0.copy()
         self.v = np.zeros((n, 2))
         self.rho = np.full(n, mat.rho0)
-        self.m = np.full(n, mat.rho0 * spacing * spacing)
+        self.m = mat.rho0 * np.asarray(volumes, dtype=float)
+        # a full cell's mass: the contact laws scale their springs by m / m_cell so that a
+        # clipped outline particle keeps a full one's contact frequency (and the time step)
+        self.m_cell = mat.rho0 * spacing * spacing
         self.stress = np.zeros((n, 4))
         self.eqps = np.zeros(n)
         self.F = np.tile(np.array([1.0, 0.0, 0.0, 1.0]), (n, 1))
@@ -469,10 +472,13 @@ class DieGeometryStep(Step):
                 b.gvd[on] = b.v[on] + share * (d.body.v[self.partner[e][on]] - b.v[on])
 
 
-def contact_law(sim, mu: float) -> records.ContactLaw:
-    """The penalty law of a contact step: the run's stiffnesses and damping, this mu."""
+def contact_law(sim, mu: float, die_body=None) -> records.ContactLaw:
+    """The penalty law of a contact step: the run's stiffnesses and damping, this mu, and the
+    full-cell masses its springs are scaled by (the die body's: inf for a rigid die)."""
     return records.ContactLaw(k=sim.k_contact, zeta=sim.params["contact_damping"], mu=mu,
-                              kt=sim.k_tangent, friction=mu > 0.0)
+                              kt=sim.k_tangent, friction=mu > 0.0,
+                              m_cell=sim.workpiece.m_cell,
+                              m_cell_die=math.inf if die_body is None else die_body.m_cell)
 
 
 class FrictionStateMixin:
@@ -535,7 +541,7 @@ class BodyContactStep(FrictionStateMixin, Step):
         self.mu = float(friction)
         self.friction = self.mu > 0.0
         self.name = "body_contact_friction" if self.friction else "body_contact"
-        self.law = contact_law(sim, self.mu)
+        self.laws = [contact_law(sim, self.mu, d.body) for d in sim.elastic_dies]
         n = len(sim.workpiece.x)
         self.ft = {d.name: np.zeros((n, 2)) for d in sim.elastic_dies}
         self.no_ghost = np.zeros((n, 2))
@@ -548,7 +554,7 @@ class BodyContactStep(FrictionStateMixin, Step):
             b = d.body
             fx, fy, ncon, nstick, pen, bad, gap = contact.body_contact(
                 w.particles, b.particles, d.surface, g.proximity[nr + e], g.partner[e],
-                self.law, max(sim.dt_prev, sim.dt_estimate), self.ft[d.name],
+                self.laws[e], max(sim.dt_prev, sim.dt_estimate), self.ft[d.name],
                 w.fg[nr + e] if sim.use_ghosts else self.no_ghost)
             d.force[:] = (fx, fy)
             d.n_contact, d.n_stick = ncon, nstick
@@ -653,9 +659,9 @@ class Simulation:
                                                      self.kernel)[0][0])
         wp = problem["workpiece"]
         mat = Material(wp["material"])
-        pts = lattice.lattice(np.asarray(wp["boundary"]), self.spacing)
+        pts, volumes = lattice.lattice_volumes(np.asarray(wp["boundary"]), self.spacing)
         self.workpiece = Body("workpiece", pts, mat, self.spacing, self.h,
-                              p["neighbour_skin"] * self.spacing)
+                              p["neighbour_skin"] * self.spacing, volumes)
         skin = p["neighbour_skin"] * self.spacing
         self.elastic_dies = [ElasticDie(d, Ramp(p["ramp_time"]), self.spacing, self.h, skin)
                              for d in problem["dies"] if d["model"] == "elastic"]
@@ -664,7 +670,9 @@ class Simulation:
 
         numba.set_num_threads(choose_threads(sum(len(b.x) for b in self.bodies)))
         self.c_max = max(b.mat.c for b in self.bodies)
-        self.m_min = min(float(b.m.min()) for b in self.bodies)
+        # the contact springs scale with each particle's mass (`contact_law`): the lightest
+        # full cell sets the contact oscillation's time step
+        self.m_min = min(b.m_cell for b in self.bodies)
         self.M_max = max(b.mat.M for b in self.bodies)
         self.k_contact = p["contact_stiffness"] * self.M_max
         self.k_tangent = p["friction_stiffness"] * self.k_contact

@@ -213,6 +213,17 @@ def test_the_cache_key_follows_package_versions(tmp_path, monkeypatch):
         seen.add(other)
 
 
+def test_a_solver_only_package_keys_that_solver_alone(tmp_path, monkeypatch):
+    """shapely (the SPH lattice's cell clipping) is in the SPH runs' key and not in the FEM's:
+    another shapely reruns the SPH and keeps the FEM runs."""
+    sph = RunSpec("homogeneous_compression", "sph", (), "coarse", "coarse")
+    fem = RunSpec("homogeneous_compression", "fem", (), "coarse", "coarse")
+    base = environment_with(monkeypatch)
+    other = environment_with(monkeypatch, shapely="0.0.1")
+    assert sph.directory(tmp_path, other) != sph.directory(tmp_path, base)
+    assert fem.directory(tmp_path, other) == fem.directory(tmp_path, base)
+
+
 def test_the_cache_key_follows_the_thread_counts(tmp_path, monkeypatch):
     """FEM_NUM_THREADS (as execute will set it) and numba's thread count are in the key of the
     runs whose numbers depend on them: an FEM run's key changes with both, an SPH run's with

@@ -78,9 +78,11 @@ def single_particle_geometry(y, vx=0.0):
 
 def penalty(v, m, geometry, k, zeta, mu, kt, dt, friction, ft, fc):
     """contact.penalty_contact of particles with velocities v, masses m and contact forces
-    fc against one die of the given (found, gap, nrm, deff), no images."""
+    fc against one die of the given (found, gap, nrm, deff), no images; every particle a full
+    lattice cell (m_cell = its mass), so its springs are k and kt."""
     body = records.particles(np.zeros_like(v), v=v, m=m, fc=fc)
-    law = records.ContactLaw(k=k, zeta=zeta, mu=mu, kt=kt, friction=friction)
+    law = records.ContactLaw(k=k, zeta=zeta, mu=mu, kt=kt, friction=friction,
+                             m_cell=float(m[0]), m_cell_die=np.inf)
     return contact.penalty_contact(body, records.proximity(*geometry), 0.0, 0.0, law, dt, ft,
                                    np.zeros((len(v), 2)))
 

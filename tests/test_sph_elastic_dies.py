@@ -172,7 +172,8 @@ def test_body_contact_law_and_crossing_detection():
         fcw, fcs = np.zeros((1, 2)), np.zeros((7, 2))
         work = records.particles(xw, F=eye[:1], fc=fcw)
         die = records.particles(xs, F=eye, fc=fcs)
-        law = records.ContactLaw(k=k, zeta=0.3, mu=0.0, kt=0.0, friction=False)
+        law = records.ContactLaw(k=k, zeta=0.3, mu=0.0, kt=0.0, friction=False, m_cell=1.0,
+                                 m_cell_die=1.0)
         surf = records.surface(sidx, n0, ds)
         found, gap, nrm, deff = np.zeros(1, bool), np.zeros(1), np.zeros((1, 2)), np.zeros(1)
         prox, partner = records.proximity(found, gap, nrm, deff), np.full(1, -1, np.int64)

@@ -30,7 +30,10 @@ FINISHED = ("completed", "failed", "refused")
 USER_INTERRUPT_REASON = "interrupted by the user"
 # The packages whose round-off or meshing reaches a run's numbers (the FEM's remesh path
 # depends on gmsh's and numpy's last bits).
-KEY_PACKAGES = ("numpy", "numba", "scipy", "scikit-fem", "gmsh", "meshio", "pypardiso")
+KEY_PACKAGES = ("numpy", "numba", "scipy", "scikit-fem", "gmsh", "meshio", "pypardiso",
+                "shapely")
+# Key packages that only one solver's numbers depend on (left out of the other's key).
+SOLVER_ONLY_PACKAGES = {"sph": ("shapely",)}
 # The thread settings each solver's numbers depend on (parallel sums, PARDISO's factors).
 THREAD_VARIABLES = {"sph": ("NUMBA_NUM_THREADS", "SPH_NUM_THREADS"),
                     "fem": ("NUMBA_NUM_THREADS", "FEM_NUM_THREADS", "MKL_NUM_THREADS")}
@@ -94,7 +97,9 @@ class RunEnvironment:
 
     def key_text(self, solver: str) -> str:
         threads = {k: v for k, v in self.threads if k in THREAD_VARIABLES[solver]}
-        return json.dumps(dict(code=dict(self.code)[solver], versions=dict(self.versions),
+        others = {p for s, names in SOLVER_ONLY_PACKAGES.items() if s != solver for p in names}
+        versions = {k: v for k, v in self.versions if k not in others}
+        return json.dumps(dict(code=dict(self.code)[solver], versions=versions,
                                threads=threads), sort_keys=True)
 
     def run_env(self, base: dict) -> dict:
