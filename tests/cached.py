@@ -17,6 +17,7 @@ from pathlib import Path
 import pandas as pd
 
 from verification.runner import run_all
+from verification.shipped import SHIPPED_DIR
 from verification.studies import coarse_specs, default_specs
 from verification.verify import RUN_ROOT
 
@@ -29,7 +30,7 @@ def verify_run(case: str, solver: str, rung: str = "default") -> Path:
     spec = next(s for s in specs if s.solver == solver)
     # verify's cluster and default worker count: the FEM's thread share is in the run's key
     results = run_all([spec], root, scheduler=os.environ.get("WORKBENCH_SCHEDULER") or None,
-                      progress=False)
+                      progress=False, shipped=SHIPPED_DIR)
     return Path(results[spec]["directory"])
 
 

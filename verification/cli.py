@@ -51,6 +51,13 @@ def build_parser() -> argparse.ArgumentParser:
     verify.add_argument("--workers", type=int, help="local Dask workers (default: cores)")
     verify.add_argument("--root", type=Path, default=Path("runs") / "verify",
                         help="where runs are cached (default runs/verify)")
+    verify.add_argument("--fresh-fem", action="store_true",
+                        help="make every FEM run here, none from verification/shipped_runs")
+
+    ship = sub.add_parser("ship", help="ship the FEM runs of the last full verify as data "
+                          "(verification/shipped_runs)", epilog=EPILOG)
+    ship.add_argument("--root", type=Path, default=Path("runs") / "verify",
+                      help="the sweep whose index.json names the runs (default runs/verify)")
 
     report = sub.add_parser("report", help="rebuild the reports from the run directories",
                             epilog=EPILOG)
@@ -129,7 +136,17 @@ def dispatch(args) -> int:
         from .verify import verify
 
         return verify(args.cases, quick=args.quick, sets=args.sets, scheduler=args.scheduler,
-                      root=args.root, workers=args.workers)
+                      root=args.root, workers=args.workers, fresh_fem=args.fresh_fem)
+    if args.command == "ship":
+        from .shipped import ship
+
+        try:
+            out = ship(args.root / "index.json")
+        except (OSError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print(f"shipped {len(out)} FEM runs to {out[0].parent.parent.parent}")
+        return 0
     if args.command == "report":
         from .verify import write_reports
 

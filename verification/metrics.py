@@ -72,11 +72,34 @@ class Run:
         return {}
 
     def _read_snapshot(self, name: str):
-        import meshio
-
         if name not in self._snapshots:
-            self._snapshots[name] = meshio.read(self.directory / name)
+            path = self.directory / name
+            self._snapshots[name] = read_npz_snapshot(path) if path.suffix == ".npz" else \
+                _read_mesh(path)
         return self._snapshots[name]
+
+
+def _read_mesh(path: Path):
+    import meshio
+
+    return meshio.read(path)
+
+
+def read_npz_snapshot(path: Path):
+    """A snapshot shipped as npz (`reference.write_fields_npz`) as a meshio.Mesh in double
+    precision, its vectors given a zero third component as a run's own snapshots have."""
+    import meshio
+
+    with np.load(path) as z:
+        points = np.column_stack([z["points"].astype(float), np.zeros(len(z["points"]))])
+        data = {}
+        for k in z.files:
+            if k.startswith("pd_"):
+                value = z[k].astype(float)
+                if value.ndim == 2 and value.shape[1] == 2:
+                    value = np.column_stack([value, np.zeros(len(value))])
+                data[k[3:]] = value
+        return meshio.Mesh(points, [(str(z["cell_type"]), z["cells"])], point_data=data)
 
 
 # --------------------------------------------------------------------------- curves

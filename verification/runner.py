@@ -282,16 +282,21 @@ def execute(spec: RunSpec, directory: str, environment: RunEnvironment | None = 
 
 
 def run_all(specs: list[RunSpec], root: Path, scheduler: str | None = None,
-            workers: int | None = None, progress: bool = True) -> dict[RunSpec, dict]:
+            workers: int | None = None, progress: bool = True,
+            shipped: Path | None = None) -> dict[RunSpec, dict]:
     """Run every spec not already finished under `root`; returns spec -> summary (with its
     run `directory`).
 
     scheduler: the address of a dask scheduler whose workers make the runs (their code is
     checked against this one's first: ClusterError), else a local cluster of
     `workers`. `root` is made absolute here, so runs land where this process looks for them
-    whatever a worker's working directory.
+    whatever a worker's working directory. shipped: a folder of shipped FEM runs
+    (`shipped.SHIPPED_DIR`); a FEM run whose folder name (its key) is there is copied from
+    it instead of made.
     """
     from dask.distributed import Client
+
+    from .shipped import seed
 
     root = Path(root).expanduser().resolve()
     try:
@@ -300,7 +305,7 @@ def run_all(specs: list[RunSpec], root: Path, scheduler: str | None = None,
         raise ClusterError(f"cannot reach the scheduler at {scheduler}: {exc}") from None
     try:
         environment = remote_environment(client) if client else local_environment(workers)
-        results, todo, busy = {}, [], []
+        results, todo, busy, seeded = {}, [], [], 0
         directories, first_of, shared = {}, {}, {}
         for spec in dict.fromkeys(specs):
             # Computed once: the key hashes the code, which must not move under a running
@@ -311,6 +316,9 @@ def run_all(specs: list[RunSpec], root: Path, scheduler: str | None = None,
             directories[spec] = directories.get(first) or first.directory(root, environment)
             if first is not spec:
                 continue
+            if shipped is not None and spec.solver == "fem" and seed(directories[spec],
+                                                                      shipped):
+                seeded += 1
             plan = pending(directories[spec])
             if isinstance(plan, dict):
                 results[spec] = plan
@@ -321,6 +329,10 @@ def run_all(specs: list[RunSpec], root: Path, scheduler: str | None = None,
         if progress:
             print(f"verify: {len(results) - len(busy)} runs cached, {len(todo)} to run",
                   file=sys.stderr)
+            if seeded:
+                print(f"verify: {seeded} of the cached FEM runs copied from {shipped} (made by "
+                      "the same code, packages, threads and case; --fresh-fem makes them here)",
+                      file=sys.stderr)
             if busy:
                 print(f"verify: {len(busy)} runs are being made by another process, not "
                       f"started again (first: {busy[0]})", file=sys.stderr)

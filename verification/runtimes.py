@@ -4,7 +4,9 @@ A run shared by two studies (the coarse rung is also a ladder rung and the pertu
 study's own-trigger run) is one folder and is counted once. A sweep on `workers` processes
 takes at least its longest run, and at least its total run time over `workers`: that bound
 is what the page states, beside the totals per solver and per case. The times are those the
-runs recorded when they were made (a cached run may come from another day or load).
+runs recorded when they were made (a cached run may come from another day or load). A run
+copied from the shipped runs (`shipped.seed`) is marked: a sweep from nothing with the same
+key makes only the others.
 """
 
 from __future__ import annotations
@@ -13,8 +15,10 @@ import html
 
 import pandas as pd
 
+from .shipped import SEEDED_KEY
+
 COLUMNS = ["case", "solver", "labels", "studies", "status", "wall_time_s", "compile_s",
-           "threads", "directory"]
+           "threads", "shipped", "directory"]
 
 
 def run_time_table(entries) -> pd.DataFrame:
@@ -33,7 +37,8 @@ def run_time_table(entries) -> pd.DataFrame:
                 status=summary.get("status", "missing"),
                 wall_time_s=float(summary.get("wall_time_s") or float("nan")),
                 compile_s=float(summary.get("compile_s") or 0.0),
-                threads=summary.get("threads"), directory=e["directory"])
+                threads=summary.get("threads"), shipped=SEEDED_KEY in summary,
+                directory=e["directory"])
         for key, value in (("labels", e["label"]), ("studies", e["study"])):
             if value not in row[key]:
                 row[key].append(value)
@@ -55,6 +60,19 @@ def sweep_bound(table: pd.DataFrame, workers: int) -> dict:
                 longest=f"{longest['case']}/{longest['solver']}/{longest['labels']}",
                 bound_s=max(float(longest["wall_time_s"]), total / max(workers, 1)),
                 untimed=len(table) - len(timed))
+
+
+def shipped_text(table: pd.DataFrame, workers: int) -> str:
+    """The sentence on the runs copied from the shipped runs ("" when none was)."""
+    shipped = table["shipped"].astype(bool)
+    if not shipped.any():
+        return ""
+    made = sweep_bound(table[~shipped], workers)
+    return (f" {int(shipped.sum())} of the runs "
+            f"({table.loc[shipped, 'wall_time_s'].sum() / 60:.1f} min) were copied from "
+            "<code>verification/shipped_runs</code> (made by the same code, packages, threads "
+            f"and case), not made here: the runs it made need at least "
+            f"{made['bound_s'] / 60:.1f} min on {workers} worker(s).")
 
 
 def by_case_and_solver(table: pd.DataFrame) -> pd.DataFrame:
@@ -79,7 +97,7 @@ def run_time_html(table: pd.DataFrame, workers: int) -> str:
             f"nothing on {workers} worker(s), this sweep takes at least "
             f"{bound['bound_s'] / 60:.1f} min (the longest run, or the total over the "
             f"workers, whichever is more); each run's time is in "
-            f"<code>run_times.csv</code>.{untimed}</p>")
+            f"<code>run_times.csv</code>.{untimed}{shipped_text(table, workers)}</p>")
     grouped = by_case_and_solver(table)
     for key in ("total_s", "longest_s"):
         grouped[key] = grouped[key].round(1)

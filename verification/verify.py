@@ -17,9 +17,12 @@ def shipped_cases() -> list[str]:
 
 
 def verify(cases, quick: bool = False, sets=(), scheduler: str | None = None,
-           root: Path = RUN_ROOT, reports: Path = REPORTS, workers: int | None = None) -> int:
+           root: Path = RUN_ROOT, reports: Path = REPORTS, workers: int | None = None,
+           fresh_fem: bool = False) -> int:
+    """fresh_fem: make every FEM run here, never from the shipped runs (`shipped`)."""
     from . import report
     from .runner import ClusterError, run_all
+    from .shipped import SHIPPED_DIR
 
     names = list(cases) or shipped_cases()
     specs = [spec for name in names for spec in specs_for(name, quick, sets, bool(cases))]
@@ -29,7 +32,8 @@ def verify(cases, quick: bool = False, sets=(), scheduler: str | None = None,
         print(f"{key} set: leaves out {', '.join(left)} ([compare] {key} = false; name a case "
               "to run it)")
     try:
-        results = run_all(specs, root, scheduler=scheduler, workers=workers)
+        results = run_all(specs, root, scheduler=scheduler, workers=workers,
+                          shipped=None if fresh_fem else SHIPPED_DIR)
     except ClusterError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
