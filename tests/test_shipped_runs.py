@@ -48,8 +48,9 @@ def test_a_sweep_copies_the_shipped_run_of_its_key_and_reads_it_back(made, tmp_p
 
 
 def test_another_key_is_made_here(made, tmp_path):
-    """A case edited by one override (a coarser mesh) has another key: no shipped run names it, so the sweep
-    makes it (its own log), and --fresh-fem (shipped=None) makes even the shipped key."""
+    """A case edited by one override (a coarser mesh) has another key: no shipped run names
+    it, so the sweep makes it (its own log), and --fresh-fem (shipped=None) makes even the
+    shipped key."""
     _, ship_root = made
     other = RunSpec(SPEC.case, "fem", SPEC.sets + ("fem.mesh_size=0.005",), "coarse",
                     "coarse")

@@ -269,3 +269,21 @@ def test_a_difference_inside_the_fem_band_is_not_attributed_to_sph(tmp_path):
     assert not check.passed
     assert check.measured < check.reference_band
     assert check.attribution == "not distinguishable from the reference's own error"
+
+
+@pytest.mark.parametrize("measured, floor, band, verdict", [
+    (0.05, 0.01, 0.02, "SPH error"),
+    (0.03, 0.01, 0.02, "not distinguishable from the reference's own error"),
+    (0.005, 0.01, math.nan, "not distinguishable from the reference's own error"),
+    (0.05, 0.01, math.nan, report.UNKNOWN_BAND),
+    (0.05, math.nan, 0.02, "SPH error"),
+    (0.05, math.nan, math.nan, "not attributed"),
+    (math.nan, 0.01, 0.02, "not attributed")])
+def test_a_difference_is_charged_to_sph_only_above_a_known_fem_band(measured, floor, band,
+                                                                     verdict):
+    """SPH error needs the FEM's own uncertainty: above the floor plus the band it is SPH's;
+    within them it cannot be told from the reference's error; with the band unknown (no FEM
+    ladder for the case) a difference above the floor is not attributed."""
+    check = report.Check("c", "[coarse] force SPH vs FEM beyond 0.1", "max_abs relative", 0.0,
+                         measured, sampling_floor=floor, reference_band=band)
+    assert check.attribution == verdict

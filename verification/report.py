@@ -24,6 +24,12 @@ INDEX = "index.json"
 SOLVERS = ("sph", "fem")
 
 
+# The attribution of a difference above its sampling floor where no FEM ladder gives the
+# reference's own uncertainty.
+UNKNOWN_BAND = "not attributed: above the sampling floor, but the FEM's own uncertainty is " \
+    "not measured for this case"
+
+
 @dataclass
 class Check:
     case: str
@@ -43,13 +49,17 @@ class Check:
 
     @property
     def attribution(self) -> str:
-        """Whether a difference is SPH's, or lies within what the comparison cannot resolve."""
+        """Whether a difference is SPH's, or lies within what the comparison cannot resolve.
+        It is charged to SPH only where the FEM's own uncertainty is known: a floor alone
+        cannot say the reference is right."""
         known = [v for v in (self.sampling_floor, self.reference_band) if math.isfinite(v)]
         if not known or not math.isfinite(self.measured):
             return "not attributed"
-        if self.measured > sum(known):
-            return "SPH error"
-        return "not distinguishable from the reference's own error"
+        if self.measured <= sum(known):
+            return "not distinguishable from the reference's own error"
+        if not math.isfinite(self.reference_band):
+            return UNKNOWN_BAND
+        return "SPH error"
 
 
 @dataclass
@@ -182,7 +192,9 @@ def explain_failures(checks, known: dict | None = None) -> None:
                     "entry, remove it")
         else:
             text = "NOT a known shortfall"
-        if not c.passed and c.attribution != "not attributed":
+        if not c.passed and c.attribution == UNKNOWN_BAND:
+            text = f"{text}; {c.attribution} (sampling floor {c.sampling_floor:.3g})"
+        elif not c.passed and c.attribution != "not attributed":
             text = (f"{text}; {c.attribution} (FEM band {c.reference_band:.3g}, sampling "
                     f"floor {c.sampling_floor:.3g})")
         c.note = f"{text}; {c.note}" if c.note else text
