@@ -26,6 +26,11 @@ def test_the_check_table_carries_the_sampling_floors(tmp_path):
     assert abs(outline.measured - outline.sampling_floor) < 1e-9
     assert outline.attribution == "not distinguishable from the reference's own error"
     assert "sampling floor" in outline.note and "p95" in outline.note
+    # the bulge check's floor is the markers' one: the FEM displacement through the SPH
+    # marker fit against the exact value (max over the snapshots, / h0)
+    bulge = checks["[default] bulge SPH - FEM"]
+    markers = pd.read_csv(tmp_path / "reports" / "homogeneous_compression" / "markers.csv")
+    assert bulge.sampling_floor == markers["marker_floor_max_abs_h0"].max()
     out = tmp_path / "reports" / "homogeneous_compression"
     assert "<th>sampling floor</th>" in (out / "index.html").read_text()
     fields = pd.read_csv(out / "fields.csv")

@@ -511,9 +511,10 @@ def compare_pair(report: CaseReport, pair, study: str, out: Path) -> None:
             report.checks.append(Check(report.name, f"{tag} {run.solver} reaches {target:g}",
                                        "target - reached", 1e-3, short))
     bulge = metrics.bulge_difference(sph, fem, h0)
+    marker_text, marker_floor = marker_note(report, prefix, sph, fem, h0)
     report.checks.append(Check(report.name, f"{tag} bulge SPH - FEM", "max_abs / h0",
-                               tol("bulge_tolerance"), bulge["max_abs"], marker_note(
-                                   report, prefix, sph, fem, h0)))
+                               tol("bulge_tolerance"), bulge["max_abs"], marker_text,
+                               sampling_floor=marker_floor))
     start = compare["force_from_reduction"]
     force = metrics.curve_difference(sph.history, fem.history, "force", start=start,
                                      relative=True)
@@ -600,18 +601,20 @@ def field_checks(case: str, tag: str, fields: pd.DataFrame, tol) -> list[Check]:
     return [eqps, outline]
 
 
-def marker_note(report: CaseReport, prefix: str, sph, fem, h0: float) -> str:
+def marker_note(report: CaseReport, prefix: str, sph, fem, h0: float) -> tuple[str, float]:
     """The markers' floor: the FEM displacement through the SPH marker fit against the exact
-    P2 value (table `markers`); the note the bulge check carries."""
+    P2 value (table `markers`); the note the bulge check carries, and the floor itself (max
+    over the snapshots, / h0: the bulge check's sampling floor; nan without markers)."""
     from . import floors
 
     rows = floors.marker_floor(sph, fem, h0)
     if not rows:
-        return ""
+        return "", math.nan
     table = pd.DataFrame(rows)
     report.tables[f"{prefix}markers"] = table
+    floor = float(table["marker_floor_max_abs_h0"].max())
     return (f"marker fit floor (FEM displacement through the SPH marker MLS fit vs exact): "
-            f"max_abs {table['marker_floor_max_abs_h0'].max():.3g} h0")
+            f"max_abs {floor:.3g} h0"), floor
 
 
 def die_model_note(sph_case: dict, fem_case: dict) -> str:
