@@ -62,12 +62,21 @@ def test_another_key_is_made_here(made, tmp_path):
 
 
 def test_seed_never_replaces_a_run_made_here(made, tmp_path):
+    """A folder with a summary, or with any file a run began to write, is left as it is; an
+    empty one is seeded."""
     run_dir, ship_root = made
     here = tmp_path / run_dir.parent.parent.name / "fem" / run_dir.name
     here.mkdir(parents=True)
     (here / "summary.json").write_text(json.dumps(dict(status="failed", reason="mine")))
     assert not shipped.seed(here, ship_root)
     assert json.loads((here / "summary.json").read_text())["reason"] == "mine"
+    begun = tmp_path / "b" / run_dir.parent.parent.name / "fem" / run_dir.name
+    begun.mkdir(parents=True)
+    (begun / "log.txt").write_text("started\n")
+    assert not shipped.seed(begun, ship_root) and not (begun / "summary.json").exists()
+    empty = tmp_path / "c" / run_dir.parent.parent.name / "fem" / run_dir.name
+    empty.mkdir(parents=True)
+    assert shipped.seed(empty, ship_root) and (empty / "summary.json").exists()
 
 
 def test_only_completed_fem_runs_are_shipped(tmp_path):

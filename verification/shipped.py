@@ -68,11 +68,14 @@ def pack(run_dir: Path, dest: Path) -> Path:
 
 
 def seed(run_dir: Path, root: Path | None = None) -> bool:
-    """Copy the shipped run of the same name into the empty sweep folder `run_dir`; True
-    when it did. A folder that already holds a summary (a run made here) is left alone."""
+    """Copy the shipped run of the same name into the sweep folder `run_dir` when that is
+    missing or empty; True when it did. A folder holding anything (a run made or begun here)
+    is left alone."""
     run_dir = Path(run_dir)
     source = shipped_folder(run_dir, root)
-    if (run_dir / "summary.json").exists() or not (source / "summary.json").exists():
+    if run_dir.exists() and any(run_dir.iterdir()):
+        return False
+    if not (source / "summary.json").exists():
         return False
     tmp = run_dir.with_name(f".{run_dir.name}.seed")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -80,7 +83,7 @@ def seed(run_dir: Path, root: Path | None = None) -> bool:
     summary = json.loads((tmp / "summary.json").read_text())
     summary[SEEDED_KEY] = str(source)
     (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    if run_dir.exists():  # an empty folder left by a run that never started
+    if run_dir.exists():  # an empty folder: a run that never wrote anything
         run_dir.rmdir()
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     os.replace(tmp, run_dir)
