@@ -48,8 +48,9 @@ def test_package_holds_the_run_and_reads_back_as_one(tmp_path):
     np.testing.assert_allclose(back.points[:, :2], mesh.points[:, :2], rtol=1e-7, atol=1e-12)
     np.testing.assert_array_equal(back.cells_dict["triangle6"], mesh.cells_dict["triangle6"])
     np.testing.assert_allclose(back.point_data["eqps"], mesh.point_data["eqps"], rtol=1e-7)
+    # three components, as a run's own VTU snapshot has them (the third is zero)
     np.testing.assert_allclose(back.point_data["displacement"],
-                               mesh.point_data["displacement"][:, :2], rtol=1e-7, atol=1e-12)
+                               mesh.point_data["displacement"], rtol=1e-7, atol=1e-12)
     assert "stress_xx" not in back.point_data  # left in the run folder: a third of the size
     pd.testing.assert_frame_equal(shipped.history, pd.read_csv(run_dir / "history.csv"))
     assert shipped.spacing == FINE and shipped.solver == "fem" and shipped.completed

@@ -47,20 +47,7 @@ class ReferenceError(RuntimeError):
 
 
 class ReferenceRun(metrics.Run):
-    """A shipped reference read as a run folder; its snapshots are npz files."""
-
-    def snapshot(self, reduction: float):
-        import meshio
-
-        snaps = self.summary.get("snapshots", [])
-        if not snaps:
-            raise ValueError(f"{self.directory}: no snapshots")
-        best = min(snaps, key=lambda s: abs(s["reduction"] - reduction))
-        with np.load(self.directory / best["file"]) as z:
-            points = np.column_stack([z["points"].astype(float), np.zeros(len(z["points"]))])
-            data = {k[3:]: z[k].astype(float) for k in z.files if k.startswith("pd_")}
-            mesh = meshio.Mesh(points, [(str(z["cell_type"]), z["cells"])], point_data=data)
-        return best["reduction"], mesh
+    """A shipped reference read as a run folder (its npz snapshots: `metrics.Run`)."""
 
 
 def write_fields_npz(mesh, path: Path) -> None:
@@ -93,8 +80,6 @@ def package(run_dir: Path | str, case: str | None = None, root: Path | None = No
             command: str | None = None) -> Path:
     """Package a completed FEM run folder as the shipped reference of its case; returns the
     reference folder (an earlier one is replaced whole)."""
-    import meshio
-
     run = metrics.Run(Path(run_dir))
     try:
         summary = run.summary
@@ -108,23 +93,34 @@ def package(run_dir: Path | str, case: str | None = None, root: Path | None = No
         raise ReferenceError(f"{run_dir}: summary.json has no code_version")
     case = case or run.case["case"]["name"]
     dest = Path(root or REFERENCE_DIR) / Path(case).stem
+    return write_compact(run, dest, ("history.csv", "markers.csv", "resolved_case.toml"),
+                         lambda snap: snap["reduction"] > 0,
+                         dict(mesh_size=run.spacing, command=command or default_command(case, run),
+                              packaged_from=str(Path(run_dir).resolve())))
+
+
+def write_compact(run: metrics.Run, dest: Path, files, keep_snapshot, extra: dict) -> Path:
+    """Write `run` in the shipped compact form to `dest` (replaced whole): the named small
+    files, each snapshot `keep_snapshot` accepts as npz, and its summary without process keys
+    and with `extra`. Returns dest."""
+    import meshio
+
     tmp = dest.with_name(f".{dest.name}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "fields").mkdir(parents=True)
-    for name in ("history.csv", "markers.csv", "resolved_case.toml"):
+    for name in files:
         if (run.directory / name).exists():
             shutil.copyfile(run.directory / name, tmp / name)
     snapshots = []
-    for k, snap in enumerate(s for s in summary.get("snapshots", []) if s["reduction"] > 0):
+    for k, snap in enumerate(s for s in run.summary.get("snapshots", []) if keep_snapshot(s)):
         name = f"fields/snapshot_{k:03d}.npz"
         write_fields_npz(meshio.read(run.directory / snap["file"]), tmp / name)
         snapshots.append(dict(snap, file=name))
-    shipped = {k: v for k, v in summary.items() if k not in PROCESS_KEYS}
-    shipped.update(snapshots=snapshots, mesh_size=run.spacing,
-                   command=command or default_command(case, run),
-                   packaged_from=str(Path(run_dir).resolve()))
+    shipped = {k: v for k, v in run.summary.items() if k not in PROCESS_KEYS}
+    shipped.update(snapshots=snapshots, **extra)
     (tmp / "summary.json").write_text(json.dumps(shipped, indent=2) + "\n")
     shutil.rmtree(dest, ignore_errors=True)
+    dest.parent.mkdir(parents=True, exist_ok=True)
     os.replace(tmp, dest)
     return dest
 

@@ -21,9 +21,7 @@ import os
 import shutil
 from pathlib import Path
 
-import meshio
-
-from . import reference
+from . import metrics, reference
 
 SHIPPED_DIR = Path(__file__).with_name("shipped_runs")
 # The small files of a run folder that the report reads (log.txt stays in the run folder).
@@ -42,29 +40,12 @@ def shipped_folder(run_dir: Path, root: Path | None = None) -> Path:
 def pack(run_dir: Path, dest: Path) -> Path:
     """Write the completed FEM run folder `run_dir` in compact form to `dest` (replaced
     whole): its small files, every snapshot as npz, the summary without process keys."""
-    run_dir, dest = Path(run_dir), Path(dest)
-    summary = json.loads((run_dir / "summary.json").read_text())
+    run = metrics.Run(Path(run_dir))
+    summary = run.summary
     if summary.get("solver") != "fem" or summary.get("status") != "completed":
         raise ValueError(f"{run_dir}: only a completed FEM run is shipped (this one: "
                          f"{summary.get('solver')}, {summary.get('status')!r})")
-    tmp = dest.with_name(f".{dest.name}.tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    (tmp / "fields").mkdir(parents=True)
-    for name in FILES:
-        if (run_dir / name).exists():
-            shutil.copyfile(run_dir / name, tmp / name)
-    snapshots = []
-    for k, snap in enumerate(summary.get("snapshots", [])):
-        name = f"fields/snapshot_{k:03d}.npz"
-        reference.write_fields_npz(meshio.read(run_dir / snap["file"]), tmp / name)
-        snapshots.append(dict(snap, file=name))
-    shipped = {k: v for k, v in summary.items() if k not in reference.PROCESS_KEYS}
-    shipped.update(snapshots=snapshots)
-    (tmp / "summary.json").write_text(json.dumps(shipped, indent=2) + "\n")
-    shutil.rmtree(dest, ignore_errors=True)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    os.replace(tmp, dest)
-    return dest
+    return reference.write_compact(run, Path(dest), FILES, lambda snap: True, {})
 
 
 def seed(run_dir: Path, root: Path | None = None) -> bool:
