@@ -72,17 +72,13 @@ class Run:
         return {}
 
     def _read_snapshot(self, name: str):
+        import meshio
+
         if name not in self._snapshots:
             path = self.directory / name
             self._snapshots[name] = read_npz_snapshot(path) if path.suffix == ".npz" else \
-                _read_mesh(path)
+                meshio.read(path)
         return self._snapshots[name]
-
-
-def _read_mesh(path: Path):
-    import meshio
-
-    return meshio.read(path)
 
 
 def read_npz_snapshot(path: Path):
