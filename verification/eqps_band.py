@@ -57,18 +57,33 @@ def band_table(sph: Run, fem: Run, reductions) -> list[dict]:
     return rows
 
 
+def default_runs(root: Path, case: str):
+    """The SPH and FEM default runs of `case` that the sweep's index.json names (older runs
+    under other cache keys stay in the cache beside them), or a message saying what is
+    missing."""
+    try:
+        entries = report.load_index(root)
+    except (FileNotFoundError, report.ReportInputError) as exc:
+        return str(exc)
+    runs = {}
+    for solver in ("sph", "fem"):
+        found = [e["directory"] for e in entries if e["case"] == case
+                 and e["solver"] == solver and e["label"] == "default"]
+        if len(found) != 1:
+            return (f"{Path(root) / report.INDEX}: names {len(found)} {solver} default runs of "
+                    f"{case}, expected one (run `python -m verification verify {case}`)")
+        runs[solver] = Run(Path(found[0]))
+    return runs
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("case")
     parser.add_argument("--root", type=Path, default=Path("runs") / "verify")
     args = parser.parse_args(argv)
-    runs = {}
-    for solver in ("sph", "fem"):
-        found = sorted((args.root / args.case / solver).glob("default-*"))
-        if len(found) != 1:
-            parser.error(f"{args.root / args.case / solver}: expected one default run, found "
-                         f"{len(found)} (run `python -m verification verify {args.case}`)")
-        runs[solver] = Run(found[0])
+    runs = default_runs(args.root, args.case)
+    if isinstance(runs, str):
+        parser.error(runs)
     snapshots = runs["sph"].case["loading"]["snapshots"]
     for row in band_table(runs["sph"], runs["fem"], snapshots):
         print("  ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
