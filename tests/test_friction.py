@@ -94,10 +94,14 @@ def test_sliding_block_friction_force_is_mu_times_the_normal_force(solver, mu, t
 
 
 @pytest.mark.slow  # elastic particle dies: a few times the rigid run
-@pytest.mark.xfail(strict=True, reason="the cap is on the full normal load now (|F_t| = mu F_n "
-                   "to 1e-4 until the die has slid about a third of a spacing), but then "
-                   "the contact count jumps as workpiece particles change partner on the "
-                   "sliding die's surface row, and the stick spring lags the load by 2-7 %")
+@pytest.mark.xfail(strict=True, reason="a time-step instability of friction on elastic "
+                   "dies: |F_t| = mu F_n to 1e-4 until t = 3.4e-4 s, then the block's velocity "
+                   "scatter grows (centre-of-mass y velocity 2e-4 -> 0.45 m/s against a 0.025 "
+                   "m/s closing), slip reverses at loaded particles, they stick, and the "
+                   "friction falls 2.4 % below mu F_n over an output interval. Stable at "
+                   "sph.cfl <= 0.25, unstable at 0.27; stable at mu = 0.1 or with "
+                   "contact_stiffness = 1; the energy balance holds (2.6e-4), so no check "
+                   "stops the run. No step bound with mu and k is derived yet")
 def test_sliding_block_on_elastic_sph_dies_friction_force_is_mu_times_the_normal_force(
         tmp_path):
     """The sliding block of the test above (mu = 0.3) between elastic steel particle dies
