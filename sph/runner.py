@@ -104,7 +104,7 @@ class Runner:
         width, height = sim.extents()
         instant = sim.normal_tangential(sim.force_die, sim.force_die.force)[0]
         internal = sim.elastic_energy + sim.plastic_work
-        ratio = sim.kinetic_energy / internal if internal > 0 else 0.0
+        ratio = sim.dynamic_kinetic_energy() / internal if internal > 0 else 0.0
         area = sim.area()
         row = dict(
             time=sim.t, stroke=sim.stroke(sim.t), reduction=reduction, force=instant,

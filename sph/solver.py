@@ -915,6 +915,17 @@ class Simulation:
         self.impulse_moment = 0.0
         return out, span, mid
 
+    def dynamic_kinetic_energy(self) -> float:
+        """Kinetic energy less the elastic dies' drive motion (J/m): each die body's
+        1/2 sum m |v - V|^2 in place of 1/2 sum m |v|^2, since a die sliding or closing at its
+        prescribed speed V is loading, not inertia (the quasi-static check)."""
+        ke = self.kinetic_energy
+        for d in self.elastic_dies:
+            V = d.velocity(self.t)
+            m = d.body.m
+            ke -= float(V @ (m @ d.body.v)) - 0.5 * float(m.sum()) * float(V @ V)
+        return ke
+
     def extents(self) -> tuple[float, float]:
         """Width, height: the extents of the particle body's faces. Each particle's face sits
         its contact distance d_i (half a spacing, capped at its initial distance to the

@@ -265,3 +265,22 @@ def test_elastic_die_conserves_momentum_but_for_the_drive():
     assert touched > 0  # the die carries load
     assert np.abs(sim.workpiece.fg[1]).max() > 0.0  # and so do its images
     assert worst <= 1.0, worst
+
+
+def test_quasi_static_ratio_leaves_out_the_dies_drive_motion():
+    """The kinetic energy in the quasi-static check (`dynamic_kinetic_energy`) counts an
+    elastic die body's motion relative to its drive velocity: a die moving rigidly at its
+    prescribed speed over a workpiece at rest gives 0 (1e-12 of the die's kinetic energy),
+    and a die at rest gives its drive motion's 1/2 M |V|^2 back (relative 1e-12)."""
+    sim = Runner(blocks_problem(1e-3)).sim
+    sim.t = 1.0  # after the ramp: the full drive velocity
+    die = sim.elastic_dies[0]
+    V = die.velocity(sim.t)
+    mass = float(die.body.m.sum())
+    sim.workpiece.v[:] = 0.0
+    die.body.v[:] = V
+    sim.kinetic_energy = 0.5 * mass * float(V @ V)
+    assert abs(sim.dynamic_kinetic_energy()) <= 1e-12 * sim.kinetic_energy
+    die.body.v[:] = 0.0
+    sim.kinetic_energy = 0.0
+    assert sim.dynamic_kinetic_energy() == pytest.approx(0.5 * mass * float(V @ V), rel=1e-12)
