@@ -241,6 +241,9 @@ GHOST_APPROACH = 1.75
 # carry the load), so the switch sits just above d; the gap closed while it ramps in is
 # compressed as if touching, hence short.
 GHOST_LANDING = 1.02
+# Memory time of the friction strength against an elastic die, in kernel-support crossings
+# 2h / c (`body_contact`): the shortest time the particles resolve.
+FRICTION_MEMORY = 1.0
 # Largest image volume ratio on a concave die (`image_jacobian`), where a conforming layer's
 # images spread and the ratio grows without bound as the gap nears the radius.
 IMAGE_JACOBIAN_MAX = 3.0
@@ -569,7 +572,7 @@ def inside_any(x, grid, ux, uy):
 
 
 @njit(cache=True)
-def body_contact(work, die, surf, prox, partner, law, dt, ft, fg):
+def body_contact(work, die, surf, prox, partner, law, dt, ft, fg, strength, relax):
     """Penalty contact of the workpiece with a particle die body (same laws as a rigid die),
     on the geometry of `body_geometry` (the same step's positions).
 
@@ -577,8 +580,16 @@ def body_contact(work, die, surf, prox, partner, law, dt, ft, fg):
     body; the die surface there is the plane through x_j - d_j n_j. Normal force
     f_n = max(0, k_ij (d_i - g) - 2 zeta sqrt(k_ij m_i) v_n) with v_n the normal velocity
     relative to j and k_ij = k min(m_i / m_cell, m_j / m_cell_die); Coulomb stick spring
-    (k_t scaled alike) relative to j, capped at mu (f_n + images' normal load) as for a rigid
-    die (the images carry most of the load); f on i, -f on j. Every image force on a
+    (k_t scaled alike) relative to j, capped at the friction strength s_i; f on i, -f on j.
+    The strength follows mu (f_n + images' normal load), the load of a rigid die's cap (the
+    images carry most of it), with a fading memory, s += relax (mu load - s): steady sliding
+    with Coulomb friction between two elastic solids is ill-posed, its disturbances growing
+    the faster the shorter their wavelength, and a strength with a fading memory of the
+    normal stress makes it well-posed (Ranjith & Rice 2001, JMPS 49). With the instantaneous
+    cap a block sliding between elastic steel dies at mu = 0.3 went unstable at the default
+    step. The memory time is FRICTION_MEMORY kernel-support crossings 2h / c (the solver's
+    `relax` = 1 - exp(-dt / that)), so any loading slower than the particles resolve sees
+    Coulomb's law. Every image force on a
     workpiece particle (fg) is the die's reaction too and goes, reversed, to the particle's
     partner (to the nearest surface particle where it has none), so the two bodies' momentum
     changes only by the drive.
@@ -602,6 +613,10 @@ def body_contact(work, die, surf, prox, partner, law, dt, ft, fg):
         Tangential force state of each workpiece particle against this die.
     fg : (N, 2) float array
         Force of this die's mirror images on each workpiece particle (zeros without images).
+    strength : (N,) float array, in/out
+        Friction strength of each workpiece particle against this die (N/m).
+    relax : float
+        Its relaxation towards mu times the normal load in this step, in (0, 1].
 
     Returns
     -------
@@ -653,6 +668,7 @@ def body_contact(work, die, surf, prox, partner, law, dt, ft, fg):
             if friction:
                 ft[i, 0] = 0.0
                 ft[i, 1] = 0.0
+                strength[i] = 0.0
             continue
         j = partner[i]
         si = min(mw[i] / m_cell, ms[j] / m_cell_die)
@@ -683,9 +699,11 @@ def body_contact(work, die, surf, prox, partner, law, dt, ft, fg):
             if load <= 0.0:
                 ft[i, 0] = 0.0
                 ft[i, 1] = 0.0
+                strength[i] = 0.0
             else:
+                strength[i] += relax * (mu * load - strength[i])
                 tx, ty, stuck = coulomb_return(ft[i, 0], ft[i, 1], rvx, rvy, vn, nxv, nyv,
-                                               kt * si, dt, mu * load)
+                                               kt * si, dt, strength[i])
                 if stuck and touching:
                     nstick += 1
                 ft[i, 0] = tx

@@ -464,7 +464,6 @@ class DieGeometryStep(Step):
                                   b.images, self.landed_share)
             for e, d in enumerate(sim.elastic_dies):
                 # an image against an elastic die moves with the die where it stands: its
-                # partner surface particle's velocity, not the surface row's mean
                 # partner surface particle's velocity, not the surface row's mean, blended
                 # with the particle's own as it lands (no strain before touch)
                 on = np.flatnonzero(b.gdie == nr + e)
@@ -482,14 +481,20 @@ def contact_law(sim, mu: float, die_body=None) -> records.ContactLaw:
 
 
 class FrictionStateMixin:
-    """Checkpoint state of a contact step: its stick tractions per die (`self.ft`)."""
+    """Checkpoint state of a contact step: its stick tractions per die (`self.ft`) and,
+    against elastic dies, its friction strengths (`self.strength`)."""
 
     def state(self) -> dict:
-        return {f"ft_{k}": v for k, v in self.ft.items()} if self.friction else {}
+        if not self.friction:
+            return {}
+        out = {f"ft_{k}": v for k, v in self.ft.items()}
+        out.update({f"fs_{k}": v for k, v in getattr(self, "strength", {}).items()})
+        return out
 
     def restore(self, state: dict) -> None:
         for k, v in state.items():
-            self.ft[k[3:]][...] = v
+            target = self.ft if k.startswith("ft_") else self.strength
+            target[k[3:]][...] = v
 
 
 class RigidContactStep(FrictionStateMixin, Step):
@@ -544,18 +549,24 @@ class BodyContactStep(FrictionStateMixin, Step):
         self.laws = [contact_law(sim, self.mu, d.body) for d in sim.elastic_dies]
         n = len(sim.workpiece.x)
         self.ft = {d.name: np.zeros((n, 2)) for d in sim.elastic_dies}
+        self.strength = {d.name: np.zeros(n) for d in sim.elastic_dies}
+        # the friction strength's memory time (`contact.body_contact`)
+        self.memory = contact.FRICTION_MEMORY * 2.0 * sim.h / sim.c_max
         self.no_ghost = np.zeros((n, 2))
 
     def __call__(self, sim):
         w = sim.workpiece
         g = self.geo
         nr = len(sim.dies)
+        dt = max(sim.dt_prev, sim.dt_estimate)
+        relax = -math.expm1(-dt / self.memory)
         for e, d in enumerate(sim.elastic_dies):
             b = d.body
             fx, fy, ncon, nstick, pen, bad, gap = contact.body_contact(
                 w.particles, b.particles, d.surface, g.proximity[nr + e], g.partner[e],
-                self.laws[e], max(sim.dt_prev, sim.dt_estimate), self.ft[d.name],
-                w.fg[nr + e] if sim.use_ghosts else self.no_ghost)
+                self.laws[e], dt, self.ft[d.name],
+                w.fg[nr + e] if sim.use_ghosts else self.no_ghost, self.strength[d.name],
+                relax)
             d.force[:] = (fx, fy)
             d.n_contact, d.n_stick = ncon, nstick
             sim.max_penetration = max(sim.max_penetration, pen)

@@ -94,20 +94,15 @@ def test_sliding_block_friction_force_is_mu_times_the_normal_force(solver, mu, t
 
 
 @pytest.mark.slow  # elastic particle dies: a few times the rigid run
-@pytest.mark.xfail(strict=True, reason="a time-step instability of friction on elastic "
-                   "dies: |F_t| = mu F_n to 1e-4 until t = 3.4e-4 s, then the block's velocity "
-                   "scatter grows (centre-of-mass y velocity 2e-4 -> 0.45 m/s against a 0.025 "
-                   "m/s closing), slip reverses at loaded particles, they stick, and the "
-                   "friction falls 2.4 % below mu F_n over an output interval. Stable at "
-                   "sph.cfl <= 0.25, unstable at 0.27; stable at mu = 0.1 or with "
-                   "contact_stiffness = 1; the energy balance holds (2.6e-4), so no check "
-                   "stops the run. No step bound with mu and k is derived yet")
 def test_sliding_block_on_elastic_sph_dies_friction_force_is_mu_times_the_normal_force(
         tmp_path):
     """The sliding block of the test above (mu = 0.3) between elastic steel particle dies
     (friction capped on the full normal load, the mirror images' included, as on a rigid
     die): |F_t| = mu F_n within 1 % (max_abs relative over the steady rows) on each die, and
-    the history's per-die normal and tangential forces (interval impulses) likewise."""
+    the history's per-die normal and tangential forces (interval impulses) likewise. With
+    an instantaneous cap (no memory of the normal load) the block went unstable from
+    t = 3.4e-4 s at the default step and missed by 2.4 %: Coulomb sliding between two
+    elastic solids is ill-posed (`contact.body_contact`)."""
     sets = ["contact.friction=0.3", "dies.upper.model=elastic", "dies.lower.model=elastic"]
     problem, rows = run_rows("sph", "block_sliding", sets, tmp_path)
     target = problem["loading"]["reduction"]

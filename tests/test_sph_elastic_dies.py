@@ -180,12 +180,45 @@ def test_body_contact_law_and_crossing_detection():
         contact.body_geometry(work, np.full(1, 0.5 * dx), die, surf, 2 * dx, 3.5 * dx, prox,
                               partner)
         out = contact.body_contact(work, die, surf, prox, partner, law, 1e-8,
-                                   np.zeros((1, 2)), np.zeros((1, 2)))
+                                   np.zeros((1, 2)), np.zeros((1, 2)), np.zeros(1), 1.0)
         g = (xs[3, 1] - y) - 0.5 * dx
         assert out[1] == pytest.approx(-k * (0.5 * dx - g), rel=1e-12)
         assert np.abs(fcs.sum(axis=0) + fcw[0]).max() < 1e-6
         assert abs(fcs[3, 1] + fcw[0, 1]) < 1e-6  # the nearest surface particle carries it
         assert (out[5] == 0) is crossed
+
+
+def test_body_friction_strength_follows_the_load_with_a_fading_memory():
+    """A workpiece particle sliding (relative tangential speed 1 m/s) on a die surface row
+    under images' normal load P: its friction force after n steps is
+    mu P (1 - (1 - relax)^n) (relative 1e-12), it reaches mu P (Coulomb's law, relative
+    1e-12 after the memory has faded), and a particle off the die loses its strength."""
+    from sph import contact, records
+
+    dx, mu, load, relax = 1e-3, 0.3, 2e5, 0.1
+    xs = np.column_stack([np.arange(-3, 4) * dx, np.full(7, 1e-3)])
+    eye = np.tile([1.0, 0.0, 0.0, 1.0], (7, 1))
+    surf = records.surface(np.arange(7, dtype=np.int64), np.tile([0.0, -1.0], (7, 1)),
+                           np.full(7, 0.5 * dx))
+    law = records.ContactLaw(k=1e11, zeta=0.3, mu=mu, kt=1e11, friction=True, m_cell=1.0,
+                             m_cell_die=1.0)
+    work = records.particles(np.array([[0.2 * dx, -0.2e-3]]), F=eye[:1],
+                             v=np.array([[1.0, 0.0]]), fc=np.zeros((1, 2)))
+    die = records.particles(xs, F=eye, fc=np.zeros((7, 2)))
+    found, gap, nrm, deff = np.zeros(1, bool), np.zeros(1), np.zeros((1, 2)), np.zeros(1)
+    prox, partner = records.proximity(found, gap, nrm, deff), np.full(1, -1, np.int64)
+    contact.body_geometry(work, np.full(1, 0.5 * dx), die, surf, 2 * dx, 3.5 * dx, prox,
+                          partner)
+    assert found[0] and gap[0] > deff[0]  # images' load only, no penalty force
+    ft, strength, fg = np.zeros((1, 2)), np.zeros(1), np.array([[0.0, -load]])
+    for n in range(1, 200):
+        out = contact.body_contact(work, die, surf, prox, partner, law, 1e-6, ft, fg,
+                                   strength, relax)
+        assert abs(out[0]) == pytest.approx(mu * load * (1 - (1 - relax) ** n), rel=1e-12)
+    assert abs(out[0]) == pytest.approx(mu * load, rel=1e-8)
+    found[0] = False
+    contact.body_contact(work, die, surf, prox, partner, law, 1e-6, ft, fg, strength, relax)
+    assert strength[0] == 0.0
 
 
 def test_plastic_die_material_is_refused():
