@@ -221,6 +221,24 @@ def test_body_friction_strength_follows_the_load_with_a_fading_memory():
     assert strength[0] == 0.0
 
 
+def test_body_friction_state_is_checkpointed():
+    """The elastic-die contact step's checkpoint holds its stick tractions and its friction
+    strengths, and restoring it into a fresh simulation gives both back exactly."""
+    problem = blocks_problem(2e-3)
+    problem["contact"]["friction"] = 0.2
+    sims = [sph.solver.Simulation(problem) for _ in range(2)]
+    steps = [next(s for s in sim.steps if s.name == "body_contact_friction") for sim in sims]
+    rng = np.random.default_rng(0)
+    for arrays in (steps[0].ft, steps[0].strength):
+        for v in arrays.values():
+            v[...] = rng.random(v.shape)
+    state = steps[0].state()
+    assert {k[:3] for k in state} == {"ft_", "fs_"}
+    steps[1].restore(state)
+    for a, b in ((steps[0].ft, steps[1].ft), (steps[0].strength, steps[1].strength)):
+        assert all(np.array_equal(a[k], b[k]) for k in a)
+
+
 def test_plastic_die_material_is_refused():
     """An elastic die is elastic only: a die material with a yield stress is an InputError
     naming dies.upper.material."""
