@@ -147,7 +147,10 @@ def marker_floor(sph_run, fem_run, h0: float) -> list[dict]:
         at_lattice = metrics.p2_interpolate(reference, cells, u, start)
         exact = metrics.p2_interpolate(reference, cells, u, markers)
         error = (np.array([c @ at_lattice[idx] for idx, c in weights]) - exact) / h0
-        row = dict(reduction=r, marker_floor_max_abs_h0=float(np.nanmax(np.abs(error))))
+        # markers on the outline find no element (NaN): the floor is then unknown, not 0
+        finite = np.abs(error[np.isfinite(error)])
+        row = dict(reduction=r, marker_floor_max_abs_h0=float(finite.max()) if finite.size
+                   else math.nan)
         for k, (ux, uy) in enumerate(error):
             row[f"marker{k}_ux_fit_minus_exact_h0"] = float(ux)
             row[f"marker{k}_uy_fit_minus_exact_h0"] = float(uy)
