@@ -100,9 +100,9 @@ def test_sliding_block_on_elastic_sph_dies_friction_force_is_mu_times_the_normal
     (friction capped on the full normal load, the mirror images' included, as on a rigid
     die): |F_t| = mu F_n within 1 % (max_abs relative over the steady rows) on each die, and
     the history's per-die normal and tangential forces (interval impulses) likewise. With
-    an instantaneous cap (no memory of the normal load) the block went unstable from
-    t = 3.4e-4 s at the default step and missed by 2.4 %: Coulomb sliding between two
-    elastic solids is ill-posed (`contact.body_contact`)."""
+    an instantaneous cap (no memory of the normal load) the block went unstable at the
+    default step: Coulomb sliding between two elastic solids is ill-posed
+    (`contact.body_contact`)."""
     sets = ["contact.friction=0.3", "dies.upper.model=elastic", "dies.lower.model=elastic"]
     problem, rows = run_rows("sph", "block_sliding", sets, tmp_path)
     target = problem["loading"]["reduction"]

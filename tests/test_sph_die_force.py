@@ -165,3 +165,20 @@ def test_elastic_plates_give_the_rigid_plates_force_coarse():
     assert (r == r2).all()
     late = r >= 0.1 - 1e-12
     assert np.abs(fe[late] / fr[late] - 1.0).max() <= 0.02
+
+
+@pytest.mark.slow  # a coarse disk between elastic plates: about 30 s
+def test_elastic_plates_with_friction_give_the_rigid_plates_force_coarse():
+    """The disk at mu = 0.3 (disk_friction_mu03) at the coarse rung between elastic steel
+    plates against the same run with rigid plates: the force within 2 % beyond 10 %
+    reduction (max-norm over the rows, relative), as without friction above. Friction
+    against an elastic die has a fading memory of the normal load (`contact.body_contact`),
+    a rigid die's has none."""
+    rigid = history("disk_friction_mu03", COARSE)
+    elastic = history("disk_friction_mu03", [*COARSE, "dies.upper.model=elastic",
+                                             "dies.lower.model=elastic"])
+    (r, fe), (r2, fr) = columns(elastic, "reduction", "force"), columns(rigid, "reduction",
+                                                                         "force")
+    assert (r == r2).all()
+    late = r >= 0.1 - 1e-12
+    assert np.abs(fe[late] / fr[late] - 1.0).max() <= 0.02
