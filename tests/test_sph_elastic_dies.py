@@ -1,5 +1,5 @@
-"""Elastic particle dies: two elastic blocks pressed together against the
-1D elastic answer; the disk between elastic steel plates at the coarse spacing."""
+"""Elastic particle dies: two elastic blocks pressed together against their plane-strain
+elastic answer; the disk between elastic steel plates at the coarse spacing."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import pytest
 import sph
 from sph.runner import Runner
 from verification.case import load_case
+from verification.two_blocks import two_block_force
 
 STEEL = ["materials.steel.youngs_modulus=206e9", "materials.steel.poisson_ratio=0.3",
          "materials.steel.density=7800.0"]
@@ -42,17 +43,30 @@ def blocks():
     return problem, runner, extras
 
 
-def one_d_answer(sim):
-    """Uniaxial plane-strain stress (sigma_xx = 0, eps_zz = 0) in two blocks in series: the
-    workpiece (height H) and the steel block from its driven back row's centres to its face
-    (thickness - dx/2). (The mirror images carry the contact load, so the penalty layers
-    stay unloaded: max_penetration is asserted below a thousandth of the stroke.)"""
+def two_block_answer(sim) -> float:
+    """The die force (N/m) of the two blocks at the run's stroke
+    (`verification.two_blocks`): the workpiece (20 x 20 mm) on its frictionless floor, the
+    steel block from its face to its driven back row's centres (thickness - dx/2), clamped
+    there in x as the drive holds it."""
     w, d = sim.workpiece.mat, sim.elastic_dies[0].body.mat
-    ew = w.E / (1.0 - w.nu ** 2)
-    ed = d.E / (1.0 - d.nu ** 2)
-    dx = sim.spacing
-    compliance = 0.02 / ew + (0.01 - 0.5 * dx) / ed
-    return sim.stroke(sim.t) / compliance
+    return two_block_force(0.02, (0.02, w.E, w.nu), (0.01 - 0.5 * sim.spacing, d.E, d.nu),
+                           sim.stroke(sim.t))
+
+
+def test_two_block_reference_is_converged_and_bracketed():
+    """The two-block reference on 10, 20 and 40 elements across the half width agrees within
+    2e-4 (relative), and lies between the die block's two limits: uniaxial stress (the 1D
+    answer, sigma_xx = 0) below and full lateral clamping (eps_xx = 0) above."""
+    work, die, stroke = (0.02, 70e9, 0.3), (0.0095, 206e9, 0.3), 40e-6
+    forces = [two_block_force(0.02, work, die, stroke, cells) for cells in (10, 20, 40)]
+    assert max(forces) / min(forces) - 1.0 < 2e-4, forces
+
+    def series(die_modulus):
+        return 0.02 * stroke / (work[0] * (1 - work[2] ** 2) / work[1] + die[0] / die_modulus)
+
+    uniaxial = series(die[1] / (1 - die[2] ** 2))
+    clamped = series(die[1] * (1 - die[2]) / ((1 + die[2]) * (1 - 2 * die[2])))
+    assert uniaxial < forces[-1] < clamped
 
 
 def test_rigid_dies_block_matches_1d():
@@ -71,27 +85,43 @@ def test_rigid_dies_block_matches_1d():
     assert abs(-float(w.stress[mid, 1].mean()) / sigma - 1.0) < 0.005
 
 
-def test_blocks_contact_force_and_pressure_match_1d(blocks):
-    """Die force (sum of contact forces on the steel block, history's `force`) within 3 % of
-    sigma_1D * width (relative, final row); interface pressure (mean -sigma_yy of the
-    workpiece's row touching the die) within 3 % of sigma_1D (relative). The steel body is
-    what keeps this at 3 %: its rows within about 2h of its contact face and of its driven
-    back row have a truncated kernel that no image completes, and they strain less than
-    sigma / E' (hourglass control removes their row-to-row zig-zag, not the stiffening), so
-    the body is stiffer than its 1D compliance; with rigid dies the block alone meets 0.5 %
-    (the test above)."""
-    problem, runner, extras = blocks
+def test_blocks_contact_force_converges_to_the_two_block_answer(blocks):
+    """Die force (the history's `force`, final row) against the two-block reference: above it
+    (the steel body's rows at its contact face and driven back row have a truncated support
+    that no image completes, so the body is stiffer), within 2.5 % at 1 mm, and closing at
+    first order (observed rate >= 0.8 from 2 to 1 mm). The interface pressure (mean -sigma_yy
+    of the workpiece's row touching the die) is the force / width within 1 % (the
+    workpiece is in uniaxial stress), and the drive holds the steel block against the
+    contact force within 1 % (static)."""
+    _, runner, _ = blocks
+    coarse = Runner(blocks_problem(2e-3))
+    coarse.run()
+    errors = [r.rows[-1]["force"] / two_block_answer(r.sim) - 1.0 for r in (coarse, runner)]
+    rate = np.log2(errors[0] / errors[1])
+    print(f"force error against the two-block answer: 2 mm {errors[0]:+.4f}, 1 mm "
+          f"{errors[1]:+.4f}, observed rate {rate:.2f}")
+    assert 0.0 < errors[1] < 0.025
+    assert rate >= 0.8
     sim = runner.sim
-    sigma = one_d_answer(sim)
     force = runner.rows[-1]["force"]
-    assert abs(force / (sigma * 0.02) - 1.0) < 0.03, (force, sigma * 0.02)
     w = sim.workpiece
     top = w.x[:, 1] > w.x[:, 1].max() - 0.5 * sim.spacing
     pressure = -float(w.stress[top, 1].mean())
-    assert abs(pressure / sigma - 1.0) < 0.03, (pressure, sigma)
-    # the force is the contact force: the drive holds the steel block against it (static)
+    assert abs(pressure * 0.02 / force - 1.0) < 0.01, (pressure * 0.02, force)
     die = sim.elastic_dies[0]
     assert abs(-die.drive_force[1] / force - 1.0) < 0.01, (die.drive_force, force)
+
+
+@pytest.mark.slow  # the 0.5 mm run: about two minutes
+def test_blocks_force_keeps_first_order_to_half_a_millimetre(blocks):
+    """As above from 1 to 0.5 mm: the die force's error against the two-block reference
+    keeps closing at first order (observed rate >= 0.8) and stays above it."""
+    _, runner, _ = blocks
+    fine = Runner(blocks_problem(5e-4))
+    fine.run()
+    errors = [r.rows[-1]["force"] / two_block_answer(r.sim) - 1.0 for r in (runner, fine)]
+    assert errors[1] > 0.0
+    assert np.log2(errors[0] / errors[1]) >= 0.8, errors
 
 
 def test_blocks_no_particle_in_the_other_body_and_energy(blocks):
@@ -125,7 +155,7 @@ def test_stability_bound_uses_the_stiffest_body():
         sph.check(problem)
 
 
-@pytest.mark.slow  # a 50 % disk run: in make verify, make test keeps the 1D contact checks
+@pytest.mark.slow  # a 50 % disk run: in make verify, make test keeps the two-block contact checks
 def test_disk_with_elastic_plates_reaches_50_percent_coarse():
     """The disk between elastic steel plates (both plates `model = "elastic"`) at the coarse
     spacing (2.28 mm) runs to 50 % without a stop; each plate is a particle body of its own
