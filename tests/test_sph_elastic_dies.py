@@ -46,11 +46,12 @@ def blocks():
 def two_block_answer(sim) -> float:
     """The die force (N/m) of the two blocks at the run's stroke
     (`verification.two_blocks`): the workpiece (20 x 20 mm) on its frictionless floor, the
-    steel block from its face to its driven back row's centres (thickness - dx/2), clamped
+    steel block from its face (y = 10 mm) to its driven back row's initial centres, clamped
     there in x as the drive holds it."""
-    w, d = sim.workpiece.mat, sim.elastic_dies[0].body.mat
-    return two_block_force(0.02, (0.02, w.E, w.nu), (0.01 - 0.5 * sim.spacing, d.E, d.nu),
-                           sim.stroke(sim.t))
+    w, die = sim.workpiece.mat, sim.elastic_dies[0]
+    d = die.body.mat
+    back = float(die.body.X0[die.back, 1].mean()) - 0.01
+    return two_block_force(0.02, (0.02, w.E, w.nu), (back, d.E, d.nu), sim.stroke(sim.t))
 
 
 def test_two_block_reference_is_converged_and_bracketed():
@@ -92,7 +93,9 @@ def test_blocks_contact_force_converges_to_the_two_block_answer(blocks):
     first order (observed rate >= 0.8 from 2 to 1 mm). The interface pressure (mean -sigma_yy
     of the workpiece's row touching the die) is the force / width within 1 % (the
     workpiece is in uniaxial stress), and the drive holds the steel block against the
-    contact force within 1 % (static)."""
+    contact force within 1 % (static). The rate is measured on lattices whose rows fit the
+    blocks (2, 1 and 0.5 mm): the boundary rows' error depends on where they sit against
+    the faces, and at 0.7 mm (face rows 0.1 mm from the faces) it has another value."""
     _, runner, _ = blocks
     coarse = Runner(blocks_problem(2e-3))
     coarse.run()
