@@ -151,6 +151,16 @@ def test_default_disk_force_is_smooth_as_contact_spreads():
     assert np.abs(dep).max() <= 0.01, dep
 
 
+def elastic_against_rigid_force(elastic: pd.DataFrame, rigid: pd.DataFrame) -> float:
+    """max over the rows beyond 10 % reduction of |F_elastic / F_rigid - 1| (the two runs
+    write their rows at the same reductions)."""
+    (r, fe), (r2, fr) = columns(elastic, "reduction", "force"), columns(rigid, "reduction",
+                                                                         "force")
+    assert (r == r2).all()
+    late = r >= 0.1 - 1e-12
+    return float(np.abs(fe[late] / fr[late] - 1.0).max())
+
+
 @pytest.mark.slow  # two runs of the paper setting at 1 m/s: minutes each
 @pytest.mark.paper
 def test_elastic_plates_give_the_rigid_plates_force_coarse():
@@ -160,11 +170,7 @@ def test_elastic_plates_give_the_rigid_plates_force_coarse():
     elastic = history("disk_compression_paper", COARSE)
     rigid = history("disk_compression_paper", [*COARSE, "dies.upper.model=rigid",
                                                "dies.lower.model=rigid"])
-    (r, fe), (r2, fr) = columns(elastic, "reduction", "force"), columns(rigid, "reduction",
-                                                                         "force")
-    assert (r == r2).all()
-    late = r >= 0.1 - 1e-12
-    assert np.abs(fe[late] / fr[late] - 1.0).max() <= 0.02
+    assert elastic_against_rigid_force(elastic, rigid) <= 0.02
 
 
 @pytest.mark.slow  # a coarse disk between elastic plates: about 30 s
@@ -177,8 +183,4 @@ def test_elastic_plates_with_friction_give_the_rigid_plates_force_coarse():
     rigid = history("disk_friction_mu03", COARSE)
     elastic = history("disk_friction_mu03", [*COARSE, "dies.upper.model=elastic",
                                              "dies.lower.model=elastic"])
-    (r, fe), (r2, fr) = columns(elastic, "reduction", "force"), columns(rigid, "reduction",
-                                                                         "force")
-    assert (r == r2).all()
-    late = r >= 0.1 - 1e-12
-    assert np.abs(fe[late] / fr[late] - 1.0).max() <= 0.02
+    assert elastic_against_rigid_force(elastic, rigid) <= 0.02

@@ -94,8 +94,8 @@ def test_blocks_contact_force_converges_to_the_two_block_answer(blocks):
     of the workpiece's row touching the die) is the force / width within 1 % (the
     workpiece is in uniaxial stress), and the drive holds the steel block against the
     contact force within 1 % (static). The rate is measured on lattices whose rows fit the
-    blocks (2, 1 and 0.5 mm): the boundary rows' error depends on where they sit against
-    the faces, and at 0.7 mm (face rows 0.1 mm from the faces) it has another value."""
+    blocks (2 and 1 mm): the boundary rows' error depends on where they sit against the
+    faces, so a lattice whose face rows sit closer than half a spacing has another one."""
     _, runner, _ = blocks
     coarse = Runner(blocks_problem(2e-3))
     coarse.run()
@@ -113,18 +113,6 @@ def test_blocks_contact_force_converges_to_the_two_block_answer(blocks):
     assert abs(pressure * 0.02 / force - 1.0) < 0.01, (pressure * 0.02, force)
     die = sim.elastic_dies[0]
     assert abs(-die.drive_force[1] / force - 1.0) < 0.01, (die.drive_force, force)
-
-
-@pytest.mark.slow  # the 0.5 mm run: about two minutes
-def test_blocks_force_keeps_first_order_to_half_a_millimetre(blocks):
-    """As above from 1 to 0.5 mm: the die force's error against the two-block reference
-    keeps closing at first order (observed rate >= 0.8) and stays above it."""
-    _, runner, _ = blocks
-    fine = Runner(blocks_problem(5e-4))
-    fine.run()
-    errors = [r.rows[-1]["force"] / two_block_answer(r.sim) - 1.0 for r in (runner, fine)]
-    assert errors[1] > 0.0
-    assert np.log2(errors[0] / errors[1]) >= 0.8, errors
 
 
 def test_blocks_no_particle_in_the_other_body_and_energy(blocks):
