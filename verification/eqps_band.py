@@ -59,19 +59,20 @@ def band_table(sph: Run, fem: Run, reductions) -> list[dict]:
 
 def default_runs(root: Path, case: str):
     """The SPH and FEM default runs of `case` that the sweep's index.json names (older runs
-    under other cache keys stay in the cache beside them), or a message saying what is
+    under other cache keys stay in the cache beside them); ValueError saying what is
     missing."""
     try:
         entries = report.load_index(root)
     except (FileNotFoundError, report.ReportInputError) as exc:
-        return str(exc)
+        raise ValueError(str(exc)) from None
     runs = {}
     for solver in ("sph", "fem"):
         found = [e["directory"] for e in entries if e["case"] == case
                  and e["solver"] == solver and e["label"] == "default"]
         if len(found) != 1:
-            return (f"{Path(root) / report.INDEX}: names {len(found)} {solver} default runs of "
-                    f"{case}, expected one (run `python -m verification verify {case}`)")
+            raise ValueError(f"{Path(root) / report.INDEX}: names {len(found)} {solver} default "
+                             f"runs of {case}, expected one (run `python -m verification "
+                             f"verify {case}`)")
         runs[solver] = Run(Path(found[0]))
     return runs
 
@@ -81,9 +82,10 @@ def main(argv=None) -> int:
     parser.add_argument("case")
     parser.add_argument("--root", type=Path, default=Path("runs") / "verify")
     args = parser.parse_args(argv)
-    runs = default_runs(args.root, args.case)
-    if isinstance(runs, str):
-        parser.error(runs)
+    try:
+        runs = default_runs(args.root, args.case)
+    except ValueError as exc:
+        parser.error(str(exc))
     snapshots = runs["sph"].case["loading"]["snapshots"]
     for row in band_table(runs["sph"], runs["fem"], snapshots):
         print("  ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
