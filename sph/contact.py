@@ -41,6 +41,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from .records import IMAGE_SLOTS
+
 
 def polyline_distance(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
     """Distance from each point (n, 2) to an open polyline (K, 2), numpy, chunked."""
@@ -84,6 +86,8 @@ class SegmentGrid:
             normal = np.column_stack([-t[:, 1], t[:, 0]])
         self.seg = np.ascontiguousarray(np.column_stack([a, b]))
         self.normal = np.ascontiguousarray(normal)
+        self.vertex_turn, self.vertex_rate, self.vertex_spread = vertex_turning(a, b, normal,
+                                                                                cell)
         self.x_range = np.array([surface[0, 0], surface[-1, 0]])
         lo = np.minimum(a, b).min(axis=0) - reach
         hi = np.maximum(a, b).max(axis=0) + reach
@@ -105,20 +109,56 @@ class SegmentGrid:
         self.items = np.array([k for bk in buckets for k in bk], dtype=np.int64)
 
 
+def vertex_turning(a: np.ndarray, b: np.ndarray, normal: np.ndarray, cell: float):
+    """Curvature of a polyline (segments a -> b, unit normals out of the die) at its
+    vertices. Each interior vertex turns the normal by dn . t (> 0 where the die is convex
+    towards the body). Where the shorter segment beside it is under `cell`, that turn is a
+    sampled curve's: a hat of half width `spread` (that segment) and height turn / spread,
+    which tile a uniformly sampled arc into its curvature 1/R. Where both segments are longer,
+    the vertex is a sharp corner: no hat (its faces are flat up to it), and
+    `corner_images` adds the images behind it. Returns (turn, rate, spread) per vertex (0 at
+    the polyline's ends)."""
+    length = np.linalg.norm(b - a, axis=1)
+    t = (b - a) / length[:, None]
+    turn = np.zeros(len(a) + 1)
+    rate = np.zeros(len(a) + 1)
+    spread = np.full(len(a) + 1, float(cell))
+    if len(a) > 1:
+        tv = t[:-1] + t[1:]
+        tv /= np.maximum(np.linalg.norm(tv, axis=1), 1e-300)[:, None]
+        turn[1:-1] = ((normal[1:] - normal[:-1]) * tv).sum(axis=1)
+        shorter = np.minimum(length[:-1], length[1:])
+        curve = shorter <= cell
+        spread[1:-1][curve] = shorter[curve]
+        rate[1:-1][curve] = turn[1:-1][curve] / shorter[curve]
+    return np.ascontiguousarray(turn), np.ascontiguousarray(rate), np.ascontiguousarray(spread)
+
+
+@njit(cache=True, inline="always")
+def foot_curvature(fx, fy, k, seg, rate, spread):
+    """Curvature of the die surface at the foot point f on segment k, 1/m: the sum of the
+    hats of the segment's two end vertices (`vertex_turning`)."""
+    d0 = math.hypot(fx - seg[k, 0], fy - seg[k, 1])
+    d1 = math.hypot(fx - seg[k, 2], fy - seg[k, 3])
+    return (rate[k] * max(0.0, 1.0 - d0 / spread[k])
+            + rate[k + 1] * max(0.0, 1.0 - d1 / spread[k + 1]))
+
+
 @njit(cache=True, inline="always")
 def closest_on_surface(px, py, seg, normal, origin, cell, nx, ny, start, items, xlo, xhi):
     """Signed distance from a die-frame point to the surface and the contact normal.
 
     Returns
     -------
-    (found, gap, nx, ny)
+    (found, gap, nx, ny, k)
         found False when no segment is within reach or the point is beyond the die's x range;
-        gap > 0 outside the die; (nx, ny) the unit normal out of the die at the closest point.
+        gap > 0 outside the die; (nx, ny) the unit normal out of the die at the closest point;
+        k the segment that point lies on (-1 when not found).
     """
     ci = int(math.floor((px - origin[0]) / cell))
     cj = int(math.floor((py - origin[1]) / cell))
     if ci < 0 or cj < 0 or ci >= nx or cj >= ny:
-        return False, 0.0, 0.0, 0.0
+        return False, 0.0, 0.0, 0.0, -1
     c = ci + nx * cj
     best = 1e300
     bk = -1
@@ -146,14 +186,14 @@ def closest_on_surface(px, py, seg, normal, origin, cell, nx, ny, start, items, 
             bqx = qx
             bqy = qy
     if bk < 0:
-        return False, 0.0, 0.0, 0.0
+        return False, 0.0, 0.0, 0.0, -1
     nseg = seg.shape[0]
     mx = normal[bk, 0]
     my = normal[bk, 1]
     if bt <= 0.0 or bt >= 1.0:
         if (bt <= 0.0 and bk == 0) or (bt >= 1.0 and bk == nseg - 1):
             if px < xlo or px > xhi:
-                return False, 0.0, 0.0, 0.0
+                return False, 0.0, 0.0, 0.0, -1
         else:
             adj = bk - 1 if bt <= 0.0 else bk + 1
             mx += normal[adj, 0]
@@ -167,11 +207,11 @@ def closest_on_surface(px, py, seg, normal, origin, cell, nx, ny, start, items, 
     dist = math.sqrt(best)
     side = dxp * mx + dyp * my
     if bt > 0.0 and bt < 1.0:
-        return True, side, mx, my
+        return True, side, mx, my, bk
     sgn = 1.0 if side >= 0.0 else -1.0
     if dist > 1e-12 * cell:
-        return True, sgn * dist, sgn * dxp / dist, sgn * dyp / dist
-    return True, 0.0, mx, my
+        return True, sgn * dist, sgn * dxp / dist, sgn * dyp / dist, bk
+    return True, 0.0, mx, my, bk
 
 
 @njit(cache=True, inline="always")
@@ -205,7 +245,8 @@ def die_geometry(body, dcon, grid, ux, uy, reach, prox, candidates):
         upper and a lower die find particles to different depths, the mirror images are
         chosen asymmetrically and a compressed block shears into a trapezoid.
     prox : records.Proximity, out
-        found (the die is within reach), gap, nrm and deff (d_i0 |F^T n|) of each particle.
+        found (the die is within reach), gap, nrm, deff (d_i0 |F^T n|) and curv (the die's
+        curvature at the closest point) of each particle.
     candidates : (C,) int array
         The particles that can be within reach (`SegmentGrid` box); the others are not found.
     """
@@ -215,16 +256,19 @@ def die_geometry(body, dcon, grid, ux, uy, reach, prox, candidates):
     gap = prox.gap
     nrm = prox.nrm
     deff = prox.deff
+    curv = prox.curv
     found[:] = False
     for c in prange(candidates.shape[0]):  # candidates are distinct: no write conflicts
         i = candidates[c]
-        f, g, a, b = closest_on_grid(x[i, 0] - ux, x[i, 1] - uy, grid)
+        f, g, a, b, k = closest_on_grid(x[i, 0] - ux, x[i, 1] - uy, grid)
         if f and g > reach:
             f = False
         found[i] = f
         gap[i] = g
         nrm[i, 0] = a
         nrm[i, 1] = b
+        curv[i] = foot_curvature(x[i, 0] - ux - g * a, x[i, 1] - uy - g * b, k, grid.seg,
+                                 grid.vrate, grid.vspread) if f else 0.0
         if f:
             gx = F[i, 0] * a + F[i, 2] * b
             gy = F[i, 1] * a + F[i, 3] * b
@@ -247,6 +291,9 @@ FRICTION_MEMORY = 1.0
 # Largest image volume ratio on a concave die (`image_jacobian`), where a conforming layer's
 # images spread and the ratio grows without bound as the gap nears the radius.
 IMAGE_JACOBIAN_MAX = 3.0
+# Largest image fan on a concave die (`select_ghosts`): the spread images of a particle are
+# split into up to this many, each of at most its own volume.
+FAN_MAX = 6
 
 
 @njit(cache=True, inline="always")
@@ -288,8 +335,21 @@ def image_jacobian(x, nbr, count, found, nrm, i, g, near):
     return min(max(jac, 0.0), IMAGE_JACOBIAN_MAX)
 
 
+@njit(cache=True, inline="always")
+def concave_spread(g, kap):
+    """Area ratio (1 - g kap) / (1 + g kap) of the mirror map at gap g from a die of
+    curvature kap < 0 (radius -1/kap), capped at FAN_MAX: it grows without bound as g nears
+    the radius."""
+    den = 1.0 + g * kap
+    num = 1.0 - g * kap
+    if den * FAN_MAX <= num:
+        return float(FAN_MAX)
+    return num / den
+
+
 @njit(cache=True, parallel=True)
-def select_ghosts(body, nb, spacing, found, gap, nrm, deff, vdie, reach, im, landed_share):
+def select_ghosts(body, nb, spacing, found, gap, nrm, deff, curv, rigid, vdie, reach, im,
+                  landed_share):
     """Which particles get a mirror image behind a die, and of which die.
 
     The image is the die's reaction written as a symmetry plane, so it may only stand where
@@ -326,7 +386,16 @@ def select_ghosts(body, nb, spacing, found, gap, nrm, deff, vdie, reach, im, lan
     column's, 7.7 % with the next two's).
 
     On a curved die the images of a conforming layer crowd (convex) or spread (concave):
-    each image's volume is scaled by the mirror map's area ratio (`image_jacobian`).
+    each image's volume is scaled by the mirror map's area ratio. On a convex die that ratio
+    is fitted from the neighbours' normals (`image_jacobian`), which spreads the jump at a
+    fillet's ends over a particle's width (on a flat, where the fit sees a concave fillet
+    beside it, the ratio stays 1). On a concave die it is taken from the die's own
+    curvature at the foot, J = (1 - g kappa) / (1 + g kappa) (`concave_spread`), and the
+    image is split into a fan of k = round(J) images, each of volume J / k, turned about the
+    foot's centre of curvature to stand J / k lateral spacings apart: one image of volume
+    J would stand for a row J spacings long (the fit underestimates J there, and the
+    single image leaves the force of an unresolved row). Near a concave corner the die
+    behind the other faces is filled by `corner_images`.
 
     Parameters
     ----------
@@ -335,14 +404,17 @@ def select_ghosts(body, nb, spacing, found, gap, nrm, deff, vdie, reach, im, lan
     nb : records.Neighbours
     spacing : float
         Initial spacing, m.
-    found, gap, deff : (D, N) arrays; nrm : (D, N, 2) — from `die_geometry` per die.
+    found, gap, deff, curv : (D, N) arrays; nrm : (D, N, 2) — from `die_geometry` per die.
+    rigid : int
+        Dies 0 .. rigid - 1 are rigid, with a surface curvature (curv); the others are
+        elastic particle dies, whose images keep the fitted volume ratio.
     vdie : (D, 2) float array
         Die velocities.
     reach : float
     im : records.Images, out
-        gdie, gn, ggap, gvd and gw of each particle (see `passes.velocity_gradient`); gvd is
-        the velocity the image's normal motion is mirrored about: the die's once landed, the
-        particle's own before, a blend between.
+        gdie, gn, ggap, gvd, gw, gk, gc and gdth of each particle (see
+        `passes.velocity_gradient`); gvd is the velocity the image's normal motion is
+        mirrored about: the die's once landed, the particle's own before, a blend between.
     landed_share : (N,) float array, out
         That blend's die share (0 before landing, 1 landed), so a caller with a local die
         velocity (an elastic die's partner particle) blends the same way.
@@ -357,6 +429,7 @@ def select_ghosts(body, nb, spacing, found, gap, nrm, deff, vdie, reach, im, lan
     ggap = im.ggap
     gvd = im.gvd
     gw = im.gw
+    gk = im.gk
     nd = found.shape[0]
     n = nbr.shape[0]
     for i in prange(n):
@@ -410,14 +483,264 @@ def select_ghosts(body, nb, spacing, found, gap, nrm, deff, vdie, reach, im, lan
                 gvd[i, 1] = v[i, 1] + bl * (vdie[best, 1] - v[i, 1])
             gx = F[i, 0] * gn[i, 0] + F[i, 2] * gn[i, 1]
             gy = F[i, 1] * gn[i, 0] + F[i, 3] * gn[i, 1]
-            # the nearest neighbours along the die: the curvature is local, within 1.1 of
-            # the current spacing along it (the fit over 2h smears a fillet into its flats)
-            near = 1.1 * spacing / max(math.sqrt(gx * gx + gy * gy), 1e-12)
-            gw[i] = bw * image_jacobian(x, nbr, count, found[best], nrm[best], i, ggap[i],
-                                        near)
+            thin = max(math.sqrt(gx * gx + gy * gy), 1e-12)
+            kap = curv[best, i]
+            if kap < 0.0:
+                jac = concave_spread(ggap[i], kap)
+                k = max(1, int(jac + 0.5))
+                gw[i] = bw * jac / k
+                # the fan's images J / k lateral spacings apart on the image's arc about
+                # the foot's centre of curvature (1 / |kap| from it on the body side)
+                cx = x[i, 0] - (ggap[i] + 1.0 / kap) * gn[i, 0]
+                cy = x[i, 1] - (ggap[i] + 1.0 / kap) * gn[i, 1]
+                arc = math.hypot(x[i, 0] - cx, x[i, 1] - cy) + 2.0 * ggap[i]
+                gk[i] = put_fan(im, i, 0, x[i, 0], x[i, 1], cx, cy, gn[i, 0], gn[i, 1],
+                                ggap[i], gw[i], k, jac * spacing / thin / (k * arc))
+            else:
+                # the nearest neighbours along the die: the curvature is local, within 1.1
+                # of the current spacing along it (the fit over 2h smears a fillet into its
+                # flats); a flat foot beside a concave fillet keeps its own volume
+                near = 1.1 * spacing / thin
+                jac = image_jacobian(x, nbr, count, found[best], nrm[best], i, ggap[i], near)
+                gw[i] = bw * (min(jac, 1.0) if best < rigid else jac)
+                gk[i] = put_fan(im, i, 0, x[i, 0], x[i, 1], 0.0, 0.0, gn[i, 0], gn[i, 1],
+                                ggap[i], gw[i], 1, 0.0)
         else:
             ggap[i] = 0.0
             gw[i] = 0.0
+            gk[i] = 0
+
+
+@njit(cache=True, inline="always")
+def put_fan(im, i, start, px, py, cx, cy, n0, n1, g, w, k, dth):
+    """Write k images of particle i into its slots from `start` (as many as fit): its mirror
+    image (from its position p) across the plane at distance g with normal n, turned about
+    (cx, cy) by
+    (q - (k - 1) / 2) dth for q < k, each mirroring about the normal turned with it, each of
+    weight w. Returns the slots now used."""
+    k = min(k, IMAGE_SLOTS - start)
+    for q in range(k):
+        s = start + q
+        if k == 1:
+            im.goff[s, i, 0] = -(2.0 * g * n0)
+            im.goff[s, i, 1] = -(2.0 * g * n1)
+            im.gsn[s, i, 0] = n0
+            im.gsn[s, i, 1] = n1
+        else:
+            a = (q - 0.5 * (k - 1)) * dth
+            ca = math.cos(a)
+            sa = math.sin(a)
+            p0 = px - 2.0 * g * n0 - cx
+            p1 = py - 2.0 * g * n1 - cy
+            im.goff[s, i, 0] = cx + ca * p0 - sa * p1 - px
+            im.goff[s, i, 1] = cy + sa * p0 + ca * p1 - py
+            im.gsn[s, i, 0] = ca * n0 - sa * n1
+            im.gsn[s, i, 1] = sa * n0 + ca * n1
+        im.gsw[s, i] = w
+    return start + k
+
+
+@njit(cache=True, inline="always")
+def line_touch(x, F, spacing, found, deff, i, nbr, count, fx, fy, m0, m1, window):
+    """Approach weight of the die face through f with normal m near particle i: the largest
+    `select_ghosts` ramp over i and its neighbours within `window` lateral spacings of f
+    along the face, by their distance to the face's line."""
+    w = 0.0
+    for kk in range(count[i] + 1):
+        j = nbr[i, kk] if kk < count[i] else np.int64(i)
+        if not found[j]:
+            continue
+        ex = x[j, 0] - fx
+        ey = x[j, 1] - fy
+        gx = F[j, 0] * m0 + F[j, 2] * m1
+        gy = F[j, 1] * m0 + F[j, 3] * m1
+        lateral = spacing / max(math.sqrt(gx * gx + gy * gy), 1e-12)
+        if abs(-ex * m1 + ey * m0) > window * lateral:
+            continue
+        g = ex * m0 + ey * m1
+        if g > 0.0 and g < GHOST_APPROACH * deff[j]:
+            w = max(w, smoothstep((GHOST_APPROACH * deff[j] - g)
+                                  / ((GHOST_APPROACH - 1.0) * deff[j])))
+    return w
+
+
+@njit(cache=True, parallel=True)
+def corner_images(body, nb, spacing, found, deff, grid, ux, uy, die, reach, im):
+    """Images of the particles near a rigid die's concave corners across its other faces.
+
+    A particle's mirror image (`select_ghosts`) fills the die behind its own face. Near a
+    concave corner the die behind the other face, and the wedge behind the corner, are
+    filled by nobody: each particle b there also gets the image 2 f - b for every other
+    critical point f of its distance to the surface within `reach` (the perpendicular foot
+    on another face, and the corner itself where that distance has a maximum), kept when
+    f is also the image's own closest surface point (the image lies in the part of the die
+    that f is the nearest surface of; on a sharp right-angled corner these are the method
+    of images' second and third images). Its weight is the approach ramp of that face (the
+    corner's: the lesser of its two faces'), so a face the body does not yet touch gets no
+    image; on a curved stretch it is a fan as in `select_ghosts`.
+
+    Parameters
+    ----------
+    body, nb : the workpiece's records.Particles and records.Neighbours.
+    spacing : float
+    found, deff : (N,) arrays of this die (`die_geometry`).
+    grid : records.DieGrid
+    ux, uy : float
+        The die's displacement, m.
+    die : int
+        The die's index in the images (gdie).
+    reach : float
+    im : records.Images, in and out: the slots after gk of this die's imaged particles.
+    """
+    x = body.x
+    F = body.F
+    nbr = nb.nbr
+    count = nb.count
+    seg = grid.seg
+    normal = grid.normal
+    nseg = seg.shape[0]
+    tol = 0.05 * spacing
+    for i in prange(x.shape[0]):
+        if im.gdie[i] != die or im.gk[i] >= IMAGE_SLOTS:
+            continue
+        px = x[i, 0] - ux
+        py = x[i, 1] - uy
+        ci = int((px - grid.origin[0]) / grid.cell)
+        cj = int((py - grid.origin[1]) / grid.cell)
+        if ci < 0 or cj < 0 or ci >= grid.nx or cj >= grid.ny:
+            continue
+        c = ci + grid.nx * cj
+        n0 = im.gn[i, 0]
+        n1 = im.gn[i, 1]
+        # the images so far (their positions, die frame; the mirror image itself before its
+        # fan) against duplicates: between two chords of a sampled arc the distance has a
+        # maximum next to the foot, whose image is the mirror image again
+        kept0 = np.empty(IMAGE_SLOTS + 1)
+        kept1 = np.empty(IMAGE_SLOTS + 1)
+        kept0[0] = px - 2.0 * im.ggap[i] * n0
+        kept1[0] = py - 2.0 * im.ggap[i] * n1
+        nk = 1
+        for q in range(im.gk[i]):
+            kept0[nk] = px + im.goff[q, i, 0]
+            kept1[nk] = py + im.goff[q, i, 1]
+            nk += 1
+        for s in range(grid.start[c], grid.start[c + 1]):
+            if im.gk[i] >= IMAGE_SLOTS:
+                break
+            k = grid.items[s]
+            ax = seg[k, 0]
+            ay = seg[k, 1]
+            ex = seg[k, 2] - ax
+            ey = seg[k, 3] - ay
+            ll = ex * ex + ey * ey
+            for corner in range(2):
+                if corner == 0:
+                    # the perpendicular foot on segment k, another face than the particle's
+                    t = ((px - ax) * ex + (py - ay) * ey) / ll
+                    if t < 0.0 or t > 1.0:
+                        continue
+                    m0 = normal[k, 0]
+                    m1 = normal[k, 1]
+                    if m0 * n0 + m1 * n1 > 0.9:
+                        continue
+                    fx = ax + t * ex
+                    fy = ay + t * ey
+                    if (px - fx) * m0 + (py - fy) * m1 <= 0.0:
+                        continue
+                    kap = foot_curvature(fx, fy, k, seg, grid.vrate, grid.vspread)
+                else:
+                    # the corner at the segment's end: a maximum of the distance there
+                    if k + 1 >= nseg or grid.vturn[k + 1] >= 0.0:
+                        continue
+                    fx = seg[k, 2]
+                    fy = seg[k, 3]
+                    if (fx - px) * ex + (fy - py) * ey <= 0.0:
+                        continue
+                    if ((fx - px) * (seg[k + 1, 2] - fx) + (fy - py) * (seg[k + 1, 3] - fy)
+                            >= 0.0):
+                        continue
+                    kap = grid.vrate[k + 1] if grid.vrate[k + 1] < 0.0 else -np.inf
+                dist = math.hypot(px - fx, py - fy)
+                if dist > reach or dist == 0.0:
+                    continue
+                if corner == 1:
+                    m0 = (px - fx) / dist
+                    m1 = (py - fy) / dist
+                yx = 2.0 * fx - px
+                yy = 2.0 * fy - py
+                dup = False
+                for q in range(nk):
+                    if (kept0[q] - yx) ** 2 + (kept1[q] - yy) ** 2 < (0.3 * spacing) ** 2:
+                        dup = True
+                if dup:
+                    continue
+                # the image must lie where f is the die's nearest surface point
+                ok, depth, qn0, qn1, _ = closest_on_grid(yx, yy, grid)
+                if not ok or depth >= 0.0 or math.hypot(yx - depth * qn0 - fx,
+                                                       yy - depth * qn1 - fy) > tol:
+                    continue
+                if corner == 0:
+                    w = line_touch(x, F, spacing, found, deff, i, nbr, count, fx + ux,
+                                   fy + uy, m0, m1, 0.5)
+                else:
+                    w = min(line_touch(x, F, spacing, found, deff, i, nbr, count, fx + ux,
+                                       fy + uy, normal[k, 0], normal[k, 1], 1.0),
+                            line_touch(x, F, spacing, found, deff, i, nbr, count, fx + ux,
+                                       fy + uy, normal[k + 1, 0], normal[k + 1, 1], 1.0))
+                if w <= 0.0:
+                    continue
+                kept0[nk] = yx
+                kept1[nk] = yy
+                nk += 1
+                jac = 1.0
+                kf = 1
+                cx = 0.0
+                cy = 0.0
+                dth = 0.0
+                if kap < 0.0 and kap > -np.inf:
+                    jac = abs((1.0 - dist * kap) / (1.0 + dist * kap)) \
+                        if abs(1.0 + dist * kap) * FAN_MAX > abs(1.0 - dist * kap) \
+                        else float(FAN_MAX)
+                    kf = max(1, int(jac + 0.5))
+                    if kf > 1:
+                        cx = fx - m0 / kap
+                        cy = fy - m1 / kap
+                        gx = F[i, 0] * m0 + F[i, 2] * m1
+                        gy = F[i, 1] * m0 + F[i, 3] * m1
+                        lateral = spacing / max(math.sqrt(gx * gx + gy * gy), 1e-12)
+                        dth = jac * lateral / (kf * math.hypot(yx - cx, yy - cy))
+                first = im.gk[i]
+                last = put_fan(im, i, first, px, py, cx, cy, m0, m1, dist, w * jac / kf, kf,
+                               dth)
+                # a fan's images off the curved stretch (past its ends) lie where another
+                # face is the nearest: they are not this foot's, drop them
+                used = first
+                for q in range(first, last):
+                    ok, depth, qn0, qn1, _ = closest_on_grid(px + im.goff[q, i, 0],
+                                                             py + im.goff[q, i, 1], grid)
+                    if not ok or depth >= 0.0 or \
+                            qn0 * im.gsn[q, i, 0] + qn1 * im.gsn[q, i, 1] < 0.95:
+                        continue
+                    im.goff[used, i, 0] = im.goff[q, i, 0]
+                    im.goff[used, i, 1] = im.goff[q, i, 1]
+                    im.gsn[used, i, 0] = im.gsn[q, i, 0]
+                    im.gsn[used, i, 1] = im.gsn[q, i, 1]
+                    im.gsw[used, i] = im.gsw[q, i]
+                    used += 1
+                im.gk[i] = used
+
+
+@njit(cache=True, parallel=True)
+def mark_image_neighbours(nb, im):
+    """gnear: whether the particle or one of its neighbours has an image, so the passes
+    sweep for images only where there are some."""
+    for i in prange(nb.count.shape[0]):
+        near = im.gdie[i] >= 0
+        for kk in range(nb.count[i]):
+            if near:
+                break
+            near = im.gdie[nb.nbr[i, kk]] >= 0
+        im.gnear[i] = near
 
 
 @njit(cache=True)
@@ -565,7 +888,7 @@ def inside_any(x, grid, ux, uy):
     n = x.shape[0]
     out = np.full(n, np.nan)
     for i in range(n):
-        found, gap, a, b = closest_on_grid(x[i, 0] - ux, x[i, 1] - uy, grid)
+        found, gap, a, b, _ = closest_on_grid(x[i, 0] - ux, x[i, 1] - uy, grid)
         if found:
             out[i] = gap
     return out

@@ -75,7 +75,8 @@ def velocity_gradient(body, nb, im, h, kind, correct, lam_min, want_art, w_spaci
         at x_j - 2 ggap_j gn_j with velocity gvd_j + Q (v_j - gvd_j), Q = I - 2 n n^T
         (free-slip symmetry about gvd_j: the die velocity once landed, v_j before), weighted
         by gw_j (its volume fraction: images switch on smoothly as the particle comes into
-        contact). Writes Lg, the images' part of L (for
+        contact); in general it has gk_j images, slot q at x_j + goff_jq mirrored about
+        gsn_jq with weight gsw_jq (`images.image_offset`). Writes Lg, the images' part of L (for
         the energy bookkeeping: it feeds internal energy without a particle force).
     h : float
         Smoothing length, m.
@@ -105,10 +106,12 @@ def velocity_gradient(body, nb, im, h, kind, correct, lam_min, want_art, w_spaci
     grad = nb.grad
     art_factor = nb.art_factor
     gdie = im.gdie
-    gn = im.gn
-    ggap = im.ggap
     gvd = im.gvd
-    gw = im.gw
+    gk = im.gk
+    goff = im.goff
+    gsn = im.gsn
+    gsw = im.gsw
+    gnear = im.gnear
     Lg = im.Lg
     n = x.shape[0]
     supp2 = 4.0 * h * h
@@ -126,65 +129,64 @@ def velocity_gradient(body, nb, im, h, kind, correct, lam_min, want_art, w_spaci
         hyy = 0.0
         xi0 = x[i, 0]
         xi1 = x[i, 1]
-        # one sweep over the row: each neighbour, then its mirror image if it has one (the
-        # images of i's neighbours and of i itself, entry kk == count[i])
-        for kk in range(count[i] + 1):
-            if kk < count[i]:
-                j = nbr[i, kk]
-                dx0 = xi0 - x[j, 0]
-                dx1 = xi1 - x[j, 1]
-                r2 = dx0 * dx0 + dx1 * dx1
-                if r2 >= supp2 or r2 == 0.0:
-                    grad[i, kk] = 0.0
-                    if want_art:
-                        art_factor[i, kk] = 0.0
-                else:
-                    r = math.sqrt(r2)
-                    g = kernel_dw(r, h, kind) / r
-                    grad[i, kk] = g
-                    if want_art:
-                        q = kernel_w(r, h, kind) / w_spacing
-                        if art_n == 4.0:
-                            q2 = q * q
-                            art_factor[i, kk] = q2 * q2
-                        else:
-                            art_factor[i, kk] = q ** art_n
-                    vj = m[j] / rho[j]
-                    wx = g * dx0
-                    wy = g * dx1
-                    dv0 = v[j, 0] - v[i, 0]
-                    dv1 = v[j, 1] - v[i, 1]
-                    gxx += vj * dv0 * wx
-                    gxy += vj * dv0 * wy
-                    gyx += vj * dv1 * wx
-                    gyy += vj * dv1 * wy
-                    mxx -= vj * dx0 * wx
-                    mxy -= vj * dx0 * wy
-                    myy -= vj * dx1 * wy
-            else:
-                j = np.int64(i)
-            if not use_ghosts or gdie[j] < 0:
-                continue
-            n0 = gn[j, 0]
-            n1 = gn[j, 1]
-            dx0, dx1, r2 = image_offset(xi0, xi1, x, j, ggap, n0, n1)
+        for kk in range(count[i]):
+            j = nbr[i, kk]
+            dx0 = xi0 - x[j, 0]
+            dx1 = xi1 - x[j, 1]
+            r2 = dx0 * dx0 + dx1 * dx1
             if r2 >= supp2 or r2 == 0.0:
+                grad[i, kk] = 0.0
+                if want_art:
+                    art_factor[i, kk] = 0.0
+            else:
+                r = math.sqrt(r2)
+                g = kernel_dw(r, h, kind) / r
+                grad[i, kk] = g
+                if want_art:
+                    q = kernel_w(r, h, kind) / w_spacing
+                    if art_n == 4.0:
+                        q2 = q * q
+                        art_factor[i, kk] = q2 * q2
+                    else:
+                        art_factor[i, kk] = q ** art_n
+                vj = m[j] / rho[j]
+                wx = g * dx0
+                wy = g * dx1
+                dv0 = v[j, 0] - v[i, 0]
+                dv1 = v[j, 1] - v[i, 1]
+                gxx += vj * dv0 * wx
+                gxy += vj * dv0 * wy
+                gyx += vj * dv1 * wx
+                gyy += vj * dv1 * wy
+                mxx -= vj * dx0 * wx
+                mxy -= vj * dx0 * wy
+                myy -= vj * dx1 * wy
+        # the mirror images of i's neighbours and of i itself (entry kk == count[i])
+        for kk in range(count[i] + 1 if use_ghosts and gnear[i] else 0):
+            j = nbr[i, kk] if kk < count[i] else np.int64(i)
+            if gdie[j] < 0:
                 continue
-            r = math.sqrt(r2)
-            g = kernel_dw(r, h, kind) / r
-            vj = gw[j] * m[j] / rho[j]
-            wx = g * dx0
-            wy = g * dx1
-            u0, u1 = image_velocity(v, gvd, j, n0, n1)
-            dv0 = u0 - v[i, 0]
-            dv1 = u1 - v[i, 1]
-            hxx += vj * dv0 * wx
-            hxy += vj * dv0 * wy
-            hyx += vj * dv1 * wx
-            hyy += vj * dv1 * wy
-            mxx -= vj * dx0 * wx
-            mxy -= vj * dx0 * wy
-            myy -= vj * dx1 * wy
+            for sl in range(gk[j]):
+                dx0, dx1, r2 = image_offset(xi0, xi1, x, j, goff, sl)
+                if r2 >= supp2 or r2 == 0.0:
+                    continue
+                n0 = gsn[sl, j, 0]
+                n1 = gsn[sl, j, 1]
+                r = math.sqrt(r2)
+                g = kernel_dw(r, h, kind) / r
+                vj = gsw[sl, j] * m[j] / rho[j]
+                wx = g * dx0
+                wy = g * dx1
+                u0, u1 = image_velocity(v, gvd, j, n0, n1)
+                dv0 = u0 - v[i, 0]
+                dv1 = u1 - v[i, 1]
+                hxx += vj * dv0 * wx
+                hxy += vj * dv0 * wy
+                hyx += vj * dv1 * wx
+                hyy += vj * dv1 * wy
+                mxx -= vj * dx0 * wx
+                mxy -= vj * dx0 * wy
+                myy -= vj * dx1 * wy
         gxx += hxx
         gxy += hxy
         gyx += hyx
@@ -336,9 +338,11 @@ def momentum(body, nb, im, mat, h, kind, alpha, beta, reconstruct, want_art, use
     grad = nb.grad
     art_factor = nb.art_factor
     gdie = im.gdie
-    gn = im.gn
-    ggap = im.ggap
-    gw = im.gw
+    gk = im.gk
+    goff = im.goff
+    gsn = im.gsn
+    gsw = im.gsw
+    gnear = im.gnear
     fg = im.fg
     c = mat.c
     young = mat.E
@@ -359,86 +363,85 @@ def momentum(body, nb, im, mat, h, kind, alpha, beta, reconstruct, want_art, use
             for d in range(fg.shape[0]):
                 fg[d, i, 0] = 0.0
                 fg[d, i, 1] = 0.0
-        # one sweep over the row: each neighbour, then its mirror image if it has one (entry
-        # kk == count[i] is i's own image)
-        for kk in range(count[i] + 1):
-            if kk < count[i]:
-                j = nbr[i, kk]
-                g = grad[i, kk]
-                if g != 0.0:
-                    dx0 = x[i, 0] - x[j, 0]
-                    dx1 = x[i, 1] - x[j, 1]
-                    wx = g * dx0
-                    wy = g * dx1
-                    mj = m[j]
-                    rij = rho[i] / rho[j]  # V_j S_i = m_j (rho_i / rho_j) T_i
-                    ax += mj * ((rij * tixx + T[j, 0]) * wx + (rij * tixy + T[j, 1]) * wy)
-                    ay += mj * ((rij * tiyx + T[j, 2]) * wx + (rij * tiyy + T[j, 3]) * wy)
-                    u0 = v[i, 0] - v[j, 0]
-                    u1 = v[i, 1] - v[j, 1]
-                    if reconstruct:
-                        u0 -= 0.5 * ((L[i, 0] + L[j, 0]) * dx0 + (L[i, 1] + L[j, 1]) * dx1)
-                        u1 -= 0.5 * ((L[i, 2] + L[j, 2]) * dx0 + (L[i, 3] + L[j, 3]) * dx1)
-                    vr = u0 * dx0 + u1 * dx1
-                    pxx = 0.0
-                    pyy = 0.0
-                    pxy = 0.0
-                    if vr < 0.0:
-                        mu = h * vr / (dx0 * dx0 + dx1 * dx1 + eta2)
-                        pi = (-alpha * c * mu + beta * mu * mu) / (0.5 * (rho[i] + rho[j]))
-                        pxx = -pi
-                        pyy = -pi
-                    if want_art:
-                        f = art_factor[i, kk]
-                        pxx += (R[i, 0] + R[j, 0]) * f
-                        pyy += (R[i, 1] + R[j, 1]) * f
-                        pxy += (R[i, 2] + R[j, 2]) * f
-                    nx += mj * (pxx * wx + pxy * wy)
-                    ny += mj * (pxy * wx + pyy * wy)
-                    if hourglass > 0.0:
-                        D0 = X0[i, 0] - X0[j, 0]
-                        D1 = X0[i, 1] - X0[j, 1]
-                        R2 = D0 * D0 + D1 * D1
-                        if R2 < supp2:
-                            rref = math.sqrt(R2)
-                            p0 = 0.5 * ((F[i, 0] + F[j, 0]) * D0 + (F[i, 1] + F[j, 1]) * D1)
-                            p1 = 0.5 * ((F[i, 2] + F[j, 2]) * D0 + (F[i, 3] + F[j, 3]) * D1)
-                            r = math.sqrt(dx0 * dx0 + dx1 * dx1)
-                            e0 = dx0 / r
-                            e1 = dx1 / r
-                            delta = (p0 - dx0) * e0 + (p1 - dx1) * e1
-                            coef = (hourglass * young * (m[j] / rho[j])
-                                    * kernel_w(rref, h, kind) * delta / R2 / rho[i])
-                            nx += coef * e0
-                            ny += coef * e1
-            else:
-                j = np.int64(i)
-            if not use_ghosts or gdie[j] < 0:
+        for kk in range(count[i]):
+            j = nbr[i, kk]
+            g = grad[i, kk]
+            if g != 0.0:
+                dx0 = x[i, 0] - x[j, 0]
+                dx1 = x[i, 1] - x[j, 1]
+                wx = g * dx0
+                wy = g * dx1
+                mj = m[j]
+                rij = rho[i] / rho[j]  # V_j S_i = m_j (rho_i / rho_j) T_i
+                ax += mj * ((rij * tixx + T[j, 0]) * wx + (rij * tixy + T[j, 1]) * wy)
+                ay += mj * ((rij * tiyx + T[j, 2]) * wx + (rij * tiyy + T[j, 3]) * wy)
+                u0 = v[i, 0] - v[j, 0]
+                u1 = v[i, 1] - v[j, 1]
+                if reconstruct:
+                    u0 -= 0.5 * ((L[i, 0] + L[j, 0]) * dx0 + (L[i, 1] + L[j, 1]) * dx1)
+                    u1 -= 0.5 * ((L[i, 2] + L[j, 2]) * dx0 + (L[i, 3] + L[j, 3]) * dx1)
+                vr = u0 * dx0 + u1 * dx1
+                pxx = 0.0
+                pyy = 0.0
+                pxy = 0.0
+                if vr < 0.0:
+                    mu = h * vr / (dx0 * dx0 + dx1 * dx1 + eta2)
+                    pi = (-alpha * c * mu + beta * mu * mu) / (0.5 * (rho[i] + rho[j]))
+                    pxx = -pi
+                    pyy = -pi
+                if want_art:
+                    f = art_factor[i, kk]
+                    pxx += (R[i, 0] + R[j, 0]) * f
+                    pyy += (R[i, 1] + R[j, 1]) * f
+                    pxy += (R[i, 2] + R[j, 2]) * f
+                nx += mj * (pxx * wx + pxy * wy)
+                ny += mj * (pxy * wx + pyy * wy)
+                if hourglass > 0.0:
+                    D0 = X0[i, 0] - X0[j, 0]
+                    D1 = X0[i, 1] - X0[j, 1]
+                    R2 = D0 * D0 + D1 * D1
+                    if R2 < supp2:
+                        rref = math.sqrt(R2)
+                        p0 = 0.5 * ((F[i, 0] + F[j, 0]) * D0 + (F[i, 1] + F[j, 1]) * D1)
+                        p1 = 0.5 * ((F[i, 2] + F[j, 2]) * D0 + (F[i, 3] + F[j, 3]) * D1)
+                        r = math.sqrt(dx0 * dx0 + dx1 * dx1)
+                        e0 = dx0 / r
+                        e1 = dx1 / r
+                        delta = (p0 - dx0) * e0 + (p1 - dx1) * e1
+                        coef = (hourglass * young * (m[j] / rho[j])
+                                * kernel_w(rref, h, kind) * delta / R2 / rho[i])
+                        nx += coef * e0
+                        ny += coef * e1
+        # the mirror images of i's neighbours and of i itself (entry kk == count[i])
+        for kk in range(count[i] + 1 if use_ghosts and gnear[i] else 0):
+            j = nbr[i, kk] if kk < count[i] else np.int64(i)
+            if gdie[j] < 0:
                 continue
-            n0 = gn[j, 0]
-            n1 = gn[j, 1]
-            dx0, dx1, r2 = image_offset(x[i, 0], x[i, 1], x, j, ggap, n0, n1)
-            if r2 >= supp2 or r2 == 0.0:
-                continue
-            r = math.sqrt(r2)
-            g = kernel_dw(r, h, kind) / r
-            wx = g * dx0
-            wy = g * dx1
-            q00 = 1.0 - 2.0 * n0 * n0
-            q01 = -2.0 * n0 * n1
-            q11 = 1.0 - 2.0 * n1 * n1
-            a00 = q00 * T[j, 0] + q01 * T[j, 2]
-            a01 = q00 * T[j, 1] + q01 * T[j, 3]
-            a10 = q01 * T[j, 0] + q11 * T[j, 2]
-            a11 = q01 * T[j, 1] + q11 * T[j, 3]
-            s00 = a00 * q00 + a01 * q01
-            s01 = a00 * q01 + a01 * q11
-            s10 = a10 * q00 + a11 * q01
-            s11 = a10 * q01 + a11 * q11
-            c0 = m[i] * gw[j] * m[j] * ri
-            rij = rho[i] / rho[j]
-            fg[gdie[j], i, 0] += c0 * ((rij * tixx + s00) * wx + (rij * tixy + s01) * wy)
-            fg[gdie[j], i, 1] += c0 * ((rij * tiyx + s10) * wx + (rij * tiyy + s11) * wy)
+            for sl in range(gk[j]):
+                dx0, dx1, r2 = image_offset(x[i, 0], x[i, 1], x, j, goff, sl)
+                if r2 >= supp2 or r2 == 0.0:
+                    continue
+                n0 = gsn[sl, j, 0]
+                n1 = gsn[sl, j, 1]
+                r = math.sqrt(r2)
+                g = kernel_dw(r, h, kind) / r
+                wx = g * dx0
+                wy = g * dx1
+                q00 = 1.0 - 2.0 * n0 * n0
+                q01 = -2.0 * n0 * n1
+                q11 = 1.0 - 2.0 * n1 * n1
+                a00 = q00 * T[j, 0] + q01 * T[j, 2]
+                a01 = q00 * T[j, 1] + q01 * T[j, 3]
+                a10 = q01 * T[j, 0] + q11 * T[j, 2]
+                a11 = q01 * T[j, 1] + q11 * T[j, 3]
+                s00 = a00 * q00 + a01 * q01
+                s01 = a00 * q01 + a01 * q11
+                s10 = a10 * q00 + a11 * q01
+                s11 = a10 * q01 + a11 * q11
+                c0 = m[i] * gsw[sl, j] * m[j] * ri
+                rij = rho[i] / rho[j]
+                fg[gdie[j], i, 0] += c0 * ((rij * tixx + s00) * wx + (rij * tixy + s01) * wy)
+                fg[gdie[j], i, 1] += c0 * ((rij * tiyx + s10) * wx + (rij * tiyy + s11) * wy)
         a_phys[i, 0] = ax * ri
         a_phys[i, 1] = ay * ri
         a_num[i, 0] = nx

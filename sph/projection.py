@@ -75,6 +75,16 @@ def free_surface(x, m, rho, nbr, count, h, kind):
 
 
 @njit(cache=True, inline="always")
+def largest_fan(im):
+    """The most images any particle has (`records.Images.gk`), for the entry counts."""
+    k = 1
+    for a in range(im.gk.shape[0]):
+        if im.gdie[a] >= 0 and im.gk[a] > k:
+            k = im.gk[a]
+    return k
+
+
+@njit(cache=True, inline="always")
 def unknown_count(index):
     """How many particles carry a pressure unknown (index >= 0)."""
     nu = 0
@@ -97,16 +107,19 @@ def assemble(body, nb, im, h, kind, index, eta2, dt):
     nbr = nb.nbr
     count = nb.count
     gdie = im.gdie
-    gn = im.gn
-    ggap = im.ggap
     gvd = im.gvd
-    gw = im.gw
+    gk = im.gk
+    goff = im.goff
+    gsn = im.gsn
+    gsw = im.gsw
+    gnear = im.gnear
     n = x.shape[0]
     nu = unknown_count(index)
     width = nbr.shape[1]
-    rows = np.empty(nu * (2 * width + 3), np.int64)
-    cols = np.empty(nu * (2 * width + 3), np.int64)
-    vals = np.empty(nu * (2 * width + 3))
+    fan = largest_fan(im)
+    rows = np.empty(nu * ((fan + 1) * width + fan + 2), np.int64)
+    cols = np.empty(nu * ((fan + 1) * width + fan + 2), np.int64)
+    vals = np.empty(nu * ((fan + 1) * width + fan + 2))
     rhs = np.zeros(nu)
     supp2 = 4.0 * h * h
     e = 0
@@ -144,34 +157,33 @@ def assemble(body, nb, im, h, kind, index, eta2, dt):
                 vals[e] = c
                 e += 1
         # mirror images behind a die (same P', mirrored normal velocity): zero flux there
-        for kk in range(count[a] + 1):
+        for kk in range(count[a] + 1 if gnear[a] else 0):
             b = nbr[a, kk] if kk < count[a] else np.int64(a)
             if gdie[b] < 0:
                 continue
-            n0 = gn[b, 0]
-            n1 = gn[b, 1]
-            d0, d1, r2 = image_offset(x[a, 0], x[a, 1], x, b, ggap, n0, n1)
-            if r2 >= supp2 or r2 == 0.0:
-                continue
-            r = math.sqrt(r2)
-            g = kernel_dw(r, h, kind) / r
-            wx = g * d0
-            wy = g * d1
-            vb = gw[b] * m[b] / rho[b]
-            u0, u1 = image_velocity(v, gvd, b, n0, n1)
-            gxx += vb * (u0 - v[a, 0]) * wx
-            gxy += vb * (u0 - v[a, 0]) * wy
-            gyx += vb * (u1 - v[a, 1]) * wx
-            gyy += vb * (u1 - v[a, 1]) * wy
-            c = gw[b] * m[b] * 8.0 / (rho[a] + rho[b]) ** 2 * (g * r2) / (r2 + eta2)
-            ib = index[b]
-            if ib != ia:
-                diag -= c
-                if ib >= 0:
-                    rows[e] = ia
-                    cols[e] = ib
-                    vals[e] = c
-                    e += 1
+            for q in range(gk[b]):
+                d0, d1, r2 = image_offset(x[a, 0], x[a, 1], x, b, goff, q)
+                if r2 >= supp2 or r2 == 0.0:
+                    continue
+                r = math.sqrt(r2)
+                g = kernel_dw(r, h, kind) / r
+                wx = g * d0
+                wy = g * d1
+                vb = gsw[q, b] * m[b] / rho[b]
+                u0, u1 = image_velocity(v, gvd, b, gsn[q, b, 0], gsn[q, b, 1])
+                gxx += vb * (u0 - v[a, 0]) * wx
+                gxy += vb * (u0 - v[a, 0]) * wy
+                gyx += vb * (u1 - v[a, 1]) * wx
+                gyy += vb * (u1 - v[a, 1]) * wy
+                c = gsw[q, b] * m[b] * 8.0 / (rho[a] + rho[b]) ** 2 * (g * r2) / (r2 + eta2)
+                ib = index[b]
+                if ib != ia:
+                    diag -= c
+                    if ib >= 0:
+                        rows[e] = ia
+                        cols[e] = ib
+                        vals[e] = c
+                        e += 1
         rows[e] = ia
         cols[e] = ia
         vals[e] = diag
@@ -194,9 +206,10 @@ def correct(body, nb, im, h, kind, P, index, dt):
     nbr = nb.nbr
     count = nb.count
     gdie = im.gdie
-    gn = im.gn
-    ggap = im.ggap
-    gw = im.gw
+    gk = im.gk
+    goff = im.goff
+    gsw = im.gsw
+    gnear = im.gnear
     n = x.shape[0]
     dv = np.zeros((n, 2))
     supp2 = 4.0 * h * h
@@ -218,20 +231,19 @@ def correct(body, nb, im, h, kind, P, index, dt):
             f = m[b] * (pa / rho[a] ** 2 + P[b] / rho[b] ** 2) * g
             ax += f * d0
             ay += f * d1
-        for kk in range(count[a] + 1):
+        for kk in range(count[a] + 1 if gnear[a] else 0):
             b = nbr[a, kk] if kk < count[a] else np.int64(a)
             if gdie[b] < 0:
                 continue
-            n0 = gn[b, 0]
-            n1 = gn[b, 1]
-            d0, d1, r2 = image_offset(x[a, 0], x[a, 1], x, b, ggap, n0, n1)
-            if r2 >= supp2 or r2 == 0.0:
-                continue
-            r = math.sqrt(r2)
-            g = kernel_dw(r, h, kind) / r
-            f = gw[b] * m[b] * (pa / rho[a] ** 2 + P[b] / rho[b] ** 2) * g
-            ax += f * d0
-            ay += f * d1
+            for q in range(gk[b]):
+                d0, d1, r2 = image_offset(x[a, 0], x[a, 1], x, b, goff, q)
+                if r2 >= supp2 or r2 == 0.0:
+                    continue
+                r = math.sqrt(r2)
+                g = kernel_dw(r, h, kind) / r
+                f = gsw[q, b] * m[b] * (pa / rho[a] ** 2 + P[b] / rho[b] ** 2) * g
+                ax += f * d0
+                ay += f * d1
         dv[a, 0] = -dt * ax
         dv[a, 1] = -dt * ay
     return dv
@@ -261,16 +273,18 @@ def divergence_operator(body, nb, im, h, kind, index):
     nbr = nb.nbr
     count = nb.count
     gdie = im.gdie
-    gn = im.gn
-    ggap = im.ggap
     gvd = im.gvd
-    gw = im.gw
+    gk = im.gk
+    goff = im.goff
+    gsn = im.gsn
+    gsw = im.gsw
     n = x.shape[0]
     nu = unknown_count(index)
     width = nbr.shape[1] + 1
-    rows = np.empty(nu * 4 * (2 * width + 1), np.int64)
-    cols = np.empty(nu * 4 * (2 * width + 1), np.int64)
-    vals = np.empty(nu * 4 * (2 * width + 1))
+    size = nu * 4 * ((largest_fan(im) + 1) * width + 1)
+    rows = np.empty(size, np.int64)
+    cols = np.empty(size, np.int64)
+    vals = np.empty(size)
     div = np.zeros(nu)
     supp2 = 4.0 * h * h
     e = 0
@@ -304,27 +318,28 @@ def divergence_operator(body, nb, im, h, kind, index):
                     d += vb * ((v[b, 0] - v[a, 0]) * t0 + (v[b, 1] - v[a, 1]) * t1)
             if gdie[b] < 0:
                 continue
-            n0 = gn[b, 0]
-            n1 = gn[b, 1]
-            d0, d1, r2 = image_offset(x[a, 0], x[a, 1], x, b, ggap, n0, n1)
-            if r2 >= supp2 or r2 == 0.0:
-                continue
-            r = math.sqrt(r2)
-            g = kernel_dw(r, h, kind) / r
-            t0, t1 = _corrected(B, a, g * d0, g * d1)
-            vb = gw[b] * m[b] / rho[b]
-            tn = t0 * n0 + t1 * n1  # Q t = t - 2 (t . n) n
-            rows[e] = ia
-            cols[e] = 2 * b
-            vals[e] = vb * (t0 - 2.0 * tn * n0)
-            rows[e + 1] = ia
-            cols[e + 1] = 2 * b + 1
-            vals[e + 1] = vb * (t1 - 2.0 * tn * n1)
-            e += 2
-            sa0 -= vb * t0
-            sa1 -= vb * t1
-            u0, u1 = image_velocity(v, gvd, b, n0, n1)
-            d += vb * ((u0 - v[a, 0]) * t0 + (u1 - v[a, 1]) * t1)
+            for q in range(gk[b]):
+                d0, d1, r2 = image_offset(x[a, 0], x[a, 1], x, b, goff, q)
+                if r2 >= supp2 or r2 == 0.0:
+                    continue
+                n0 = gsn[q, b, 0]
+                n1 = gsn[q, b, 1]
+                r = math.sqrt(r2)
+                g = kernel_dw(r, h, kind) / r
+                t0, t1 = _corrected(B, a, g * d0, g * d1)
+                vb = gsw[q, b] * m[b] / rho[b]
+                tn = t0 * n0 + t1 * n1  # Q t = t - 2 (t . n) n
+                rows[e] = ia
+                cols[e] = 2 * b
+                vals[e] = vb * (t0 - 2.0 * tn * n0)
+                rows[e + 1] = ia
+                cols[e + 1] = 2 * b + 1
+                vals[e + 1] = vb * (t1 - 2.0 * tn * n1)
+                e += 2
+                sa0 -= vb * t0
+                sa1 -= vb * t1
+                u0, u1 = image_velocity(v, gvd, b, n0, n1)
+                d += vb * ((u0 - v[a, 0]) * t0 + (u1 - v[a, 1]) * t1)
         rows[e] = ia
         cols[e] = 2 * a
         vals[e] = sa0

@@ -27,6 +27,9 @@ from numba.experimental import structref
 F1 = types.Array(types.float64, 1, "C")
 F2 = types.Array(types.float64, 2, "C")
 F3 = types.Array(types.float64, 3, "C")
+# Images a particle may have (`Images.gk`): a fan of up to contact.FAN_MAX mirror images and
+# the images across a concave corner's other faces.
+IMAGE_SLOTS = 10
 I1 = types.Array(types.int64, 1, "C")
 I2 = types.Array(types.int64, 2, "C")
 B1 = types.Array(types.boolean, 1, "C")
@@ -123,7 +126,21 @@ class Images(structref.StructRefProxy):
     gvd : (N, 2)
         That die's velocity, m/s.
     gw : (N,)
-        Weight (volume fraction, 0..1) of the image.
+        Weight (volume fraction) of each of the particle's images.
+    gk : (N,) int64
+        Number of images of the particle (slots 0 .. gk - 1 of the three below): its mirror
+        image, a fan of them where a concave die spreads it, and images across the die's
+        other faces near a concave corner (`contact.select_ghosts`, `contact.corner_images`).
+    goff : (IMAGE_SLOTS, N, 2)
+        Each image's position relative to the particle, m (slot-major: the slot-0 images
+        of neighbouring particles share cache lines).
+    gsn : (IMAGE_SLOTS, N, 2)
+        The die normal each image is mirrored about (Q = I - 2 n n^T).
+    gsw : (IMAGE_SLOTS, N)
+        Each image's weight (volume fraction).
+    gnear : (N,) bool
+        The particle or one of its neighbours has an image (`contact.mark_image_neighbours`):
+        the passes skip the image sweep of the others.
     Lg : (N, 4)
         The images' part of the velocity gradient.
     fg : (D, N, 2)
@@ -151,6 +168,10 @@ class DieGrid(structref.StructRefProxy):
     items : (M,) int64
     xlo, xhi : float
         The die's x range.
+    vturn, vrate, vspread : (S + 1,)
+        Each vertex's turn of the normal (> 0 where the die is convex towards the body) and
+        the surface's curvature as hats at its vertices (`contact.vertex_turning`): height,
+        1/m (0 at a sharp corner), and half width, m.
     """
 
 
@@ -167,6 +188,9 @@ class Proximity(structref.StructRefProxy):
         Unit normal out of the die at the closest point.
     deff : (N,)
         Current contact distance d_i0 |F^T n|, m.
+    curv : (N,)
+        Die surface curvature at the closest point (`contact.foot_curvature`; 0 for an
+        elastic die), 1/m.
     """
 
 
@@ -191,12 +215,15 @@ PARTICLES_TYPE = ParticlesType(PARTICLE_FIELDS)
 NEIGHBOURS_TYPE = NeighboursType([("nbr", I2), ("count", I1), ("grad", F2),
                                   ("art_factor", F2)])
 IMAGES_TYPE = ImagesType([("gdie", I1), ("gn", F2), ("ggap", F1), ("gvd", F2), ("gw", F1),
+                          ("gk", I1), ("goff", F3), ("gsn", F3), ("gsw", F2), ("gnear", B1),
                           ("Lg", F2), ("fg", F3)])
 DIE_GRID_TYPE = DieGridType([("seg", F2), ("normal", F2), ("origin", F1),
                              ("cell", types.float64), ("nx", types.int64),
                              ("ny", types.int64), ("start", I1), ("items", I1),
-                             ("xlo", types.float64), ("xhi", types.float64)])
-PROXIMITY_TYPE = ProximityType([("found", B1), ("gap", F1), ("nrm", F2), ("deff", F1)])
+                             ("xlo", types.float64), ("xhi", types.float64),
+                             ("vturn", F1), ("vrate", F1), ("vspread", F1)])
+PROXIMITY_TYPE = ProximityType([("found", B1), ("gap", F1), ("nrm", F2), ("deff", F1),
+                                ("curv", F1)])
 SURFACE_TYPE = SurfaceType([("idx", I1), ("n0", F2), ("dcon", F1)])
 
 for _proxy, _type in [(Particles, ParticlesType), (Neighbours, NeighboursType),
@@ -240,20 +267,26 @@ def _neighbours(nbr, count, grad, art_factor):
 
 
 @njit(cache=True)
-def _images(gdie, gn, ggap, gvd, gw, Lg, fg):
+def _images(gdie, gn, ggap, gvd, gw, gk, goff, gsn, gsw, gnear, Lg, fg):
     r = structref.new(IMAGES_TYPE)
     r.gdie = gdie
     r.gn = gn
     r.ggap = ggap
     r.gvd = gvd
     r.gw = gw
+    r.gk = gk
+    r.goff = goff
+    r.gsn = gsn
+    r.gsw = gsw
+    r.gnear = gnear
     r.Lg = Lg
     r.fg = fg
     return r
 
 
 @njit(cache=True)
-def _die_grid(seg, normal, origin, cell, nx, ny, start, items, xlo, xhi):
+def _die_grid(seg, normal, origin, cell, nx, ny, start, items, xlo, xhi, vturn, vrate,
+              vspread):
     r = structref.new(DIE_GRID_TYPE)
     r.seg = seg
     r.normal = normal
@@ -265,16 +298,20 @@ def _die_grid(seg, normal, origin, cell, nx, ny, start, items, xlo, xhi):
     r.items = items
     r.xlo = xlo
     r.xhi = xhi
+    r.vturn = vturn
+    r.vrate = vrate
+    r.vspread = vspread
     return r
 
 
 @njit(cache=True)
-def _proximity(found, gap, nrm, deff):
+def _proximity(found, gap, nrm, deff, curv):
     r = structref.new(PROXIMITY_TYPE)
     r.found = found
     r.gap = gap
     r.nrm = nrm
     r.deff = deff
+    r.curv = curv
     return r
 
 
@@ -325,25 +362,37 @@ def neighbours(nbr, count, grad=None, art_factor=None) -> Neighbours:
     return _neighbours(nbr, _c(count, np.int64), grad, art)
 
 
-def images(gdie, gn, ggap, gvd, gw, Lg, fg) -> Images:
-    return _images(_c(gdie, np.int64), _c(gn), _c(ggap), _c(gvd), _c(gw), _c(Lg), _c(fg))
+def images(gdie, gn, ggap, gvd, gw, Lg, fg, gk=None, goff=None, gsn=None, gsw=None,
+           gnear=None) -> Images:
+    """An `Images` record; gk, goff, gsn, gsw and gnear default to fresh arrays (no image)."""
+    n = len(gdie)
+    return _images(_c(gdie, np.int64), _c(gn), _c(ggap), _c(gvd), _c(gw),
+                   _c(gk, np.int64) if gk is not None else np.zeros(n, np.int64),
+                   _c(goff) if goff is not None else np.zeros((IMAGE_SLOTS, n, 2)),
+                   _c(gsn) if gsn is not None else np.zeros((IMAGE_SLOTS, n, 2)),
+                   _c(gsw) if gsw is not None else np.zeros((IMAGE_SLOTS, n)),
+                   _c(gnear, np.bool_) if gnear is not None else np.zeros(n, np.bool_), _c(Lg),
+                   _c(fg))
 
 
 def no_images(n: int, dies: int = 1) -> Images:
     """An `Images` record with no image (gdie = -1 everywhere)."""
-    return _images(np.full(n, -1, np.int64), np.zeros((n, 2)), np.zeros(n), np.zeros((n, 2)),
-                   np.zeros(n), np.zeros((n, 4)), np.zeros((dies, n, 2)))
+    return images(np.full(n, -1, np.int64), np.zeros((n, 2)), np.zeros(n), np.zeros((n, 2)),
+                  np.zeros(n), np.zeros((n, 4)), np.zeros((dies, n, 2)))
 
 
 def die_grid(grid) -> DieGrid:
     """The `DieGrid` record of a `contact.SegmentGrid`."""
     return _die_grid(_c(grid.seg), _c(grid.normal), _c(grid.origin), float(grid.cell),
                      int(grid.nx), int(grid.ny), _c(grid.start, np.int64),
-                     _c(grid.items, np.int64), float(grid.x_range[0]), float(grid.x_range[1]))
+                     _c(grid.items, np.int64), float(grid.x_range[0]), float(grid.x_range[1]),
+                     _c(grid.vertex_turn), _c(grid.vertex_rate), _c(grid.vertex_spread))
 
 
-def proximity(found, gap, nrm, deff) -> Proximity:
-    return _proximity(_c(found, np.bool_), _c(gap), _c(nrm), _c(deff))
+def proximity(found, gap, nrm, deff, curv=None) -> Proximity:
+    """A `Proximity` record; curv defaults to a fresh zero array."""
+    curv = _c(curv) if curv is not None else np.zeros(len(gap))
+    return _proximity(_c(found, np.bool_), _c(gap), _c(nrm), _c(deff), curv)
 
 
 def surface(idx, n0, dcon) -> Surface:

@@ -130,6 +130,8 @@ class RigidDie:
         self.ramp = ramp
         self.grid = contact.SegmentGrid(d["surface"], d["side"], reach, cell)
         self.grid_record = records.die_grid(self.grid)
+        # only a die with a concave corner gives images across its other faces
+        self.concave_corners = bool(np.any(self.grid.vertex_turn < 0.0))
         self.force = np.zeros(2)  # force on the workpiece particles at the last step
         self.impulse = np.zeros(2)  # sum of force x travel since `take_impulses`
         self.n_contact = 0
@@ -168,7 +170,7 @@ class ElasticDie:
         default = np.array([0.0, -1.0]) if self.side == "above" else np.array([0.0, 1.0])
         n0 = np.tile(default, (len(self.surface_idx), 1))
         for s, j in enumerate(self.surface_idx):
-            f, g, a, b = contact.closest_on_surface(pts[j, 0], pts[j, 1], *grid_args(grid))
+            f, g, a, b, _ = contact.closest_on_surface(pts[j, 0], pts[j, 1], *grid_args(grid))
             if f:
                 n0[s] = (a, b)
         self.n0 = np.ascontiguousarray(n0)
@@ -233,6 +235,11 @@ class Body:
         self.ggap = np.zeros(n)
         self.gvd = np.zeros((n, 2))
         self.gw = np.zeros(n)
+        self.gk = np.zeros(n, np.int64)
+        self.goff = np.zeros((records.IMAGE_SLOTS, n, 2))
+        self.gsn = np.zeros((records.IMAGE_SLOTS, n, 2))
+        self.gsw = np.zeros((records.IMAGE_SLOTS, n))
+        self.gnear = np.zeros(n, np.bool_)
         self.fg = np.zeros((1, n, 2))
         self.Lg = np.zeros((n, 4))
         self.max_neighbours = 64
@@ -252,7 +259,8 @@ class Body:
         """Room for the image forces of `dies` dies (fg), and the images record on it."""
         self.fg = np.zeros((dies, len(self.x), 2))
         self.images = records.images(self.gdie, self.gn, self.ggap, self.gvd, self.gw,
-                                     self.Lg, self.fg)
+                                     self.Lg, self.fg, self.gk, self.goff, self.gsn,
+                                     self.gsw, self.gnear)
 
     def ensure_neighbours(self) -> None:
         if self.x_built is not None:
@@ -399,10 +407,11 @@ class DieGeometryStep(Step):
         self.gap = np.zeros((nd, n))
         self.nrm = np.zeros((nd, n, 2))
         self.deff = np.zeros((nd, n))
+        self.curv = np.zeros((nd, n))
         self.vdie = np.zeros((nd, 2))
         self.landed_share = np.zeros(n)
         self.proximity = [records.proximity(self.found[k], self.gap[k], self.nrm[k],
-                                            self.deff[k]) for k in range(nd)]
+                                            self.deff[k], self.curv[k]) for k in range(nd)]
         sim.workpiece.set_image_dies(nd)
         self.candidates = [None] * nd
         self.cand_u = [None] * nd
@@ -439,8 +448,10 @@ class DieGeometryStep(Step):
         b = sim.workpiece
         rebuilt = b.rebuilds != self.cand_build
         self.cand_build = b.rebuilds
+        shifts = []
         for k, d in enumerate(sim.dies):
             u = d.displacement(sim.t)
+            shifts.append(u)
             if rebuilt or self.candidates[k] is None or \
                     2.0 * np.max(np.abs(u - self.cand_u[k])) >= b.skin:
                 self.update_candidates(sim, k, d, u)
@@ -460,8 +471,15 @@ class DieGeometryStep(Step):
                                   sim.die_reach, search, self.proximity[k], self.partner[e])
         if sim.use_ghosts:
             contact.select_ghosts(b.particles, b.neighbours, sim.spacing, self.found,
-                                  self.gap, self.nrm, self.deff, self.vdie, 2.0 * sim.h,
-                                  b.images, self.landed_share)
+                                  self.gap, self.nrm, self.deff, self.curv, nr,
+                                  self.vdie, 2.0 * sim.h, b.images, self.landed_share)
+            for k, d in enumerate(sim.dies):
+                if d.concave_corners:
+                    contact.corner_images(b.particles, b.neighbours, sim.spacing,
+                                          self.found[k], self.deff[k], d.grid_record,
+                                          shifts[k][0], shifts[k][1], k, 2.0 * sim.h,
+                                          b.images)
+            contact.mark_image_neighbours(b.neighbours, b.images)
             for e, d in enumerate(sim.elastic_dies):
                 # an image against an elastic die moves with the die where it stands: its
                 # partner surface particle's velocity, not the surface row's mean, blended

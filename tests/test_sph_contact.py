@@ -213,7 +213,7 @@ def test_mirror_images_only_on_the_contact_patch():
     gn, ggap, gvd, gw = np.zeros((n, 2)), np.zeros(n), np.zeros((n, 2)), np.zeros(n)
     images = records.images(gdie, gn, ggap, gvd, gw, np.zeros((n, 4)), np.zeros((1, n, 2)))
     contact.select_ghosts(body, records.neighbours(nbr, count), dx, found, gap, nrm, deff,
-                          np.zeros((1, 2)), 3e-3, images, np.zeros(n))
+                          np.zeros((1, n)), 1, np.zeros((1, 2)), 3e-3, images, np.zeros(n))
     low = x[:, 1] < 3e-3 + 0.5e-3  # within reach of the die
     on_patch = np.abs(x[:, 0]) < 1.5 * dx
     assert (gdie[low & on_patch] == 0).all()

@@ -85,17 +85,23 @@ def wall_state(profile, x, vol):
     stress = np.tile([-P, -P, 0.0, -P], (n, 1))
     B, T, acc = np.tile([1.0, 0.0, 1.0], (n, 1)), np.zeros((n, 4)), np.zeros((n, 2))
     body = records.particles(x, m=m, rho=rho, stress=stress, B=B, T=T, a_phys=acc)
-    found, gap, deff, nrm = np.zeros((1, n), bool), np.zeros((1, n)), np.zeros((1, n)), \
-        np.zeros((1, n, 2))
+    found, gap, deff, curv = (np.zeros((1, n), bool), np.zeros((1, n)), np.zeros((1, n)),
+                              np.zeros((1, n)))
+    nrm = np.zeros((1, n, 2))
     contact.die_geometry(body, np.full(n, 0.5 * DX), grid, 0.0, 0.0, 2 * H + DX,
-                         records.proximity(found[0], gap[0], nrm[0], deff[0]), np.arange(n))
+                         records.proximity(found[0], gap[0], nrm[0], deff[0], curv[0]),
+                         np.arange(n))
     nbr, count = kernels.build_neighbours(x, 2 * H, 128)
     nb = records.neighbours(nbr, count)
     gdie, gn, ggap, gw = np.full(n, -1, np.int64), np.zeros((n, 2)), np.zeros(n), np.zeros(n)
-    fg = np.zeros((1, n, 2))
-    im = records.images(gdie, gn, ggap, np.zeros((n, 2)), gw, np.zeros((n, 4)), fg)
-    contact.select_ghosts(body, nb, DX, found, gap, nrm, deff, np.zeros((1, 2)), 2 * H, im,
-                          np.zeros(n))
+    fg, gk = np.zeros((1, n, 2)), np.zeros(n, np.int64)
+    goff, gsw = np.zeros((records.IMAGE_SLOTS, n, 2)), np.zeros((records.IMAGE_SLOTS, n))
+    im = records.images(gdie, gn, ggap, np.zeros((n, 2)), gw, np.zeros((n, 4)), fg, gk, goff,
+                        np.zeros((records.IMAGE_SLOTS, n, 2)), gsw)
+    contact.select_ghosts(body, nb, DX, found, gap, nrm, deff, curv, 1, np.zeros((1, 2)),
+                          2 * H, im, np.zeros(n))
+    contact.corner_images(body, nb, DX, found[0], deff[0], grid, 0.0, 0.0, 0, 2 * H, im)
+    contact.mark_image_neighbours(nb, im)
     passes.velocity_gradient(body, nb, im, H, 0, True, 0.15, False, 1.0, 4.0, True)
     passes.stress_flux(stress, B, rho, T)
     passes.momentum(body, nb, im, MAT, H, 0, 0.0, 0.0, False, False, True, 0.0)
@@ -105,9 +111,9 @@ def wall_state(profile, x, vol):
             r = np.hypot(*(x[i] - x[j]))
             if j != i and r < 2 * H:
                 svw[i] += vol[j] * kernels.kernel_w(r, H, 0)
-            if gdie[j] >= 0:
-                r = np.hypot(*(x[i] - x[j] + 2 * ggap[j] * gn[j]))
-                svw[i] += gw[j] * vol[j] * kernels.kernel_w(r, H, 0) if r < 2 * H else 0.0
+            for q in range(gk[j] if gdie[j] >= 0 else 0):
+                r = np.hypot(*(x[i] - x[j] - goff[q, j]))
+                svw[i] += gsw[q, j] * vol[j] * kernels.kernel_w(r, H, 0) if r < 2 * H else 0.0
     return m[:, None] * acc + fg[0], svw
 
 
@@ -134,15 +140,16 @@ def test_flat_wall_is_an_exact_equilibrium():
     assert svw[inner & (row == 0)].mean() == pytest.approx(1.0, rel=0.01)
 
 
-UNMET = pytest.mark.xfail(strict=True, reason="a single mirror image per particle cannot "
-                          "tile the die region of a fillet this tight")
+UNMET = pytest.mark.xfail(strict=True, reason="mirror images (a fan of them on a concave "
+                          "die) cannot tile the die region of a fillet this tight: its rows "
+                          "hold no particle on the arc, whose images would fill the die "
+                          "behind it")
 
 
 @pytest.mark.parametrize("radius, convex", [
-    (4.0, True), (2.0, True), (4.0, False),
+    (4.0, True), (2.0, True), (4.0, False), (2.0, False),
     pytest.param(1.0, True, marks=UNMET), pytest.param(0.5, True, marks=UNMET),
-    pytest.param(2.0, False, marks=UNMET), pytest.param(1.0, False, marks=UNMET),
-    pytest.param(0.5, False, marks=UNMET)])
+    pytest.param(1.0, False, marks=UNMET), pytest.param(0.5, False, marks=UNMET)])
 def test_images_on_a_fillet(radius, convex):
     """A layer conforming to a fillet of radius R spacings under uniform pressure: the
     spurious net force on every first-row particle <= 0.05 P DX (max-norm) and its sum V W
@@ -152,3 +159,58 @@ def test_images_on_a_fillet(radius, convex):
     force, svw = first_row(radius * DX, convex)
     assert force.max() <= 0.05
     assert np.abs(svw - 1.0).max() <= 0.02
+
+
+def corner_layer(gap):
+    """Lattice cells (DX) filling an L of ROWS rows in the right-angled inner corner between
+    the floor y = 0 and a wall at x = gap (the body x < 0, y > 0; gap > 0 leaves it clear
+    of the wall). Returns the die profile, positions, volumes and a first-row mask within
+    LEG - 2h - DX of the corner along either face."""
+    pts = np.array([[-(q + 0.5) * DX, (k + 0.5) * DX] for q in range(2 * ROWS)
+                    for k in range(2 * ROWS) if min(q, k) < ROWS])
+    profile = np.array([[-3 * LEG, 0.0], [gap, 0.0], [gap, 3 * LEG]])
+    first = (np.minimum(-pts[:, 0], pts[:, 1]) < DX) & \
+        (np.maximum(-pts[:, 0], pts[:, 1]) < LEG - 2 * H - DX)
+    return profile, pts, np.full(len(pts), DX * DX), first
+
+
+def test_right_angled_corner_is_an_exact_equilibrium():
+    """A lattice in a right-angled inner corner under uniform pressure: each particle's images
+    across both faces and through the corner (the method of images) complete every support,
+    so the first rows feel no net force (1e-12 P DX, max-norm: round-off) and their sum V W
+    is the flat die's (1e-12, relative)."""
+    profile, x, vol, row, arc = flat_layer()
+    _, svw = wall_state(profile, x, vol)
+    flat = svw[(row == 0) & (np.abs(arc) < 10 * DX)].mean()
+    profile, x, vol, first = corner_layer(0.0)
+    force, svw = wall_state(profile, x, vol)
+    assert np.abs(force[first]).max() < 1e-12 * P * DX
+    assert np.abs(svw[first] / flat - 1.0).max() < 1e-12
+
+
+def test_corner_images_wait_for_the_other_face():
+    """The same corner with the wall 2 spacings clear of the body (within the images' reach
+    of the first rows, but touched by no particle): `corner_images` adds no image, so no
+    image pushes the body towards a wall it has not reached; in contact it adds them."""
+    for gap, added in ((2 * DX, False), (0.0, True)):
+        profile, x, vol, first = corner_layer(gap)
+        n = len(x)
+        grid = records.die_grid(contact.SegmentGrid(profile, "below", 2 * H + 2 * DX, DX))
+        body = records.particles(x, m=RHO * vol, rho=np.full(n, RHO))
+        found, gap_, deff, curv = (np.zeros((1, n), bool), np.zeros((1, n)), np.zeros((1, n)),
+                                   np.zeros((1, n)))
+        nrm = np.zeros((1, n, 2))
+        contact.die_geometry(body, np.full(n, 0.5 * DX), grid, 0.0, 0.0, 2 * H + DX,
+                             records.proximity(found[0], gap_[0], nrm[0], deff[0], curv[0]),
+                             np.arange(n))
+        nb = records.neighbours(*kernels.build_neighbours(x, 2 * H, 128))
+        gk = np.zeros(n, np.int64)
+        im = records.images(np.full(n, -1, np.int64), np.zeros((n, 2)), np.zeros(n),
+                            np.zeros((n, 2)), np.zeros(n), np.zeros((n, 4)),
+                            np.zeros((1, n, 2)), gk)
+        contact.select_ghosts(body, nb, DX, found, gap_, nrm, deff, curv, 1, np.zeros((1, 2)),
+                              2 * H, im, np.zeros(n))
+        before = gk.copy()
+        contact.corner_images(body, nb, DX, found[0], deff[0], grid, 0.0, 0.0, 0, 2 * H, im)
+        assert (gk > before).any() == added
+        assert (gk[first] > before[first]).any() == added
