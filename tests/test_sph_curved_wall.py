@@ -75,33 +75,47 @@ def flat_layer():
             np.repeat(np.arange(ROWS), 40), xs[:, 0])
 
 
-def wall_state(profile, x, vol):
-    """Images of a layer at rest under uniform pressure P against the lower die `profile`:
-    each particle's net force (stress divergence plus its images' force, N/m) and its
-    sum of V W over neighbours, itself and the images."""
+def wall_images(profile, x, vol, corners=True):
+    """A layer at rest under uniform pressure P against the lower die `profile`, with its
+    images (`select_ghosts`, then `corner_images` when `corners`). Returns the particle
+    and neighbour records, the images record and its arrays (gdie, gk, goff, gsw, fg), the
+    stress, B, T and rho arrays and the accelerations."""
     n = len(x)
     grid = records.die_grid(contact.SegmentGrid(profile, "below", 2 * H + 2 * DX, DX))
-    m, rho = RHO * vol, np.full(n, RHO)
+    rho = np.full(n, RHO)
     stress = np.tile([-P, -P, 0.0, -P], (n, 1))
     B, T, acc = np.tile([1.0, 0.0, 1.0], (n, 1)), np.zeros((n, 4)), np.zeros((n, 2))
-    body = records.particles(x, m=m, rho=rho, stress=stress, B=B, T=T, a_phys=acc)
+    body = records.particles(x, m=RHO * vol, rho=rho, stress=stress, B=B, T=T, a_phys=acc)
     found, gap, deff, curv = (np.zeros((1, n), bool), np.zeros((1, n)), np.zeros((1, n)),
                               np.zeros((1, n)))
     nrm = np.zeros((1, n, 2))
     contact.die_geometry(body, np.full(n, 0.5 * DX), grid, 0.0, 0.0, 2 * H + DX,
                          records.proximity(found[0], gap[0], nrm[0], deff[0], curv[0]),
                          np.arange(n))
-    nbr, count = kernels.build_neighbours(x, 2 * H, 128)
-    nb = records.neighbours(nbr, count)
-    gdie, gn, ggap, gw = np.full(n, -1, np.int64), np.zeros((n, 2)), np.zeros(n), np.zeros(n)
-    fg, gk = np.zeros((1, n, 2)), np.zeros(n, np.int64)
+    nb = records.neighbours(*kernels.build_neighbours(x, 2 * H, 128))
+    gdie, gk, fg = np.full(n, -1, np.int64), np.zeros(n, np.int64), np.zeros((1, n, 2))
     goff, gsw = np.zeros((records.IMAGE_SLOTS, n, 2)), np.zeros((records.IMAGE_SLOTS, n))
-    im = records.images(gdie, gn, ggap, np.zeros((n, 2)), gw, np.zeros((n, 4)), fg, gk, goff,
+    im = records.images(gdie, np.zeros((n, 2)), np.zeros(n), np.zeros((n, 2)), np.zeros(n),
+                        np.zeros((n, 4)), fg, gk, goff,
                         np.zeros((records.IMAGE_SLOTS, n, 2)), gsw)
     contact.select_ghosts(body, nb, DX, found, gap, nrm, deff, curv, 1, np.zeros((1, 2)),
                           2 * H, im, np.zeros(n))
-    contact.corner_images(body, nb, DX, found[0], deff[0], grid, 0.0, 0.0, 0, 2 * H, im)
+    if corners:
+        contact.corner_images(body, nb, DX, found[0], deff[0], grid, 0.0, 0.0, 0, 2 * H, im)
     contact.mark_image_neighbours(nb, im)
+    return body, nb, im, (gdie, gk, goff, gsw, fg), (stress, B, T, rho), acc
+
+
+def wall_state(profile, x, vol):
+    """Images of a layer at rest under uniform pressure P against the lower die `profile`:
+    each particle's net force (stress divergence plus its images' force, N/m) and its
+    sum of V W over neighbours, itself and the images."""
+    n = len(x)
+    body, nb, im, arrays, fields, acc = wall_images(profile, x, vol)
+    gdie, gk, goff, gsw, fg = arrays
+    stress, B, T, rho = fields
+    nbr, count = kernels.build_neighbours(x, 2 * H, 128)
+    m = RHO * vol
     passes.velocity_gradient(body, nb, im, H, 0, True, 0.15, False, 1.0, 4.0, True)
     passes.stress_flux(stress, B, rho, T)
     passes.momentum(body, nb, im, MAT, H, 0, 0.0, 0.0, False, False, True, 0.0)
@@ -194,23 +208,7 @@ def test_corner_images_wait_for_the_other_face():
     image pushes the body towards a wall it has not reached; in contact it adds them."""
     for gap, added in ((2 * DX, False), (0.0, True)):
         profile, x, vol, first = corner_layer(gap)
-        n = len(x)
-        grid = records.die_grid(contact.SegmentGrid(profile, "below", 2 * H + 2 * DX, DX))
-        body = records.particles(x, m=RHO * vol, rho=np.full(n, RHO))
-        found, gap_, deff, curv = (np.zeros((1, n), bool), np.zeros((1, n)), np.zeros((1, n)),
-                                   np.zeros((1, n)))
-        nrm = np.zeros((1, n, 2))
-        contact.die_geometry(body, np.full(n, 0.5 * DX), grid, 0.0, 0.0, 2 * H + DX,
-                             records.proximity(found[0], gap_[0], nrm[0], deff[0], curv[0]),
-                             np.arange(n))
-        nb = records.neighbours(*kernels.build_neighbours(x, 2 * H, 128))
-        gk = np.zeros(n, np.int64)
-        im = records.images(np.full(n, -1, np.int64), np.zeros((n, 2)), np.zeros(n),
-                            np.zeros((n, 2)), np.zeros(n), np.zeros((n, 4)),
-                            np.zeros((1, n, 2)), gk)
-        contact.select_ghosts(body, nb, DX, found, gap_, nrm, deff, curv, 1, np.zeros((1, 2)),
-                              2 * H, im, np.zeros(n))
-        before = gk.copy()
-        contact.corner_images(body, nb, DX, found[0], deff[0], grid, 0.0, 0.0, 0, 2 * H, im)
+        gk = wall_images(profile, x, vol)[3][1]
+        before = wall_images(profile, x, vol, corners=False)[3][1]
         assert (gk > before).any() == added
         assert (gk[first] > before[first]).any() == added
