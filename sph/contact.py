@@ -15,7 +15,9 @@ complete their kernel support, so a uniform stress state is an exact equilibrium
 die and the die's reaction is the stress flux, not a truncated-kernel surface layer spread
 over several rows. The images' forces are part of the die's reaction and of its work. An
 image mirrors the normal velocity only once the body has landed (before, it moves with its
-particle: no strain before touch), and on a curved die its volume follows the curvature.
+particle: no strain before touch). On a curved die its volume follows the curvature (a fan of
+images where a concave die spreads them), and near a concave corner `corner_images` adds the
+images behind the other faces and the corner.
 
 Contact law (penalty with damping — chosen over a kinematic constraint because it needs no
 iteration, conserves momentum between workpiece and die exactly, and its work is accounted:
@@ -687,7 +689,7 @@ def corner_images(body, nb, spacing, found, deff, grid, ux, uy, die, reach, im):
                                        fy + uy, normal[k, 0], normal[k, 1], 1.0),
                             line_touch(x, F, spacing, found, deff, i, nbr, count, fx + ux,
                                        fy + uy, normal[k + 1, 0], normal[k + 1, 1], 1.0))
-                if w <= 0.0:
+                if w <= 0.0 or nk > IMAGE_SLOTS:
                     continue
                 kept0[nk] = yx
                 kept1[nk] = yy
