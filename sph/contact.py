@@ -339,11 +339,12 @@ def image_jacobian(x, nbr, count, found, nrm, i, g, near):
 
 @njit(cache=True, inline="always")
 def concave_spread(g, kap):
-    """Area ratio (1 - g kap) / (1 + g kap) of the mirror map at gap g from a die of
-    curvature kap < 0 (radius -1/kap), capped at FAN_MAX: it grows without bound as g nears
-    the radius."""
-    den = 1.0 + g * kap
-    num = 1.0 - g * kap
+    """Area ratio |(1 - g kap) / (1 + g kap)| of the mirror map across a point at distance g
+    on a die of curvature kap < 0 (radius -1/kap), capped at FAN_MAX: it grows without bound
+    as g nears the radius (beyond it, seen through the centre of curvature, the map turns
+    the image over and the ratio falls again)."""
+    den = abs(1.0 + g * kap)
+    num = abs(1.0 - g * kap)
     if den * FAN_MAX <= num:
         return float(FAN_MAX)
     return num / den
@@ -700,9 +701,7 @@ def corner_images(body, nb, spacing, found, deff, grid, ux, uy, die, reach, im):
                 cy = 0.0
                 dth = 0.0
                 if kap < 0.0 and kap > -np.inf:
-                    jac = abs((1.0 - dist * kap) / (1.0 + dist * kap)) \
-                        if abs(1.0 + dist * kap) * FAN_MAX > abs(1.0 - dist * kap) \
-                        else float(FAN_MAX)
+                    jac = concave_spread(dist, kap)
                     kf = max(1, int(jac + 0.5))
                     if kf > 1:
                         cx = fx - m0 / kap
