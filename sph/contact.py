@@ -15,9 +15,12 @@ complete their kernel support, so a uniform stress state is an exact equilibrium
 die and the die's reaction is the stress flux, not a truncated-kernel surface layer spread
 over several rows. The images' forces are part of the die's reaction and of its work. An
 image mirrors the normal velocity only once the body has landed (before, it moves with its
-particle: no strain before touch). On a curved die its volume follows the curvature (a fan of
-images where a concave die spreads them), and near a concave corner `corner_images` adds the
-images behind the other faces and the corner.
+particle: no strain before touch). A die pushes and never pulls: the images stand only where
+the body's wall-normal stress is compressive (`pressed_share`, on the kernel mean of
+`contact_stress`), so a part of the body the flow pulls off the die is let go, as the FEM's
+contact opens. On a curved die its volume follows the curvature (a fan of images where a
+concave die spreads them), and near a concave corner `corner_images` adds the images behind
+the other faces and the corner.
 
 Contact law (penalty with damping — chosen over a kinematic constraint because it needs no
 iteration, conserves momentum between workpiece and die exactly, and its work is accounted:
@@ -43,6 +46,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from .kernels import kernel_w
 from .records import IMAGE_SLOTS
 
 
@@ -287,6 +291,11 @@ GHOST_APPROACH = 1.75
 # carry the load), so the switch sits just above d; the gap closed while it ramps in is
 # compressed as if touching, hence short.
 GHOST_LANDING = 1.02
+
+# Wall-normal compression, as a share of the workpiece's initial yield stress (of its shear
+# modulus / 1000 when elastic), below which a particle's images are released
+# (`pressed_share`): a die pushes and never pulls.
+RELEASE_SHARE = 0.1
 # Memory time of the friction strength against an elastic die, in kernel-support crossings
 # 2h / c (`body_contact`): the shortest time the particles resolve.
 FRICTION_MEMORY = 1.0
@@ -296,6 +305,54 @@ IMAGE_JACOBIAN_MAX = 3.0
 # Largest image fan on a concave die (`select_ghosts`): the spread images of a particle are
 # split into up to this many, each of at most its own volume.
 FAN_MAX = 6
+
+
+@njit(cache=True, inline="always")
+def pressed_share(stress, j, n0, n1, release):
+    """1 while the wall-normal stress n.sigma.n at particle j (`contact_stress`) is
+    compressive by `release` (Pa) or more, falling to 0 as it rises to zero: the images are
+    the die's reaction, and contact carries no tension, so a part of the body that the die
+    no longer presses is let go as the FEM's is."""
+    snn = stress[j, 0] * n0 * n0 + 2.0 * stress[j, 2] * n0 * n1 + stress[j, 1] * n1 * n1
+    return smoothstep(-snn / release)
+
+
+@njit(cache=True, parallel=True)
+def contact_stress(body, nb, found, gap, deff, h, kind, out):
+    """The in-plane stress [xx, yy, xy] that `pressed_share` reads, at each particle within
+    the images' approach of a die: the kernel (Shepard) mean over the particle and its
+    neighbours, so that a single particle's stress noise (a tensile particle amid a loaded
+    contact patch) does not let go of the die. Other rows of `out` are left as they are."""
+    x = body.x
+    stress = body.stress
+    m = body.m
+    rho = body.rho
+    nbr = nb.nbr
+    count = nb.count
+    nd = found.shape[0]
+    for j in prange(x.shape[0]):
+        near = False
+        for d in range(nd):
+            if found[d, j] and gap[d, j] < GHOST_APPROACH * deff[d, j]:
+                near = True
+        if not near:
+            continue
+        w = kernel_w(0.0, h, kind) * m[j] / rho[j]
+        total = w
+        s0 = w * stress[j, 0]
+        s1 = w * stress[j, 1]
+        s2 = w * stress[j, 2]
+        for kk in range(count[j]):
+            k = nbr[j, kk]
+            w = kernel_w(math.hypot(x[k, 0] - x[j, 0], x[k, 1] - x[j, 1]), h, kind) * (
+                m[k] / rho[k])
+            total += w
+            s0 += w * stress[k, 0]
+            s1 += w * stress[k, 1]
+            s2 += w * stress[k, 2]
+        out[j, 0] = s0 / total
+        out[j, 1] = s1 / total
+        out[j, 2] = s2 / total
 
 
 @njit(cache=True, inline="always")
@@ -352,7 +409,7 @@ def concave_spread(g, kap):
 
 @njit(cache=True, parallel=True)
 def select_ghosts(body, nb, spacing, found, gap, nrm, deff, curv, rigid, vdie, reach, im,
-                  landed_share):
+                  landed_share, sbar, release):
     """Which particles get a mirror image behind a die, and of which die.
 
     The image is the die's reaction written as a symmetry plane, so it may only stand where
@@ -367,8 +424,10 @@ def select_ghosts(body, nb, spacing, found, gap, nrm, deff, curv, rigid, vdie, r
     to 2h (on the coarse disk the force rose 8 % and the equator moved 1.7 mm out at 50 %).
     The nearest such die wins.
 
-    The image's weight (its volume fraction, `gw`) follows the touching particle's approach:
-    1 at gap <= d_j, 0 at gap >= GHOST_APPROACH d_j, a smoothstep between, so a particle
+    The image's weight (its volume fraction, `gw`) follows the touching particle's approach
+    and its load: `pressed_share` of its wall-normal stress (the kernel mean `sbar`, up to
+    `release` Pa of compression) times 1 at gap <= d_j, 0 at gap >= GHOST_APPROACH d_j, a
+    smoothstep between, so a particle
     rolling onto the die (the contact patch growing by one particle at a time) brings its
     images in over a distance instead of at once (at once, the disk's force jumps by +-15 %
     as each column lands). The ramp length is a regularisation: a shorter one lets the force
@@ -421,6 +480,10 @@ def select_ghosts(body, nb, spacing, found, gap, nrm, deff, curv, rigid, vdie, r
     landed_share : (N,) float array, out
         That blend's die share (0 before landing, 1 landed), so a caller with a local die
         velocity (an elastic die's partner particle) blends the same way.
+    sbar : (N, 3) float array
+        The stress the release test reads (`contact_stress`), Pa.
+    release : float
+        Wall-normal compression at which the images stand in full (`pressed_share`), Pa.
     """
     x = body.x
     v = body.v
@@ -464,7 +527,8 @@ def select_ghosts(body, nb, spacing, found, gap, nrm, deff, curv, rigid, vdie, r
                 if off <= half:
                     touch = True
                     w = smoothstep((GHOST_APPROACH * deff[d, j] - gap[d, j]) / (
-                        (GHOST_APPROACH - 1.0) * deff[d, j]))
+                        (GHOST_APPROACH - 1.0) * deff[d, j])) * pressed_share(
+                        sbar, j, n0, n1, release)
                     if w > wmax:
                         wmax = w
             if touch and gap[d, i] < bg:
@@ -544,10 +608,12 @@ def put_fan(im, i, start, px, py, cx, cy, n0, n1, g, w, k, dth):
 
 
 @njit(cache=True, inline="always")
-def line_touch(x, F, spacing, found, deff, i, nbr, count, fx, fy, m0, m1, window):
+def line_touch(x, F, sbar, spacing, found, deff, i, nbr, count, fx, fy, m0, m1, window,
+               release):
     """Approach weight of the die face through f with normal m near particle i: the largest
     `select_ghosts` ramp over i and its neighbours within `window` lateral spacings of f
-    along the face, by their distance to the face's line."""
+    along the face, by their distance to the face's line and their load on it
+    (`pressed_share`)."""
     w = 0.0
     for kk in range(count[i] + 1):
         j = nbr[i, kk] if kk < count[i] else np.int64(i)
@@ -563,12 +629,14 @@ def line_touch(x, F, spacing, found, deff, i, nbr, count, fx, fy, m0, m1, window
         g = ex * m0 + ey * m1
         if g > 0.0 and g < GHOST_APPROACH * deff[j]:
             w = max(w, smoothstep((GHOST_APPROACH * deff[j] - g)
-                                  / ((GHOST_APPROACH - 1.0) * deff[j])))
+                                  / ((GHOST_APPROACH - 1.0) * deff[j]))
+                    * pressed_share(sbar, j, m0, m1, release))
     return w
 
 
 @njit(cache=True, parallel=True)
-def corner_images(body, nb, spacing, found, deff, grid, ux, uy, die, reach, im):
+def corner_images(body, nb, spacing, found, deff, grid, ux, uy, die, reach, im, sbar,
+                  release):
     """Images of the particles near a rigid die's concave corners across its other faces.
 
     A particle's mirror image (`select_ghosts`) fills the die behind its own face. Near a
@@ -594,6 +662,7 @@ def corner_images(body, nb, spacing, found, deff, grid, ux, uy, die, reach, im):
         The die's index in the images (gdie).
     reach : float
     im : records.Images, in and out: the slots after gk of this die's imaged particles.
+    sbar, release : the release test's stress and scale, as for `select_ghosts`.
     """
     x = body.x
     F = body.F
@@ -683,13 +752,15 @@ def corner_images(body, nb, spacing, found, deff, grid, ux, uy, die, reach, im):
                                                        yy - depth * qn1 - fy) > tol:
                     continue
                 if corner == 0:
-                    w = line_touch(x, F, spacing, found, deff, i, nbr, count, fx + ux,
-                                   fy + uy, m0, m1, 0.5)
+                    w = line_touch(x, F, sbar, spacing, found, deff, i, nbr, count, fx + ux,
+                                   fy + uy, m0, m1, 0.5, release)
                 else:
-                    w = min(line_touch(x, F, spacing, found, deff, i, nbr, count, fx + ux,
-                                       fy + uy, normal[k, 0], normal[k, 1], 1.0),
-                            line_touch(x, F, spacing, found, deff, i, nbr, count, fx + ux,
-                                       fy + uy, normal[k + 1, 0], normal[k + 1, 1], 1.0))
+                    w = min(line_touch(x, F, sbar, spacing, found, deff, i, nbr, count,
+                                       fx + ux, fy + uy, normal[k, 0], normal[k, 1], 1.0,
+                                       release),
+                            line_touch(x, F, sbar, spacing, found, deff, i, nbr, count,
+                                       fx + ux, fy + uy, normal[k + 1, 0], normal[k + 1, 1],
+                                       1.0, release))
                 if w <= 0.0 or nk > IMAGE_SLOTS:
                     continue
                 kept0[nk] = yx

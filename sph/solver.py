@@ -410,6 +410,7 @@ class DieGeometryStep(Step):
         self.curv = np.zeros((nd, n))
         self.vdie = np.zeros((nd, 2))
         self.landed_share = np.zeros(n)
+        self.contact_stress = np.zeros((n, 3))  # the images' release test (contact_stress)
         self.proximity = [records.proximity(self.found[k], self.gap[k], self.nrm[k],
                                             self.deff[k], self.curv[k]) for k in range(nd)]
         sim.workpiece.set_image_dies(nd)
@@ -470,15 +471,19 @@ class DieGeometryStep(Step):
             contact.body_geometry(b.particles, sim.dcon, db.particles, d.surface,
                                   sim.die_reach, search, self.proximity[k], self.partner[e])
         if sim.use_ghosts:
+            contact.contact_stress(b.particles, b.neighbours, self.found, self.gap, self.deff,
+                                   sim.h, sim.kernel, self.contact_stress)
             contact.select_ghosts(b.particles, b.neighbours, sim.spacing, self.found,
                                   self.gap, self.nrm, self.deff, self.curv, nr,
-                                  self.vdie, 2.0 * sim.h, b.images, self.landed_share)
+                                  self.vdie, 2.0 * sim.h, b.images, self.landed_share,
+                                  self.contact_stress, sim.release_stress)
             for k, d in enumerate(sim.dies):
                 if d.concave_corners:
                     contact.corner_images(b.particles, b.neighbours, sim.spacing,
                                           self.found[k], self.deff[k], d.grid_record,
                                           shifts[k][0], shifts[k][1], k, 2.0 * sim.h,
-                                          b.images)
+                                          b.images, self.contact_stress,
+                                          sim.release_stress)
             contact.mark_image_neighbours(b.neighbours, b.images)
             for e, d in enumerate(sim.elastic_dies):
                 # an image against an elastic die moves with the die where it stands: its
@@ -723,6 +728,9 @@ class Simulation:
         self.want_art = bool(p["artificial_stress"])
         self.v_die_max = max(float(np.linalg.norm(d.V)) for d in self.all_dies)
         self.use_ghosts = bool(p["wall_ghosts"])
+        # the wall-normal compression at which a particle's images stand in full
+        self.release_stress = contact.RELEASE_SHARE * (mat.y0 if mat.plastic
+                                                       else 1e-3 * mat.G)
         geometry = DieGeometryStep(self)
         self.steps = [NeighbourStep(), geometry, KinematicsStep(),
                       StressStep(mat.plastic, p["update"], p["prandtl_reuss_return"])]

@@ -213,7 +213,8 @@ def test_mirror_images_only_on_the_contact_patch():
     gn, ggap, gvd, gw = np.zeros((n, 2)), np.zeros(n), np.zeros((n, 2)), np.zeros(n)
     images = records.images(gdie, gn, ggap, gvd, gw, np.zeros((n, 4)), np.zeros((1, n, 2)))
     contact.select_ghosts(body, records.neighbours(nbr, count), dx, found, gap, nrm, deff,
-                          np.zeros((1, n)), 1, np.zeros((1, 2)), 3e-3, images, np.zeros(n))
+                          np.zeros((1, n)), 1, np.zeros((1, 2)), 3e-3, images, np.zeros(n),
+                          np.tile([-1e8, -1e8, 0.0], (n, 1)), 1e6)  # a pressed block
     low = x[:, 1] < 3e-3 + 0.5e-3  # within reach of the die
     on_patch = np.abs(x[:, 0]) < 1.5 * dx
     assert (gdie[low & on_patch] == 0).all()
@@ -223,6 +224,61 @@ def test_mirror_images_only_on_the_contact_patch():
     # the half-way particle, and the column above it, have weight 1/2
     centre_col = low & (np.abs(x[:, 0]) < 0.5 * dx)
     assert np.allclose(gw[centre_col], 0.5, atol=1e-12)
+
+
+def touching_block_weights(stress_of):
+    """Image weights of a lattice block (1 mm spacing) whose bottom row touches a flat lower
+    die (gap 0.4 mm, contact distance 0.5 mm), each particle at the stress stress_of(x)
+    ([xx, yy, xy, zz] rows), the release test reading the stress as the solver does
+    (`contact_stress`, release at 1 MPa)."""
+    from sph import kernels
+
+    dx, h = 1e-3, 1.5e-3
+    xs = np.arange(-5, 6) * dx
+    x = np.array([[a, b] for b in 0.4e-3 + np.arange(5) * dx for a in xs])
+    n = len(x)
+    body = records.particles(x, m=np.full(n, 2.7e-3), rho=np.full(n, 2700.0),
+                             stress=stress_of(x), F=np.tile([1.0, 0.0, 0.0, 1.0], (n, 1)))
+    grid = contact.SegmentGrid(np.array([[-1.0, 0.0], [1.0, 0.0]]), "below", 1e-2, 1e-3)
+    found, gap, deff = np.zeros((1, n), bool), np.zeros((1, n)), np.zeros((1, n))
+    nrm = np.zeros((1, n, 2))
+    contact.die_geometry(body, np.full(n, 0.5e-3), records.die_grid(grid), 0.0, 0.0, 1e-2,
+                         records.proximity(found[0], gap[0], nrm[0], deff[0]), np.arange(n))
+    nb = records.neighbours(*kernels.build_neighbours(x, 2 * h, 64))
+    sbar = np.zeros((n, 3))
+    contact.contact_stress(body, nb, found, gap, deff, h, 0, sbar)
+    gdie, gw = np.full(n, -1, np.int64), np.zeros(n)
+    images = records.images(gdie, np.zeros((n, 2)), np.zeros(n), np.zeros((n, 2)), gw,
+                            np.zeros((n, 4)), np.zeros((1, n, 2)))
+    contact.select_ghosts(body, nb, dx, found, gap, nrm, deff, np.zeros((1, n)), 1,
+                          np.zeros((1, 2)), 2 * h, images, np.zeros(n), sbar, 1e6)
+    low = x[:, 1] < 0.4e-3 + 2 * h - 1e-9  # the rows within 2h of the touching row
+    assert (gdie[low] == 0).all()
+    return x, gw[low]
+
+
+def test_images_let_go_of_a_body_in_wall_normal_tension():
+    """A die pushes and never pulls: the images of a touching block stand (weight 1) while
+    its wall-normal stress is compressive past the release stress, whatever the stress along
+    the die, and are released (weight 0) where the die does not press it (no stress, or
+    wall-normal tension), as the FEM's contact opens. One particle in tension amid a
+    compressed patch (stress noise) does not release it: the test reads the kernel mean."""
+    P = 1e8
+
+    def uniform(sxx, syy):
+        return lambda x: np.tile([sxx, syy, 0.0, 0.5 * (sxx + syy)], (len(x), 1))
+
+    assert np.allclose(touching_block_weights(uniform(-P, -P))[1], 1.0, atol=1e-15)
+    assert np.allclose(touching_block_weights(uniform(P, -P))[1], 1.0, atol=1e-15)
+    assert np.allclose(touching_block_weights(uniform(-P, P))[1], 0.0, atol=1e-15)
+    assert np.allclose(touching_block_weights(uniform(0.0, 0.0))[1], 0.0, atol=1e-15)
+
+    def one_noisy(x):
+        s = uniform(-P, -P)(x)
+        s[np.argmin(np.hypot(*x.T)), :2] = P  # the bottom row's middle particle
+        return s
+
+    assert np.allclose(touching_block_weights(one_noisy)[1], 1.0, atol=1e-15)
 
 
 def test_width_is_measured_at_the_particle_faces():

@@ -12,6 +12,7 @@ from sph import contact, kernels, passes, records
 DX = 1e-3
 H = 1.5 * DX  # the solver's default smoothing ratio
 P = 1e8  # uniform pressure, Pa
+RELEASE = 0.1 * P  # the images' release stress: never reached under uniform pressure
 RHO = 2710.0
 ROWS = 6  # the first row's support (2h) ends inside the layer
 LEG = 9 * DX  # flat faces on either side of the fillet
@@ -99,9 +100,10 @@ def wall_images(profile, x, vol, corners=True):
                         np.zeros((n, 4)), fg, gk, goff,
                         np.zeros((records.IMAGE_SLOTS, n, 2)), gsw)
     contact.select_ghosts(body, nb, DX, found, gap, nrm, deff, curv, 1, np.zeros((1, 2)),
-                          2 * H, im, np.zeros(n))
+                          2 * H, im, np.zeros(n), stress[:, :3], RELEASE)
     if corners:
-        contact.corner_images(body, nb, DX, found[0], deff[0], grid, 0.0, 0.0, 0, 2 * H, im)
+        contact.corner_images(body, nb, DX, found[0], deff[0], grid, 0.0, 0.0, 0, 2 * H, im,
+                              stress[:, :3], RELEASE)
     contact.mark_image_neighbours(nb, im)
     return body, nb, im, (gdie, gk, goff, gsw, fg), (stress, B, T, rho), acc
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import sph
-from verification.case import load_case
+from verification.case import closing_speed, load_case
 from verification.exact import homogeneous_compression
 
 SPACING = 2e-3
@@ -51,3 +51,42 @@ def test_block_landing_on_the_dies_stays_homogeneous(gap_spacings):
     force = np.array([r["force"] for r in runner.rows])[late]
     exact = homogeneous_compression(mat, h0, w0, net[late])["force"]
     assert np.abs(force / exact - 1.0).max() <= 0.02
+
+
+def leaving_block(speed: float):
+    """The homogeneous block (2 mm spacing) set moving up at `speed` off the lower die it
+    starts on, which stands still, while the upper die, 3 spacings clear, comes down at its
+    5 m/s: the run stops at a 10 % stroke, before the two meet. Returns the runner after the
+    run and the block's momentum at the start (kg m/s per metre)."""
+    case = load_case("homogeneous_compression", [
+        f"sph.spacing={SPACING}", "loading.reduction=0.1", "loading.snapshots=[0.1]"])
+    problem = case.problem()
+    for d in problem["dies"]:
+        if d["side"] == "above":
+            d["surface"] = d["surface"] + np.array([0.0, 3.0 * SPACING])
+        else:
+            d["velocity"] = np.zeros(2)
+    problem["loading"]["closing_speed"] = closing_speed(problem["dies"])
+    runner = sph.runner.Runner(problem)
+    body = runner.sim.workpiece
+    body.v[:, 1] = speed
+    # the block's kinetic energy booked as the work that set it moving
+    runner.sim.external_work = 0.5 * speed**2 * body.m.sum()
+    momentum = speed * body.m.sum()
+    runner.run()
+    return runner, momentum
+
+
+def test_a_block_leaving_a_die_is_let_go():
+    """A die pushes and never pulls: a block moving off the die it rests on flies free, its
+    momentum unchanged to 0.5 % (the lower die's whole impulse over the run) and no particle
+    yields, while the upper die has not reached it. Images that held the body as a symmetry
+    plane whatever its stress tore this block plastically (the run stopped on its energy
+    balance), and at the forging's boss the billet climbed the boss's sides in tension where
+    the FEM's leaves them."""
+    runner, momentum = leaving_block(5.0)
+    body = runner.sim.workpiece
+    assert len(runner.rows) >= 10
+    assert all(r["force_normal_upper"] == 0.0 for r in runner.rows)  # never reached it
+    assert body.v[:, 1] @ body.m == pytest.approx(momentum, rel=0.005)
+    assert body.eqps.max() == 0.0
