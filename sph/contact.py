@@ -967,15 +967,17 @@ def inside_any(x, grid, ux, uy):
 
 
 @njit(cache=True)
-def body_contact(work, die, surf, prox, partner, law, dt, ft, fg, strength, relax):
+def body_contact(work, die, surf, prox, partner, share, law, dt, ft, fg, strength, relax):
     """Penalty contact of the workpiece with a particle die body (same laws as a rigid die),
     on the geometry of `body_geometry` (the same step's positions).
 
-    Each workpiece particle i meets its partner, the nearest surface particle j of the die
-    body; the die surface there is the plane through x_j - d_j n_j. Normal force
-    f_n = max(0, k_ij (d_i - g) - 2 zeta sqrt(k_ij m_i) v_n) with v_n the normal velocity
-    relative to j and k_ij = k min(m_i / m_cell, m_j / m_cell_die); Coulomb stick spring
-    (k_t scaled alike) relative to j, capped at the friction strength s_i; f on i, -f on j.
+    Each workpiece particle i meets the die surface interpolated between its two partners
+    (`body_geometry`), the die body's surface particles j and q with shares 1 - tau and tau.
+    Normal force f_n = max(0, k_ij (d_i - g) - 2 zeta sqrt(k_ij m_i) v_n) with v_n the normal
+    velocity relative to the die there (v_j, v_q blended by the shares) and
+    k_ij = k min(m_i / m_cell, m_die / m_cell_die), m_die blended alike; Coulomb stick spring
+    (k_t scaled alike) relative to the same velocity, capped at the friction strength s_i;
+    f on i, -f on the die split between j and q by the shares.
     The strength follows mu (f_n + images' normal load), the load of a rigid die's cap (the
     images carry most of it), with a fading memory, s += relax (mu load - s): steady sliding
     with Coulomb friction between two elastic solids is ill-posed, its disturbances growing
@@ -986,8 +988,8 @@ def body_contact(work, die, surf, prox, partner, law, dt, ft, fg, strength, rela
     `relax` = 1 - exp(-dt / that)), so any loading slower than the particles resolve sees
     Coulomb's law. Every image force on a
     workpiece particle (fg) is the die's reaction too and goes, reversed, to the particle's
-    partner (to the nearest surface particle where it has none), so the two bodies' momentum
-    changes only by the drive.
+    partners alike (to the nearest surface particle where it has none), so the two bodies'
+    momentum changes only by the drive.
 
     Parameters
     ----------
@@ -999,8 +1001,10 @@ def body_contact(work, die, surf, prox, partner, law, dt, ft, fg, strength, rela
         The die body's surface particles (idx, n0, dcon).
     prox : records.Proximity
         This die's geometry from `body_geometry`.
-    partner : (N,) int64 array
-        Each workpiece particle's surface particle (die body index, -1 for none).
+    partner : (N, 2) int64 array
+        Each workpiece particle's two surface particles (die body indices, -1 for none).
+    share : (N,) float array
+        The second partner's share tau.
     law : records.ContactLaw
     dt : float
         Time step (stick-spring increment).
@@ -1051,12 +1055,19 @@ def body_contact(work, die, surf, prox, partner, law, dt, ft, fg, strength, rela
     for i in range(n):
         gxi = fg[i, 0]
         gyi = fg[i, 1]
+        j = partner[i, 0]
+        q = partner[i, 1]
+        tau = share[i] if q >= 0 else 0.0
+        if q < 0:
+            q = j
         if gxi != 0.0 or gyi != 0.0:
-            j = partner[i]
             if j < 0:
                 j = nearest_surface_particle(xw[i, 0], xw[i, 1], xs, sidx)
-            fcs[j, 0] -= gxi
-            fcs[j, 1] -= gyi
+                q = j
+            fcs[j, 0] -= (1.0 - tau) * gxi
+            fcs[j, 1] -= (1.0 - tau) * gyi
+            fcs[q, 0] -= tau * gxi
+            fcs[q, 1] -= tau * gyi
             fx_tot += gxi
             fy_tot += gyi
         if not found[i]:
@@ -1065,16 +1076,15 @@ def body_contact(work, die, surf, prox, partner, law, dt, ft, fg, strength, rela
                 ft[i, 1] = 0.0
                 strength[i] = 0.0
             continue
-        j = partner[i]
-        si = min(mw[i] / m_cell, ms[j] / m_cell_die)
+        si = min(mw[i] / m_cell, (ms[j] + tau * (ms[q] - ms[j])) / m_cell_die)
         ki = k * si
         g = gap[i]
         nxv = nrm[i, 0]
         nyv = nrm[i, 1]
         di = deff[i]
         touching = g < di
-        rvx = vw[i, 0] - vs[j, 0]
-        rvy = vw[i, 1] - vs[j, 1]
+        rvx = vw[i, 0] - vs[j, 0] - tau * (vs[q, 0] - vs[j, 0])
+        rvy = vw[i, 1] - vs[j, 1] - tau * (vs[q, 1] - vs[j, 1])
         vn = rvx * nxv + rvy * nyv
         fn = 0.0
         if touching:
@@ -1109,8 +1119,10 @@ def body_contact(work, die, surf, prox, partner, law, dt, ft, fg, strength, rela
             continue
         fcw[i, 0] += fxi
         fcw[i, 1] += fyi
-        fcs[j, 0] -= fxi
-        fcs[j, 1] -= fyi
+        fcs[j, 0] -= (1.0 - tau) * fxi
+        fcs[j, 1] -= (1.0 - tau) * fyi
+        fcs[q, 0] -= tau * fxi
+        fcs[q, 1] -= tau * fyi
         fx_tot += fxi
         fy_tot += fyi
     return fx_tot, fy_tot, ncon, nstick, pen, bad, bad_gap
@@ -1130,21 +1142,85 @@ def nearest_surface_particle(px, py, xs, sidx):
     return jb
 
 
+def surface_neighbours(xs: np.ndarray, n0: np.ndarray, spacing: float) -> np.ndarray:
+    """For each surface particle (reference positions xs (S, 2), outward normals n0), the
+    nearest other surface particle behind and ahead along its tangent (-n0y, n0x), within
+    1.5 spacings and half a spacing of its tangent line: (S, 2) positions in the list, -1
+    where the surface ends."""
+    side = np.full((len(xs), 2), -1, np.int64)
+    for s in range(len(xs)):
+        e = xs - xs[s]
+        along = -e[:, 0] * n0[s, 1] + e[:, 1] * n0[s, 0]
+        across = np.abs(e[:, 0] * n0[s, 0] + e[:, 1] * n0[s, 1])
+        dist = np.hypot(e[:, 0], e[:, 1])
+        for k, sign in enumerate((-1.0, 1.0)):
+            ok = (sign * along > 1e-9 * spacing) & (across <= 0.5 * spacing) & (
+                dist <= 1.5 * spacing)
+            if ok.any():
+                side[s, k] = int(np.flatnonzero(ok)[np.argmin(dist[ok])])
+    return side
+
+
+@njit(cache=True, inline="always")
+def surface_point(xs, Fs, sidx, n0, ds, s):
+    """The die surface at surface particle s (list position): its current outward normal
+    F^-T n0 (normalised), and the point x_j + d_j n_j, d_j = ds |F^T n|: the die body's
+    surface sits its contact distance in front of the particle."""
+    j = sidx[s]
+    a = n0[s, 0]
+    b = n0[s, 1]
+    det = Fs[j, 0] * Fs[j, 3] - Fs[j, 1] * Fs[j, 2]
+    px = (Fs[j, 3] * a - Fs[j, 2] * b) / det
+    py = (-Fs[j, 1] * a + Fs[j, 0] * b) / det
+    ln = math.sqrt(px * px + py * py)
+    px /= ln
+    py /= ln
+    gx = Fs[j, 0] * px + Fs[j, 2] * py
+    gy = Fs[j, 1] * px + Fs[j, 3] * py
+    dj = ds[s] * math.sqrt(gx * gx + gy * gy)
+    return xs[j, 0] + dj * px, xs[j, 1] + dj * py, px, py
+
+
+@njit(cache=True, inline="always")
+def chord_foot(ax, ay, cx, cy, nx, ny, dx, dy):
+    """The share tau at which the normal n + tau d, blended along the chord c from a surface
+    point to its neighbour, passes through the particle at a from that point:
+    (a - tau c) x (n + tau d) = 0, the root that tends to the flat answer as d -> 0 (so the
+    foot and normal are continuous where the particle passes from one chord to the next)."""
+    qa = -(cx * dy - cy * dx)
+    qb = ax * dy - ay * dx - (cx * ny - cy * nx)
+    qc = ax * ny - ay * nx
+    disc = qb * qb - 4.0 * qa * qc
+    if disc < 0.0:
+        disc = 0.0
+    den = qb + math.copysign(math.sqrt(disc), qb)
+    if den == 0.0:
+        return 0.0
+    return -2.0 * qc / den
+
+
 @njit(cache=True)
-def body_geometry(work, dw, die, surf, reach, search, prox, partner):
+def body_geometry(work, dw, die, surf, reach, search, prox, partner, share):
     """Gaps, normals and contact distances of the workpiece particles to a particle die body,
     for its contact (`body_contact`) and the mirror images (`select_ghosts`).
 
-    A workpiece particle's partner is the die body's nearest surface particle j within
-    `search` (centre to centre); the die surface there is the plane through x_j - d_j n_j,
-    n_j = F_j^-T n0_j (normalised, out of the die), d_j = ds_j |F_j^T n_j|, and the gap is
-    g = (x_i - x_j) . n_j - d_j. As against a rigid die (`die_geometry`), the die is found
-    when g <= `reach` (the solver passes the rigid dies' reach, 2h + twice the contact
-    distance, so elastic dies reach the same particles); `search` must cover that reach
-    plus the surface particle's contact distance and half the surface row's spacing.
-    Arguments as `body_contact`; `dw` the workpiece particles' reference contact distances;
-    the result in `prox` (records.Proximity) and `partner` (die body index, -1 when no
-    surface particle is within `search`; kept also where g > reach)."""
+    A workpiece particle's partners are the die body's nearest surface particle j within
+    `search` (centre to centre) and j's neighbour along the surface on the particle's side
+    (`surface_neighbours`) whose chord holds the particle's foot. The die surface is
+    interpolated between the two: at each, the point x + d n (n = F^-T n0 normalised, out of
+    the die, d = ds |F^T n|); along the chord point and normal are the blends (1 - tau, tau)
+    of the two, and the particle's foot is where the blended normal passes through it
+    (`chord_foot`), so gap and normal are continuous as a particle passes from one partner to
+    the next. (The plane of j alone
+    jumps there, and a body whose lattice sits midway between the die's surface particles, a
+    tie at every particle, was pushed sideways by the tie-breaking: a frictionless disk slid
+    off the axis between elastic plates.) As against a rigid die (`die_geometry`), the die is
+    found when g <= `reach` (the solver passes the rigid dies' reach, 2h + twice the contact
+    distance, so elastic dies reach the same particles); `search` must cover that reach plus
+    the surface particle's contact distance and half the surface row's spacing. Arguments as
+    `body_contact`; `dw` the workpiece particles' reference contact distances; the result in
+    `prox` (records.Proximity), `partner` ((N, 2) die body indices, -1 for none; kept also
+    where g > reach) and `share` (tau, the second partner's weight)."""
     xw = work.x
     Fw = work.F
     xs = die.x
@@ -1152,6 +1228,7 @@ def body_geometry(work, dw, die, surf, reach, search, prox, partner):
     sidx = surf.idx
     n0 = surf.n0
     ds = surf.dcon
+    side = surf.side
     found = prox.found
     gap = prox.gap
     nrm = prox.nrm
@@ -1172,25 +1249,39 @@ def body_geometry(work, dw, die, surf, reach, search, prox, partner):
             if d2 < best:
                 best = d2
                 sb = s
+        partner[i, 1] = -1
+        share[i] = 0.0
         if sb < 0:
             found[i] = False
-            partner[i] = -1
+            partner[i, 0] = -1
             deff[i] = 0.0
             continue
-        j = sidx[sb]
-        a = n0[sb, 0]
-        b = n0[sb, 1]
-        det = Fs[j, 0] * Fs[j, 3] - Fs[j, 1] * Fs[j, 2]
-        px = (Fs[j, 3] * a - Fs[j, 2] * b) / det
-        py = (-Fs[j, 1] * a + Fs[j, 0] * b) / det
-        ln = math.sqrt(px * px + py * py)
-        px /= ln
-        py /= ln
-        gx = Fs[j, 0] * px + Fs[j, 2] * py
-        gy = Fs[j, 1] * px + Fs[j, 3] * py
-        dj = ds[sb] * math.sqrt(gx * gx + gy * gy)
-        partner[i] = j
-        g = (xw[i, 0] - xs[j, 0]) * px + (xw[i, 1] - xs[j, 1]) * py - dj
+        qx, qy, px, py = surface_point(xs, Fs, sidx, n0, ds, sb)
+        partner[i, 0] = sidx[sb]
+        tau = -1.0
+        rx = ry = mx = my = 0.0
+        sq = side[sb, 1]
+        if sq >= 0:
+            rx, ry, mx, my = surface_point(xs, Fs, sidx, n0, ds, sq)
+            tau = chord_foot(xw[i, 0] - qx, xw[i, 1] - qy, rx - qx, ry - qy, px, py,
+                             mx - px, my - py)
+        if tau < 0.0 and side[sb, 0] >= 0:
+            sq = side[sb, 0]
+            rx, ry, mx, my = surface_point(xs, Fs, sidx, n0, ds, sq)
+            tau = chord_foot(xw[i, 0] - qx, xw[i, 1] - qy, rx - qx, ry - qy, px, py,
+                             mx - px, my - py)
+        if tau > 0.0:
+            tau = min(tau, 1.0)
+            qx += tau * (rx - qx)
+            qy += tau * (ry - qy)
+            px += tau * (mx - px)
+            py += tau * (my - py)
+            ln = math.sqrt(px * px + py * py)
+            px /= ln
+            py /= ln
+            partner[i, 1] = sidx[sq]
+            share[i] = tau
+        g = (xw[i, 0] - qx) * px + (xw[i, 1] - qy) * py
         gap[i] = g
         nrm[i, 0] = px
         nrm[i, 1] = py

@@ -205,6 +205,10 @@ class Surface(structref.StructRefProxy):
         Their reference outward normals.
     dcon : (S,)
         Their reference contact distances, m.
+    side : (S, 2) int64
+        Each one's neighbours along the surface (positions in this list, -1 for none): the
+        nearest behind and ahead along the reference tangent (-n0y, n0x), so the die surface
+        is interpolated between neighbours (`contact.body_geometry`).
     """
 
 
@@ -224,7 +228,7 @@ DIE_GRID_TYPE = DieGridType([("seg", F2), ("normal", F2), ("origin", F1),
                              ("vturn", F1), ("vrate", F1), ("vspread", F1)])
 PROXIMITY_TYPE = ProximityType([("found", B1), ("gap", F1), ("nrm", F2), ("deff", F1),
                                 ("curv", F1)])
-SURFACE_TYPE = SurfaceType([("idx", I1), ("n0", F2), ("dcon", F1)])
+SURFACE_TYPE = SurfaceType([("idx", I1), ("n0", F2), ("dcon", F1), ("side", I2)])
 
 for _proxy, _type in [(Particles, ParticlesType), (Neighbours, NeighboursType),
                       (Images, ImagesType), (DieGrid, DieGridType),
@@ -316,11 +320,12 @@ def _proximity(found, gap, nrm, deff, curv):
 
 
 @njit(cache=True)
-def _surface(idx, n0, dcon):
+def _surface(idx, n0, dcon, side):
     r = structref.new(SURFACE_TYPE)
     r.idx = idx
     r.n0 = n0
     r.dcon = dcon
+    r.side = side
     return r
 
 
@@ -395,8 +400,8 @@ def proximity(found, gap, nrm, deff, curv=None) -> Proximity:
     return _proximity(_c(found, np.bool_), _c(gap), _c(nrm), _c(deff), curv)
 
 
-def surface(idx, n0, dcon) -> Surface:
-    return _surface(_c(idx, np.int64), _c(n0), _c(dcon))
+def surface(idx, n0, dcon, side) -> Surface:
+    return _surface(_c(idx, np.int64), _c(n0), _c(dcon), _c(side, np.int64))
 
 
 class MaterialParameters(NamedTuple):

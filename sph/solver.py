@@ -176,7 +176,9 @@ class ElasticDie:
         self.n0 = np.ascontiguousarray(n0)
         self.dcon = np.minimum(0.5 * spacing,
                                lattice.outline_distance(pts[self.surface_idx], poly))
-        self.surface = records.surface(self.surface_idx, self.n0, self.dcon)
+        self.surface = records.surface(self.surface_idx, self.n0, self.dcon,
+                                       contact.surface_neighbours(pts[self.surface_idx],
+                                                                  self.n0, spacing))
         self.force = np.zeros(2)
         self.impulse = np.zeros(2)  # sum of force x travel since `take_impulses`
         self.n_contact = 0
@@ -402,7 +404,9 @@ class DieGeometryStep(Step):
     def __init__(self, sim):
         super().__init__()
         n, nd = len(sim.workpiece.x), len(sim.dies) + len(sim.elastic_dies)
-        self.partner = [np.full(n, -1, np.int64) for _ in sim.elastic_dies]
+        # each particle's two surface particles of each elastic die, the second one's share
+        self.partner = [np.full((n, 2), -1, np.int64) for _ in sim.elastic_dies]
+        self.partner_share = [np.zeros(n) for _ in sim.elastic_dies]
         self.found = np.zeros((nd, n), dtype=np.bool_)
         self.gap = np.zeros((nd, n))
         self.nrm = np.zeros((nd, n, 2))
@@ -469,7 +473,8 @@ class DieGeometryStep(Step):
             db = d.body
             self.vdie[k] = db.v[d.surface_idx].mean(axis=0)
             contact.body_geometry(b.particles, sim.dcon, db.particles, d.surface,
-                                  sim.die_reach, search, self.proximity[k], self.partner[e])
+                                  sim.die_reach, search, self.proximity[k], self.partner[e],
+                                  self.partner_share[e])
         if sim.use_ghosts:
             contact.contact_stress(b.particles, b.neighbours, self.found, self.gap, self.deff,
                                    sim.h, sim.kernel, self.contact_stress)
@@ -487,11 +492,15 @@ class DieGeometryStep(Step):
             contact.mark_image_neighbours(b.neighbours, b.images)
             for e, d in enumerate(sim.elastic_dies):
                 # an image against an elastic die moves with the die where it stands: its
-                # partner surface particle's velocity, not the surface row's mean, blended
-                # with the particle's own as it lands (no strain before touch)
+                # partners' velocity, not the surface row's mean, blended with the
+                # particle's own as it lands (no strain before touch)
                 on = np.flatnonzero(b.gdie == nr + e)
+                pj, pq = self.partner[e][on, 0], self.partner[e][on, 1]
+                tau = np.where(pq >= 0, self.partner_share[e][on], 0.0)[:, None]
+                vd = d.body.v
+                local = (1.0 - tau) * vd[pj] + tau * vd[np.where(pq >= 0, pq, pj)]
                 share = self.landed_share[on, None]
-                b.gvd[on] = b.v[on] + share * (d.body.v[self.partner[e][on]] - b.v[on])
+                b.gvd[on] = b.v[on] + share * (local - b.v[on])
 
 
 def contact_law(sim, mu: float, die_body=None) -> records.ContactLaw:
@@ -559,8 +568,8 @@ class RigidContactStep(FrictionStateMixin, Step):
 class BodyContactStep(FrictionStateMixin, Step):
     """Workpiece against every elastic particle die (`contact.body_contact`): the rigid dies'
     penalty normal law and Coulomb stick spring, between a workpiece particle and the die
-    body's nearest surface particle (its partner, from `DieGeometryStep`); equal and opposite
-    forces on the two bodies, the mirror images' forces on the workpiece included. A
+    body's surface interpolated between its two nearest surface particles (its partners, from
+    `DieGeometryStep`); equal and opposite forces on the two bodies, the mirror images' forces on the workpiece included. A
     workpiece particle whose centre crosses the die body's surface stops the run."""
 
     def __init__(self, sim, friction: float, geometry: DieGeometryStep):
@@ -587,7 +596,7 @@ class BodyContactStep(FrictionStateMixin, Step):
             b = d.body
             fx, fy, ncon, nstick, pen, bad, gap = contact.body_contact(
                 w.particles, b.particles, d.surface, g.proximity[nr + e], g.partner[e],
-                self.laws[e], dt, self.ft[d.name],
+                g.partner_share[e], self.laws[e], dt, self.ft[d.name],
                 w.fg[nr + e] if sim.use_ghosts else self.no_ghost, self.strength[d.name],
                 relax)
             d.force[:] = (fx, fy)

@@ -178,8 +178,10 @@ def test_paper_plates_have_324_particles():
 def test_body_contact_law_and_crossing_detection():
     """One workpiece particle against a row of die surface particles (normal -y): the normal
     force is k (d_i - g) (relative 1e-12, no relative velocity), equal and opposite on the
-    die's nearest surface particle (momentum, abs 1e-6 N/m), and a particle whose centre is
-    past the die surface is reported (its index), as the run then stops."""
+    die (momentum, abs 1e-6 N/m), split between the two surface particles it stands between
+    in proportion to its position (0.8 and 0.2 at 0.2 spacings from the nearest, abs 1e-6 N/m),
+    and a particle whose centre is past the die surface is reported (its index), as the run
+    then stops."""
     from sph import contact, records
 
     dx, k = 1e-3, 1e11
@@ -195,18 +197,63 @@ def test_body_contact_law_and_crossing_detection():
         die = records.particles(xs, F=eye, fc=fcs)
         law = records.ContactLaw(k=k, zeta=0.3, mu=0.0, kt=0.0, friction=False, m_cell=1.0,
                                  m_cell_die=1.0)
-        surf = records.surface(sidx, n0, ds)
+        surf = records.surface(sidx, n0, ds, contact.surface_neighbours(xs, n0, dx))
         found, gap, nrm, deff = np.zeros(1, bool), np.zeros(1), np.zeros((1, 2)), np.zeros(1)
-        prox, partner = records.proximity(found, gap, nrm, deff), np.full(1, -1, np.int64)
+        prox, partner = records.proximity(found, gap, nrm, deff), np.full((1, 2), -1, np.int64)
+        share = np.zeros(1)
         contact.body_geometry(work, np.full(1, 0.5 * dx), die, surf, 2 * dx, 3.5 * dx, prox,
-                              partner)
-        out = contact.body_contact(work, die, surf, prox, partner, law, 1e-8,
+                              partner, share)
+        out = contact.body_contact(work, die, surf, prox, partner, share, law, 1e-8,
                                    np.zeros((1, 2)), np.zeros((1, 2)), np.zeros(1), 1.0)
         g = (xs[3, 1] - y) - 0.5 * dx
         assert out[1] == pytest.approx(-k * (0.5 * dx - g), rel=1e-12)
         assert np.abs(fcs.sum(axis=0) + fcw[0]).max() < 1e-6
-        assert abs(fcs[3, 1] + fcw[0, 1]) < 1e-6  # the nearest surface particle carries it
+        assert abs(fcs[3, 1] + 0.8 * fcw[0, 1]) < 1e-6
+        assert abs(fcs[4, 1] + 0.2 * fcw[0, 1]) < 1e-6
         assert (out[5] == 0) is crossed
+
+
+def dented_surface_row(dx: float, tilt: float):
+    """Eleven surface particles of a die above (normal -y) whose normals are turned by
+    F = rotation(theta_s), theta_s = tilt * x_s / (5 dx): a row bent symmetrically about
+    x = 0 as under a load; the records `body_geometry` reads."""
+    from sph import contact, records
+
+    xs = np.column_stack([np.arange(-5, 6) * dx, np.full(11, 1e-3)])
+    th = tilt * xs[:, 0] / (5 * dx)
+    F = np.column_stack([np.cos(th), np.sin(th), -np.sin(th), np.cos(th)])
+    n0 = np.tile([0.0, -1.0], (11, 1))
+    surf = records.surface(np.arange(11, dtype=np.int64), n0, np.full(11, 0.5 * dx),
+                           contact.surface_neighbours(xs, n0, dx))
+    return records.particles(xs, F=np.ascontiguousarray(F), fc=np.zeros((11, 2))), surf
+
+
+def test_body_surface_is_continuous_and_mirror_symmetric_between_surface_particles():
+    """A workpiece particle swept along a bent die surface row (normals turned by up to
+    0.2 rad) in 1e-3 spacing steps: gap and normal change by at most 1e-3 spacing (resp.
+    1e-3 rad) from one step to the next, also where the nearest surface particle changes
+    (the plane of the nearest one alone jumps by the neighbours' normal difference there);
+    and the row being symmetric about x = 0, the normal at -x mirrors the one at x (abs
+    1e-12): a body whose lattice stands midway between the die's particles feels no
+    sideways push from the choice of the nearest."""
+    from sph import contact, records
+
+    dx = 1e-3
+    die, surf = dented_surface_row(dx, 0.2)
+    sweep = np.arange(-3000, 3001) * 1e-3 * dx
+    xw = np.column_stack([sweep, np.full(len(sweep), 0.2e-3)])
+    n = len(xw)
+    work = records.particles(xw, F=np.tile([1.0, 0.0, 0.0, 1.0], (n, 1)))
+    found, gap, nrm, deff = np.zeros(n, bool), np.zeros(n), np.zeros((n, 2)), np.zeros(n)
+    partner, share = np.full((n, 2), -1, np.int64), np.zeros(n)
+    contact.body_geometry(work, np.full(n, 0.5 * dx), die, surf, 2 * dx, 3.5 * dx,
+                          records.proximity(found, gap, nrm, deff), partner, share)
+    assert found.all()
+    assert np.abs(np.diff(gap)).max() <= 1e-3 * dx
+    assert np.abs(np.diff(np.arctan2(nrm[:, 0], -nrm[:, 1]))).max() <= 1e-3
+    assert np.abs(nrm[::-1, 0] + nrm[:, 0]).max() < 1e-12
+    assert np.abs(nrm[::-1, 1] - nrm[:, 1]).max() < 1e-12
+    assert len(np.unique(partner[:, 0])) == 7  # it did pass from one to the next
 
 
 def test_body_friction_strength_follows_the_load_with_a_fading_memory():
@@ -219,26 +266,29 @@ def test_body_friction_strength_follows_the_load_with_a_fading_memory():
     dx, mu, load, relax = 1e-3, 0.3, 2e5, 0.1
     xs = np.column_stack([np.arange(-3, 4) * dx, np.full(7, 1e-3)])
     eye = np.tile([1.0, 0.0, 0.0, 1.0], (7, 1))
-    surf = records.surface(np.arange(7, dtype=np.int64), np.tile([0.0, -1.0], (7, 1)),
-                           np.full(7, 0.5 * dx))
+    n0 = np.tile([0.0, -1.0], (7, 1))
+    surf = records.surface(np.arange(7, dtype=np.int64), n0, np.full(7, 0.5 * dx),
+                           contact.surface_neighbours(xs, n0, dx))
     law = records.ContactLaw(k=1e11, zeta=0.3, mu=mu, kt=1e11, friction=True, m_cell=1.0,
                              m_cell_die=1.0)
     work = records.particles(np.array([[0.2 * dx, -0.2e-3]]), F=eye[:1],
                              v=np.array([[1.0, 0.0]]), fc=np.zeros((1, 2)))
     die = records.particles(xs, F=eye, fc=np.zeros((7, 2)))
     found, gap, nrm, deff = np.zeros(1, bool), np.zeros(1), np.zeros((1, 2)), np.zeros(1)
-    prox, partner = records.proximity(found, gap, nrm, deff), np.full(1, -1, np.int64)
+    prox, partner = records.proximity(found, gap, nrm, deff), np.full((1, 2), -1, np.int64)
+    share = np.zeros(1)
     contact.body_geometry(work, np.full(1, 0.5 * dx), die, surf, 2 * dx, 3.5 * dx, prox,
-                          partner)
+                          partner, share)
     assert found[0] and gap[0] > deff[0]  # images' load only, no penalty force
     ft, strength, fg = np.zeros((1, 2)), np.zeros(1), np.array([[0.0, -load]])
     for n in range(1, 200):
-        out = contact.body_contact(work, die, surf, prox, partner, law, 1e-6, ft, fg,
+        out = contact.body_contact(work, die, surf, prox, partner, share, law, 1e-6, ft, fg,
                                    strength, relax)
         assert abs(out[0]) == pytest.approx(mu * load * (1 - (1 - relax) ** n), rel=1e-12)
     assert abs(out[0]) == pytest.approx(mu * load, rel=1e-8)
     found[0] = False
-    contact.body_contact(work, die, surf, prox, partner, law, 1e-6, ft, fg, strength, relax)
+    contact.body_contact(work, die, surf, prox, partner, share, law, 1e-6, ft, fg, strength,
+                         relax)
     assert strength[0] == 0.0
 
 
