@@ -108,7 +108,8 @@ PARAMETERS = [
          doc="artificial stress exponent n, f = (W(r)/W(spacing))^n", min=1.0, max=8.0),
     dict(name="contact_distance", kind="float", default=0.5, unit="spacing",
          doc="a particle touches a die when its centre is this close (capped at its initial "
-             "distance to the workpiece outline)", min=0.0, max=1.0, min_exclusive=True),
+             "distance to the workpiece outline; an outer particle reaches on to the outline)",
+         min=0.0, max=1.0, min_exclusive=True),
     dict(name="hourglass_control", kind="float", default=0.0, unit="",
          doc="stiffness-based hourglass control coefficient (Ganzenmueller 2015) on pairs that "
              "were neighbours initially; 0 = off (for elastic dynamics, e.g. bending)",

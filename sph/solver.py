@@ -719,15 +719,20 @@ class Simulation:
         self.M_max = max(b.mat.M for b in self.bodies)
         self.k_contact = p["contact_stiffness"] * self.M_max
         self.k_tangent = p["friction_stiffness"] * self.k_contact
-        self.dcon = np.minimum(p["contact_distance"] * self.spacing,
-                               lattice.outline_distance(pts, np.asarray(wp["boundary"])))
+        outline = np.asarray(wp["boundary"])
+        self.dcon = lattice.contact_distances(pts, outline, self.spacing, p["contact_distance"])
+        # the particle body's half extent in every direction for its width and height: the
+        # staircase reach of `dcon` lies towards the outline only
+        self.half_extent = np.minimum(p["contact_distance"] * self.spacing,
+                                      lattice.outline_distance(pts, outline))
         loading = problem["loading"]
         self.h0 = float(loading["h0"])
         self.closing = float(loading["closing_speed"])
         self.ramp = Ramp(p["ramp_time"])
         # the die geometry must reach every particle that can get a mirror image: 2h beyond
         # its contact distance (a layer up to twice its initial thickness)
-        self.die_reach = 2.0 * self.h + 2.0 * p["contact_distance"] * self.spacing
+        self.die_reach = 2.0 * self.h + 2.0 * max(p["contact_distance"] * self.spacing,
+                                                  float(self.dcon.max()))
         self.dies = [RigidDie(d, self.ramp, self.die_reach, self.spacing)
                      for d in problem["dies"] if d["model"] == "rigid"]
         for d in self.elastic_dies:
@@ -974,8 +979,9 @@ class Simulation:
 
     def extents(self) -> tuple[float, float]:
         """Width, height: the extents of the particle body's faces. Each particle's face sits
-        its contact distance d_i (half a spacing, capped at its initial distance to the
-        outline) beyond its centre, a material layer that deforms with the particle: along
+        d_i (half a spacing, capped at its initial distance to the outline: the contact
+        distance without the staircase reach, which lies towards the outline only) beyond its
+        centre, a material layer that deforms with the particle: along
         axis e the face is at x_i + d_i |F_i^T e| (the layer-thickness ratio, as for the
         contact distance). Under homogeneous strain this is the initial half spacing stretched
         with the body; on a bulging free surface it is the local stretch of the surface layer,
@@ -986,7 +992,7 @@ class Simulation:
         out = []
         for ax in (0, 1):
             # |F^T e_ax|: e_x -> (F_xx, F_xy), e_y -> (F_yx, F_yy)
-            layer = self.dcon * np.hypot(F[:, 2 * ax], F[:, 2 * ax + 1])
+            layer = self.half_extent * np.hypot(F[:, 2 * ax], F[:, 2 * ax + 1])
             out.append(float(np.max(b.x[:, ax] + layer) - np.min(b.x[:, ax] - layer)))
         return out[0], out[1]
 

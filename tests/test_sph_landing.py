@@ -90,3 +90,34 @@ def test_a_block_leaving_a_die_is_let_go():
     assert all(r["force_normal_upper"] == 0.0 for r in runner.rows)  # never reached it
     assert body.v[:, 1] @ body.m == pytest.approx(momentum, rel=0.005)
     assert body.eqps.max() == 0.0
+
+
+@pytest.mark.parametrize("spacing", [2.28e-3, 1.14e-3, 0.76e-3])
+def test_a_disks_columns_land_where_its_circle_does(spacing):
+    """The 40 mm disk's lattice: the face of each column's top particle (centre plus its
+    contact distance, `lattice.contact_distances`) sits within 0.15 spacings of the circle
+    (max-norm) over the columns within R / 2 of the axis (those the die reaches by 13 %
+    reduction, where the circle's slope is at most 30 degrees: the distance is taken along
+    the circle's normal, not the die's), so each column lands where the circle does; the
+    half-cell layer alone left them 0.41 to 0.48 spacings short, and columns landed together.
+    A lattice-aligned rectangle keeps half a spacing (abs 1e-15 m)."""
+    from sph import lattice
+
+    R = 0.02
+    th = np.linspace(0.0, 2.0 * np.pi, 721)[:-1]
+    circle = np.column_stack([R * np.cos(th), R * np.sin(th)])
+    pts, _ = lattice.lattice_volumes(circle, spacing)
+    d = lattice.contact_distances(pts, circle, spacing, 0.5)
+    short = []
+    for x in np.unique(np.round(pts[:, 0], 12)):
+        if abs(x) > 0.5 * R:
+            continue
+        col = np.isclose(pts[:, 0], x)
+        top = np.argmax(pts[col, 1])
+        face = pts[col, 1][top] + d[col][top]
+        short.append(np.sqrt(R * R - x * x) - face)
+    assert np.max(np.abs(short)) <= 0.15 * spacing
+    box = np.array([[-0.01, -0.01], [0.01, -0.01], [0.01, 0.01], [-0.01, 0.01]])
+    pts, _ = lattice.lattice_volumes(box, 1e-3)
+    d = lattice.contact_distances(pts, box, 1e-3, 0.5)
+    assert np.abs(d - 0.5e-3).max() < 1e-15
