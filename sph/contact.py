@@ -1002,7 +1002,8 @@ def body_contact(work, die, surf, prox, partner, share, law, dt, ft, fg, strengt
     prox : records.Proximity
         This die's geometry from `body_geometry`.
     partner : (N, 2) int64 array
-        Each workpiece particle's two surface particles (die body indices, -1 for none).
+        Each workpiece particle's two surface particles (die body indices; the same one
+        twice, with share 0, at the surface's end; -1 for none).
     share : (N,) float array
         The second partner's share tau.
     law : records.ContactLaw
@@ -1057,9 +1058,7 @@ def body_contact(work, die, surf, prox, partner, share, law, dt, ft, fg, strengt
         gyi = fg[i, 1]
         j = partner[i, 0]
         q = partner[i, 1]
-        tau = share[i] if q >= 0 else 0.0
-        if q < 0:
-            q = j
+        tau = share[i]
         if gxi != 0.0 or gyi != 0.0:
             if j < 0:
                 j = nearest_surface_particle(xw[i, 0], xw[i, 1], xs, sidx)
@@ -1211,16 +1210,16 @@ def body_geometry(work, dw, die, surf, reach, search, prox, partner, share):
     the die, d = ds |F^T n|); along the chord point and normal are the blends (1 - tau, tau)
     of the two, and the particle's foot is where the blended normal passes through it
     (`chord_foot`), so gap and normal are continuous as a particle passes from one partner to
-    the next. (The plane of j alone
-    jumps there, and a body whose lattice sits midway between the die's surface particles, a
-    tie at every particle, was pushed sideways by the tie-breaking: a frictionless disk slid
-    off the axis between elastic plates.) As against a rigid die (`die_geometry`), the die is
+    the next. (The plane of j alone jumps there, and a body whose lattice sits midway between
+    the die's surface particles, a tie at every particle, was pushed sideways by the
+    tie-breaking: a frictionless disk slid off the axis between elastic plates.) As against a rigid die (`die_geometry`), the die is
     found when g <= `reach` (the solver passes the rigid dies' reach, 2h + twice the contact
     distance, so elastic dies reach the same particles); `search` must cover that reach plus
     the surface particle's contact distance and half the surface row's spacing. Arguments as
     `body_contact`; `dw` the workpiece particles' reference contact distances; the result in
-    `prox` (records.Proximity), `partner` ((N, 2) die body indices, -1 for none; kept also
-    where g > reach) and `share` (tau, the second partner's weight)."""
+    `prox` (records.Proximity), `partner` ((N, 2) die body indices: j twice, share 0, where
+    the surface ends; -1 when no surface particle is within `search`; kept also where
+    g > reach) and `share` (tau, the second partner's weight)."""
     xw = work.x
     Fw = work.F
     xs = die.x
@@ -1249,15 +1248,16 @@ def body_geometry(work, dw, die, surf, reach, search, prox, partner, share):
             if d2 < best:
                 best = d2
                 sb = s
-        partner[i, 1] = -1
         share[i] = 0.0
         if sb < 0:
             found[i] = False
             partner[i, 0] = -1
+            partner[i, 1] = -1
             deff[i] = 0.0
             continue
         qx, qy, px, py = surface_point(xs, Fs, sidx, n0, ds, sb)
         partner[i, 0] = sidx[sb]
+        partner[i, 1] = sidx[sb]
         tau = -1.0
         rx = ry = mx = my = 0.0
         sq = side[sb, 1]

@@ -107,22 +107,24 @@ def _nodes(polygon: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]
 
 
 def contact_distances(points: np.ndarray, polygon: np.ndarray, spacing: float,
-                      share: float) -> np.ndarray:
-    """Each particle's reference contact distance: `share` spacings, capped at its distance to
-    the outline; a particle with a lattice neighbour node outside the outline (a step of the
-    staircase a curved outline cuts from the lattice) also reaches the material beyond its
-    half cell that it carries (`lattice_volumes` gives it the outside cells' area), so its
-    distance grows by max(0, outline distance - spacing / 2). The particle body's face then
-    sits on the outline, and the columns of a disk land on a die where the FEM's mesh does,
-    not together once the die has passed the staircase."""
+                      share: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each particle's reference contact distance and half extent.
+
+    The half extent is `share` spacings, capped at the particle's distance to the outline:
+    its material layer in every direction. A particle with a lattice neighbour node outside
+    the outline (a step of the staircase a curved outline cuts from the lattice) also carries
+    the material beyond its half cell (`lattice_volumes` gives it the outside cells' area), so
+    its contact distance grows by max(0, outline distance - spacing / 2) towards the outline.
+    The particle body's face then sits on the outline, and the columns of a disk land on a
+    die where the FEM's mesh does, not together once the die has passed the staircase."""
     polygon = np.asarray(polygon, dtype=float)
     dist = outline_distance(points, polygon)
-    out = np.minimum(share * spacing, dist)
+    half = np.minimum(share * spacing, dist)
     outer = np.zeros(len(points), dtype=bool)
     for step in ((spacing, 0.0), (-spacing, 0.0), (0.0, spacing), (0.0, -spacing)):
         outer |= ~inside_polygon(points + np.array(step), polygon)
     beyond = dist - 0.5 * spacing
-    return np.where(outer & (beyond > 1e-9 * spacing), out + beyond, out)
+    return np.where(outer & (beyond > 1e-9 * spacing), half + beyond, half), half
 
 
 def outline_distance(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:

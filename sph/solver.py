@@ -496,9 +496,8 @@ class DieGeometryStep(Step):
                 # particle's own as it lands (no strain before touch)
                 on = np.flatnonzero(b.gdie == nr + e)
                 pj, pq = self.partner[e][on, 0], self.partner[e][on, 1]
-                tau = np.where(pq >= 0, self.partner_share[e][on], 0.0)[:, None]
-                vd = d.body.v
-                local = (1.0 - tau) * vd[pj] + tau * vd[np.where(pq >= 0, pq, pj)]
+                tau = self.partner_share[e][on, None]
+                local = (1.0 - tau) * d.body.v[pj] + tau * d.body.v[pq]
                 share = self.landed_share[on, None]
                 b.gvd[on] = b.v[on] + share * (local - b.v[on])
 
@@ -568,9 +567,10 @@ class RigidContactStep(FrictionStateMixin, Step):
 class BodyContactStep(FrictionStateMixin, Step):
     """Workpiece against every elastic particle die (`contact.body_contact`): the rigid dies'
     penalty normal law and Coulomb stick spring, between a workpiece particle and the die
-    body's surface interpolated between its two nearest surface particles (its partners, from
-    `DieGeometryStep`); equal and opposite forces on the two bodies, the mirror images' forces on the workpiece included. A
-    workpiece particle whose centre crosses the die body's surface stops the run."""
+    body's surface interpolated between its nearest surface particle and that one's neighbour
+    (its partners, from `DieGeometryStep`); equal and opposite forces on the two bodies, the
+    mirror images' forces on the workpiece included. A workpiece particle whose centre
+    crosses the die body's surface stops the run."""
 
     def __init__(self, sim, friction: float, geometry: DieGeometryStep):
         super().__init__()
@@ -719,12 +719,10 @@ class Simulation:
         self.M_max = max(b.mat.M for b in self.bodies)
         self.k_contact = p["contact_stiffness"] * self.M_max
         self.k_tangent = p["friction_stiffness"] * self.k_contact
-        outline = np.asarray(wp["boundary"])
-        self.dcon = lattice.contact_distances(pts, outline, self.spacing, p["contact_distance"])
-        # the particle body's half extent in every direction for its width and height: the
-        # staircase reach of `dcon` lies towards the outline only
-        self.half_extent = np.minimum(p["contact_distance"] * self.spacing,
-                                      lattice.outline_distance(pts, outline))
+        # the width and height take the half extent: the staircase reach of `dcon` lies
+        # towards the outline only
+        self.dcon, self.half_extent = lattice.contact_distances(
+            pts, np.asarray(wp["boundary"]), self.spacing, p["contact_distance"])
         loading = problem["loading"]
         self.h0 = float(loading["h0"])
         self.closing = float(loading["closing_speed"])

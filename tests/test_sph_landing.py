@@ -100,14 +100,14 @@ def test_a_disks_columns_land_where_its_circle_does(spacing):
     reduction, where the circle's slope is at most 30 degrees: the distance is taken along
     the circle's normal, not the die's), so each column lands where the circle does; the
     half-cell layer alone left them 0.41 to 0.48 spacings short, and columns landed together.
-    A lattice-aligned rectangle keeps half a spacing (abs 1e-15 m)."""
+    A lattice-aligned rectangle keeps half a spacing (abs 1e-15 m), its half extent too."""
     from sph import lattice
 
     R = 0.02
     th = np.linspace(0.0, 2.0 * np.pi, 721)[:-1]
     circle = np.column_stack([R * np.cos(th), R * np.sin(th)])
     pts, _ = lattice.lattice_volumes(circle, spacing)
-    d = lattice.contact_distances(pts, circle, spacing, 0.5)
+    d, _ = lattice.contact_distances(pts, circle, spacing, 0.5)
     short = []
     for x in np.unique(np.round(pts[:, 0], 12)):
         if abs(x) > 0.5 * R:
@@ -119,5 +119,6 @@ def test_a_disks_columns_land_where_its_circle_does(spacing):
     assert np.max(np.abs(short)) <= 0.15 * spacing
     box = np.array([[-0.01, -0.01], [0.01, -0.01], [0.01, 0.01], [-0.01, 0.01]])
     pts, _ = lattice.lattice_volumes(box, 1e-3)
-    d = lattice.contact_distances(pts, box, 1e-3, 0.5)
+    d, half = lattice.contact_distances(pts, box, 1e-3, 0.5)
     assert np.abs(d - 0.5e-3).max() < 1e-15
+    assert np.array_equal(half, d)  # the half extent, which the width and height take
