@@ -330,6 +330,7 @@ def build(root: Path, reports: Path, allow_stale: bool = False,
                 case, out)
         guarded(report, "[perturbation] remesh path", perturbation_section, report, entries,
                 case)
+        guarded(report, "[remesh] FEM remeshes", remesh_section, report, entries, case)
         guarded(report, "[uncertainty] reference bands", uncertainty_section, report, entries,
                 case)
         guarded(report, "[stability] matrix", stability_section, report, entries, case)
@@ -1150,6 +1151,45 @@ def rung_differences(report: CaseReport, entries, case, target: float, h0: float
             "h0, eqps field rel_l2 against the finer rung, outline Hausdorff in m), and the "
             "remesh-path spread at the coarse rung in the same units (scalars max - min, "
             "distances the largest pairwise).</p>" + table_html(table)]
+
+
+def remesh_section(report: CaseReport, entries, case) -> None:
+    """Every FEM run of the case that remeshed: the force and eqps integral across its
+    remeshes and the folds its fallback closed (`remesh_record`). The default run's three
+    are checks: a reference whose remeshes move the answer cannot judge SPH."""
+    from . import remesh_record as rr
+
+    rows = [rr.record_row(e["label"], run.summary, run.directory)
+            for e, run in runs_of(entries, case, solver="fem") if run.summary.get("remeshes")]
+    if not rows:
+        return
+    report.tables["fem_remeshes"] = table = pd.DataFrame(rows)
+    default = next((r for r in rows if r["run"] == "default"), None)
+    if default is not None:
+        report.checks += remesh_checks(case, default)
+    text = ("<p>Each FEM run that remeshed: the largest relative change of the die force and "
+            "of the eqps integral across one remesh at the same die positions "
+            f"(<code>{rr.LOG_FILE}</code>), and the folds the remesh closed because "
+            "self-contact had not kept them apart (laps: material covered twice dropped, or "
+            "a void filled; their area in m<sup>2</sup>).</p>")
+    report.sections.append(("FEM remeshes", text + table_html(table)))
+
+
+def remesh_checks(case: str, row: dict) -> list[Check]:
+    from . import remesh_record as rr
+
+    laps = (f"{row['laps_closed']} laps over {row['remeshes']} remeshes, "
+            f"{row['lap_area_m2']:.3g} m^2; self-contact "
+            + (f"active in {row['self_contact_increments']} increments"
+               if row["self_contact_on"] else "off"))
+    return [Check(case, "[default] fem force across each remesh",
+                  f"max_abs relative ({rr.LOG_FILE})", rr.FORCE_ACROSS_REMESH,
+                  row["force_change_max"], f"{row['remeshes']} remeshes"),
+            Check(case, "[default] fem eqps integral across each remesh",
+                  f"max_abs relative ({rr.LOG_FILE})", rr.EQPS_INTEGRAL_ACROSS_REMESH,
+                  row["eqps_integral_change_max"], f"{row['remeshes']} remeshes"),
+            Check(case, "[default] fem laps closed at remeshes", "folds not held by self-contact",
+                  0.0, float(row["laps_closed"]), laps)]
 
 
 def uncertainty_section(report: CaseReport, entries, case) -> None:
