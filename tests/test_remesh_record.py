@@ -89,3 +89,15 @@ def test_runs_that_did_not_remesh_add_no_section(tmp_path):
     made = report.CaseReport(CASE)
     report.remesh_section(made, [entry(folder, "default")], CASE)
     assert not made.checks and "fem_remeshes" not in made.tables and not made.sections
+
+
+def test_a_run_shared_by_several_studies_is_one_row(tmp_path):
+    """The coarse rung is also a ladder rung and the perturbation's own run: one folder, so
+    one row naming every label (three rows would count its laps three times)."""
+    folder = remeshed_folder(tmp_path / "coarse", forces=[(1.0, 1.0)], eqps=[(1.0, 1.0)],
+                             lap_areas=[1e-8])
+    made = report.CaseReport(CASE)
+    report.remesh_section(made, [entry(folder, label) for label in ("coarse", "ladder2")],
+                          CASE)
+    table = made.tables["fem_remeshes"]
+    assert list(table["run"]) == ["coarse / ladder2"] and not made.checks

@@ -1159,12 +1159,16 @@ def remesh_section(report: CaseReport, entries, case) -> None:
     are checks: a reference whose remeshes move the answer cannot judge SPH."""
     from . import remesh_record as rr
 
-    rows = [rr.record_row(e["label"], run.summary, run.directory)
-            for e, run in runs_of(entries, case, solver="fem") if run.summary.get("remeshes")]
+    labels = {}  # one row per run folder: a run shared by several studies lists their labels
+    for e, run in runs_of(entries, case, solver="fem"):
+        if run.summary.get("remeshes"):
+            labels.setdefault(run.directory, (run, []))[1].append(e["label"])
+    rows = [rr.record_row(" / ".join(names), run.summary, run.directory)
+            for run, names in labels.values()]
     if not rows:
         return
     report.tables["fem_remeshes"] = table = pd.DataFrame(rows)
-    default = next((r for r in rows if r["run"] == "default"), None)
+    default = next((r for r in rows if "default" in r["run"].split(" / ")), None)
     if default is not None:
         report.checks += remesh_checks(case, default)
     text = ("<p>Each FEM run that remeshed: the largest relative change of the die force and "
