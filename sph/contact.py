@@ -1212,13 +1212,15 @@ def body_geometry(work, dw, die, surf, reach, search, prox, partner, share):
     (`chord_foot`), so gap and normal are continuous as a particle passes from one partner to
     the next. (The plane of j alone jumps there, and a body whose lattice sits midway between
     the die's surface particles, a tie at every particle, was pushed sideways by the
-    tie-breaking: a frictionless disk slid off the axis between elastic plates.) As against a rigid die (`die_geometry`), the die is
-    found when g <= `reach` (the solver passes the rigid dies' reach, 2h + twice the contact
-    distance, so elastic dies reach the same particles); `search` must cover that reach plus
-    the surface particle's contact distance and half the surface row's spacing. Arguments as
-    `body_contact`; `dw` the workpiece particles' reference contact distances; the result in
-    `prox` (records.Proximity), `partner` ((N, 2) die body indices: j twice, share 0, where
-    the surface ends; -1 when no surface particle is within `search`; kept also where
+    tie-breaking: a frictionless disk slid off the axis between elastic plates.)
+
+    As against a rigid die (`die_geometry`), the die is found when g <= `reach` (the solver
+    passes the rigid dies' reach, 2h + twice the contact distance, so elastic dies reach the
+    same particles); `search` must cover that reach plus the surface particle's contact
+    distance and half the surface row's spacing. Arguments as `body_contact`; `dw` the
+    workpiece particles' reference contact distances; the result in `prox`
+    (records.Proximity), `partner` ((N, 2) die body indices: j twice, share 0, where the
+    surface ends; -1 when no surface particle is within `search`; kept also where
     g > reach) and `share` (tau, the second partner's weight)."""
     xw = work.x
     Fw = work.F
@@ -1260,16 +1262,13 @@ def body_geometry(work, dw, die, surf, reach, search, prox, partner, share):
         partner[i, 1] = sidx[sb]
         tau = -1.0
         rx = ry = mx = my = 0.0
-        sq = side[sb, 1]
-        if sq >= 0:
-            rx, ry, mx, my = surface_point(xs, Fs, sidx, n0, ds, sq)
-            tau = chord_foot(xw[i, 0] - qx, xw[i, 1] - qy, rx - qx, ry - qy, px, py,
-                             mx - px, my - py)
-        if tau < 0.0 and side[sb, 0] >= 0:
-            sq = side[sb, 0]
-            rx, ry, mx, my = surface_point(xs, Fs, sidx, n0, ds, sq)
-            tau = chord_foot(xw[i, 0] - qx, xw[i, 1] - qy, rx - qx, ry - qy, px, py,
-                             mx - px, my - py)
+        sq = -1
+        for k in (1, 0):  # the chord ahead, else the one behind, that holds the foot
+            if tau < 0.0 and side[sb, k] >= 0:
+                sq = side[sb, k]
+                rx, ry, mx, my = surface_point(xs, Fs, sidx, n0, ds, sq)
+                tau = chord_foot(xw[i, 0] - qx, xw[i, 1] - qy, rx - qx, ry - qy, px, py,
+                                 mx - px, my - py)
         if tau > 0.0:
             tau = min(tau, 1.0)
             qx += tau * (rx - qx)
