@@ -330,6 +330,7 @@ def contact_stress(body, nb, found, gap, deff, h, kind, out):
     nbr = nb.nbr
     count = nb.count
     nd = found.shape[0]
+    supp2 = 4.0 * h * h
     for j in prange(x.shape[0]):
         near = False
         for d in range(nd):
@@ -344,8 +345,11 @@ def contact_stress(body, nb, found, gap, deff, h, kind, out):
         s2 = w * stress[j, 2]
         for kk in range(count[j]):
             k = nbr[j, kk]
-            w = kernel_w(math.hypot(x[k, 0] - x[j, 0], x[k, 1] - x[j, 1]), h, kind) * (
-                m[k] / rho[k])
+            dx = x[k, 0] - x[j, 0]
+            dy = x[k, 1] - x[j, 1]
+            if dx * dx + dy * dy >= supp2:
+                continue  # the list's skin: W = 0
+            w = kernel_w(math.hypot(dx, dy), h, kind) * (m[k] / rho[k])
             total += w
             s0 += w * stress[k, 0]
             s1 += w * stress[k, 1]
@@ -353,6 +357,33 @@ def contact_stress(body, nb, found, gap, deff, h, kind, out):
         out[j, 0] = s0 / total
         out[j, 1] = s1 / total
         out[j, 2] = s2 / total
+
+
+@njit(cache=True, parallel=True)
+def contact_patch(F, spacing, found, gap, nrm, deff, sbar, release):
+    """Per die and touching particle j (gap < GHOST_APPROACH d_j), what `select_ghosts` reads
+    of it from each neighbour: half its lateral spacing along the die, its images' weight
+    (approach times `pressed_share`) and its landing share; half is -1 where j does not
+    touch. Once per particle, not once per pair."""
+    nd, n = found.shape
+    half = np.full((nd, n), -1.0)
+    weight = np.zeros((nd, n))
+    landing = np.zeros((nd, n))
+    for j in prange(n):
+        for d in range(nd):
+            if not found[d, j] or gap[d, j] >= GHOST_APPROACH * deff[d, j]:
+                continue
+            n0 = nrm[d, j, 0]
+            n1 = nrm[d, j, 1]
+            gx = F[j, 0] * n0 + F[j, 2] * n1
+            gy = F[j, 1] * n0 + F[j, 3] * n1
+            thin = math.sqrt(gx * gx + gy * gy)
+            half[d, j] = 0.5 * spacing / max(thin, 1e-12)
+            landing[d, j] = smoothstep((GHOST_LANDING * deff[d, j] - gap[d, j]) / (
+                (GHOST_LANDING - 1.0) * deff[d, j]))
+            weight[d, j] = smoothstep((GHOST_APPROACH * deff[d, j] - gap[d, j]) / (
+                (GHOST_APPROACH - 1.0) * deff[d, j])) * pressed_share(sbar, j, n0, n1, release)
+    return half, weight, landing
 
 
 @njit(cache=True, inline="always")
@@ -498,6 +529,7 @@ def select_ghosts(body, nb, spacing, found, gap, nrm, deff, curv, rigid, vdie, r
     gk = im.gk
     nd = found.shape[0]
     n = nbr.shape[0]
+    half, weight, landing = contact_patch(F, spacing, found, gap, nrm, deff, sbar, release)
     for i in prange(n):
         best = -1
         bg = 1e300
@@ -511,26 +543,16 @@ def select_ghosts(body, nb, spacing, found, gap, nrm, deff, curv, rigid, vdie, r
             landed = 0.0
             for kk in range(count[i] + 1):
                 j = nbr[i, kk] if kk < count[i] else np.int64(i)
-                if not found[d, j] or gap[d, j] >= GHOST_APPROACH * deff[d, j]:
+                if half[d, j] < 0.0:
                     continue
-                n0 = nrm[d, j, 0]
-                n1 = nrm[d, j, 1]
-                gx = F[j, 0] * n0 + F[j, 2] * n1
-                gy = F[j, 1] * n0 + F[j, 3] * n1
-                thin = math.sqrt(gx * gx + gy * gy)
-                half = 0.5 * spacing / max(thin, 1e-12)
-                off = abs(-(x[i, 0] - x[j, 0]) * n1 + (x[i, 1] - x[j, 1]) * n0)
-                sl = smoothstep((GHOST_LANDING * deff[d, j] - gap[d, j]) / (
-                    (GHOST_LANDING - 1.0) * deff[d, j]))
-                if off <= 5.0 * half and sl > landed:
-                    landed = sl  # this or the next column has landed: the patch spreads
-                if off <= half:
+                off = abs(-(x[i, 0] - x[j, 0]) * nrm[d, j, 1]
+                          + (x[i, 1] - x[j, 1]) * nrm[d, j, 0])
+                if off <= 5.0 * half[d, j] and landing[d, j] > landed:
+                    landed = landing[d, j]  # this or the next column has landed
+                if off <= half[d, j]:
                     touch = True
-                    w = smoothstep((GHOST_APPROACH * deff[d, j] - gap[d, j]) / (
-                        (GHOST_APPROACH - 1.0) * deff[d, j])) * pressed_share(
-                        sbar, j, n0, n1, release)
-                    if w > wmax:
-                        wmax = w
+                    if weight[d, j] > wmax:
+                        wmax = weight[d, j]
             if touch and gap[d, i] < bg:
                 bg = gap[d, i]
                 best = d
@@ -802,17 +824,21 @@ def corner_images(body, nb, spacing, found, deff, grid, ux, uy, die, reach, im, 
                 im.gk[i] = used
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def mark_image_neighbours(nb, im):
     """gnear: whether the particle or one of its neighbours has an image, so the passes
-    sweep for images only where there are some."""
-    for i in prange(nb.count.shape[0]):
-        near = im.gdie[i] >= 0
-        for kk in range(nb.count[i]):
-            if near:
-                break
-            near = im.gdie[nb.nbr[i, kk]] >= 0
-        im.gnear[i] = near
+    sweep for images only where there are some. Scattered from the few particles with an
+    image over their rows (the table is symmetric), not gathered over every row."""
+    gnear = im.gnear
+    gdie = im.gdie
+    nbr = nb.nbr
+    count = nb.count
+    gnear[:] = False
+    for i in range(count.shape[0]):
+        if gdie[i] >= 0:
+            gnear[i] = True
+            for kk in range(count[i]):
+                gnear[nbr[i, kk]] = True
 
 
 @njit(cache=True)

@@ -457,8 +457,9 @@ class DieGeometryStep(Step):
         for k, d in enumerate(sim.dies):
             u = d.displacement(sim.t)
             shifts.append(u)
-            if rebuilt or self.candidates[k] is None or \
-                    2.0 * np.max(np.abs(u - self.cand_u[k])) >= b.skin:
+            last = self.cand_u[k]  # two values: a numpy reduction costs more than its work
+            if rebuilt or last is None or \
+                    2.0 * max(abs(u[0] - last[0]), abs(u[1] - last[1])) >= b.skin:
                 self.update_candidates(sim, k, d, u)
             self.vdie[k] = d.velocity(sim.t)
             contact.die_geometry(b.particles, sim.dcon, d.grid_record, u[0], u[1],
