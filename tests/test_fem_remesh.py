@@ -2,6 +2,7 @@
 homogeneous compression against the unremeshed run and the exact path, checkpoint/resume
 after a remesh, the disk to 70 % and the shipped forging case to 70 %."""
 
+import math
 import re
 import sys
 from pathlib import Path
@@ -493,26 +494,119 @@ def test_resume_after_a_remesh_equals_the_uninterrupted_run(tmp_path):
 
 
 # -------------------------------------------------------------------- disk and forging
+HISTORY_JUMP = 0.01  # the force history across a remesh, where the history resolves it
+HISTORY_WINDOW = 0.05  # reduction either side of a remesh whose plain rows give its floor
+HISTORY_ANCHOR = 3  # rows before the extrapolated one whose mean misfit shifts the fit
+
+
+def fit_deviations(rows):
+    """Each row's force against the history before it extrapolated to it: a quadratic
+    least-squares fit of log F over the last 10 % of reduction up to the previous row (the
+    window of `history_jump`), shifted by its mean misfit at the last HISTORY_ANCHOR rows.
+    A fit of F itself misreads a smooth steepening curve (F ~ (1 - r)^-p, as a disk's near
+    70 %) as a jump of the bound's size (`test_history_statistic_is_calibrated_on_smooth_curves`).
+    Returns (reduction, relative deviation, a remesh lies within the fit's window or before
+    the row) per row; the deviation is nan where the row or its window holds no load."""
+    r = np.array([w["reduction"] for w in rows], dtype=float)
+    force = np.array([w["force"] for w in rows], dtype=float)
+    remeshes = np.array([w["remeshes"] for w in rows])
+    loaded = force > 0.0
+    log_force = np.log(np.where(loaded, force, 1.0))
+    out = np.column_stack([r, np.full(len(r), np.nan), np.zeros(len(r))])
+    for k in range(1, len(r)):
+        window = np.flatnonzero((r[:k] >= r[k - 1] - 0.1) & loaded[:k])
+        if not loaded[k] or len(window) == 0:
+            continue
+        fit = np.polyfit(r[window], log_force[window], min(2, len(window) - 1))
+        anchor = window[-HISTORY_ANCHOR:]
+        shift = float(np.mean(log_force[anchor] - np.polyval(fit, r[anchor])))
+        out[k, 1] = math.expm1(log_force[k] - np.polyval(fit, r[k]) - shift)
+        out[k, 2] = remeshes[k] != remeshes[window[0]]
+    return out
+
+
+def history_floor(deviations, reduction, window=HISTORY_WINDOW):
+    """The largest |deviation| of the plain rows (no remesh in their fit or before them)
+    within `window` of `reduction`: what the statistic reads where nothing was remeshed (a
+    coarse mesh's force steps as contact edges roll onto a die), so a remesh is charged only
+    beyond it; 0 where there is no plain row."""
+    near = (np.abs(deviations[:, 0] - reduction) <= window) & (deviations[:, 2] == 0) & \
+        np.isfinite(deviations[:, 1])
+    return float(np.abs(deviations[near, 1]).max()) if near.any() else 0.0
+
+
+def check_history_continuity(rows, remesh_log, bound=HISTORY_JUMP):
+    """The first row after each remesh deviates from the history before it
+    (`fit_deviations`, max-norm) by at most `bound`, or by at most the history's own floor
+    there where that is larger: a remesh jumps no more than the plain increments around it."""
+    deviations = fit_deviations(rows)
+    remeshes = np.array([w["remeshes"] for w in rows])
+    firsts = np.flatnonzero(np.diff(remeshes) > 0) + 1  # the first row after each remesh
+    assert len(firsts) == len(remesh_log)
+    for k, entry in zip(firsts, remesh_log, strict=True):
+        jump = deviations[k, 1]
+        floor = history_floor(deviations, entry["reduction"])
+        assert abs(jump) <= max(bound, floor), (entry["reduction"], jump, floor)
+
+
 def check_remeshed_run(problem, rows, extras, n_min, force_continuity=True):
     """Reached the target with at least n_min remeshes; across each remesh the width jumps by
     less than 0.2 % of h0, the new outline's area change (laps aside), as a mean normal
     offset, is under 1 % of the element size, the laps closed change the area by less than
     0.1 % in all; no inverted or folded element on any row (Jacobian ratio above
     fem.min_jacobian_ratio); penetration under 1 % of the element size. With
-    force_continuity, the force history is continuous across each remesh: the first row
-    after it within 1 % of the force extrapolated from a quadratic fit over the last 10 % of
-    reduction before it."""
+    force_continuity, the force history is continuous across each remesh
+    (`check_history_continuity`)."""
     h0 = problem["loading"]["h0"]
     assert rows[-1]["reduction"] == pytest.approx(problem["loading"]["reduction"])
     assert extras["remeshes"] >= n_min
+    if force_continuity:
+        check_history_continuity(rows, extras["remesh_log"])
     for entry in extras["remesh_log"]:
-        if force_continuity:
-            assert abs(entry["history_jump"]) < 0.01, entry
         assert abs(entry["width_after"] - entry["width_before"]) < 2e-3 * h0, entry
         assert entry["outline_offset_over_h"] < 0.01, entry
     assert abs(sum(e["lap_area_change"] for e in extras["remesh_log"])) < 1e-3
     assert min(r["jacobian_ratio_min"] for r in rows) > problem["fem"]["min_jacobian_ratio"]
     assert max(r["penetration_ratio"] for r in rows) < 0.01
+
+
+def power_history(p, jump=0.0, scatter=0.0, remesh_at=0.502):
+    """Rows every 0.4 % of reduction from 30 to 70 % of the exact curve F = 1e7 (1 - r)^-p,
+    alternately scaled by 1 +- scatter, with one remesh at `remesh_at` after which the force
+    is 1 + jump times the curve. Returns the rows and the remesh log."""
+    rows = []
+    for k, r in enumerate(np.arange(0.3, 0.7 + 1e-9, 0.004)):
+        after = r > remesh_at
+        force = 1e7 * (1.0 - r) ** -p * (1.0 + (jump if after else 0.0)) * (
+            1.0 + scatter * (-1.0) ** k)
+        rows.append(dict(reduction=float(r), force=force, remeshes=int(after)))
+    return rows, [dict(reduction=remesh_at)]
+
+
+@pytest.mark.parametrize("p", [1, 2, 3, 5])
+def test_history_statistic_is_calibrated_on_smooth_curves(p):
+    """On an exact smooth force curve F ~ (1 - r)^-p sampled as a run's rows, the history
+    statistic (`fit_deviations`) reads under a quarter of the bound (max-norm over the rows
+    with a full 10 % window): what it charges to a remesh is not the curve's own shape."""
+    rows, _ = power_history(p)
+    dev = fit_deviations(rows)
+    full = dev[:, 0] >= 0.4 + 1e-9
+    assert np.abs(dev[full, 1]).max() <= 0.25 * HISTORY_JUMP
+
+
+def test_history_check_catches_a_jump_beyond_the_history_own_scatter():
+    """`check_history_continuity` on exact histories: a remesh that moves a smooth force
+    curve by twice the bound fails and one by half of it passes; where the plain rows
+    around it scatter by +-3 % (a coarse mesh's contact steps), a remesh within that scatter
+    passes and one of 20 % fails."""
+    for jump, scatter, passes in ((2 * HISTORY_JUMP, 0.0, False), (0.5 * HISTORY_JUMP, 0.0, True),
+                                  (2 * HISTORY_JUMP, 0.03, True), (0.2, 0.03, False)):
+        rows, log = power_history(3, jump, scatter)
+        if passes:
+            check_history_continuity(rows, log)
+        else:
+            with pytest.raises(AssertionError):
+                check_history_continuity(rows, log)
 
 
 def check_remesh_log(directory, extras, force_jump=0.01):
@@ -532,18 +626,12 @@ def check_remesh_log(directory, extras, force_jump=0.01):
     assert extras["size_fallbacks"] == 0
 
 
-@pytest.mark.slow
 def test_coarse_disk_to_70_percent_with_remeshing(tmp_path):
-    """Disk on a 3 mm mesh to 70 %: one remesh (at 58.7 %, smallest angle), passing
-    check_remeshed_run. Measured: history jump +0.19 %, width jump 7.5e-5 h0, die force
-    after the re-equilibration -0.88 %; 13.5 s CPU. (The history jump is the next row
-    against the fit of the rows before: the unremeshed 3 mm run's own rows move by -1.6 to
-    +2.3 % against it at 15-34 %, as boundary edges roll onto the dies, so at 3 mm it
-    resolves 1 % only by luck; a remesh forced at 30 % reads +2.4 %, where the unremeshed
-    run reads +2.1 to +2.3 %.) remesh_log.csv (check_remesh_log): int eqps dv +1.7e-4 and
-    the die force at the same die positions +0.03 % across the remesh (-1.20 % when the
-    state at the remesh itself was re-equilibrated, see
-    test_a_remesh_keeps_the_die_force_at_the_same_die_positions)."""
+    """Disk on a 3 mm mesh to 70 % (in `make test`: the disk to 70 % that issue 20 asks it to
+    assert): at least one remesh, passing check_remeshed_run (the force history continuous
+    across it beyond its own scatter, the width, outline and area kept, no folded element)
+    and check_remesh_log (int eqps dv within 0.5 % and the die force at the same die
+    positions within 1 % across each remesh)."""
     problem, writer, extras = run_case(tmp_path / "run", "disk_compression", [
         "fem.mesh_size=3e-3", "loading.reduction=0.7", "loading.snapshots=[0.35, 0.7]"])
     check_remeshed_run(problem, writer.rows, extras, 1)
@@ -552,13 +640,9 @@ def test_coarse_disk_to_70_percent_with_remeshing(tmp_path):
 
 @pytest.mark.slow
 def test_disk_to_70_percent_with_remeshing(tmp_path):
-    """The disk on a 2 mm mesh to 70 %, as the coarse test. Measured: one remesh (at
-    57.4 %, smallest angle), history jump +0.29 %, width jump -2.8e-5 h0, die force after
-    the re-equilibration -0.49 %, outline offset 4e-6 h; 38 s CPU. With the local
-    conservative transfer: remesh at 57.3 %, history jump +0.33 %, die force after the
-    re-equilibration -0.76 %, int eqps dv +4.0e-5 (remesh_log.csv, within 1 % and 0.5 %).
-    With the increment before the remesh carried by the new mesh: die force +0.001 %, int
-    eqps dv +5.9e-6."""
+    """The disk on a 2 mm mesh to 70 %, as the coarse test. On two threads the run's
+    round-off decides whether a second remesh falls near 69 %, where the plain rows' own
+    force steps exceed 1 %: the history check charges a remesh only beyond them."""
     problem, writer, extras = run_case(tmp_path / "run", "disk_compression", [
         "fem.mesh_size=2e-3", "loading.reduction=0.7", "loading.snapshots=[0.35, 0.7]"])
     check_remeshed_run(problem, writer.rows, extras, 1)
@@ -569,38 +653,26 @@ def test_disk_to_70_percent_with_remeshing(tmp_path):
 def test_shipped_forging_case_reaches_70_percent():
     """The shipped forging case as shipped (1 mm mesh; the run `make verify` makes, from its
     cache) completes at 70 % with remeshes, passing check_remeshed_run without the force
-    continuity (the issue asks of the forging: 70 % reached, remeshes counted, no inverted
-    element). The force jumps are logged (summary.json remesh_log: force_jump across the
-    re-equilibration at fixed dies, history_jump of the next row against the fit before),
-    not asserted: the fit over the last 10 % of reduction that serves the smooth disk curve
-    does not extrapolate this one. Measured at a84535d: +8.2 % at the first remesh (9.5 %),
-    whose window holds the first rows, where the force rises from 0, and +5.5 % at 18.5 %,
-    1 % after the force's slope grew elevenfold (3.6 -> 40 MN/m per unit reduction at
-    17.4 %, a new contact with the dies); the rows on either side of both follow one slope
-    (3.695 -> 3.712 MN/m at 9.48 -> 9.63 %, the slope before carried on predicts 3.708;
-    4.716 -> 4.807 at 18.52 -> 18.69 %, predicted 4.797). The direct jumps at fixed dies
-    reach -4.6 % (the transferred stress inside the yield surface where it varies fast);
-    the next increment recovers them. Does not pass at 4e64cc3 (2026-12-15): the run fails
-    at 60.4 %, a re-equilibration after its 23rd remesh converging on none of the three
-    meshes; at 3776a02 it reached 70 % (23 remeshes, 1111 s) but wrote a row at a Jacobian
-    ratio of 0.029, which 4e64cc3 no longer commits (verification/shortfalls.toml). With the
-    fourth remesh attempt (half-size mesh) the 4e64cc3 run, resumed from its checkpoint at
-    59.1 %, reaches 70 % with 32 remeshes and passes these checks (every row's Jacobian ratio
-    >= 0.074, penetration <= 0.50 % of h). With the local conservative transfer and the
-    corner-relative angle limit it reaches 70 % with 18 remeshes, none taking a second
-    attempt or a finer mesh (the run that failed at remesh 18, 57.4 %, had taken 17 by
-    57.1 %, one of them on a half-size mesh); remesh_log.csv: int eqps dv within 0.06 %
-    across every remesh (the transfer's 7e-6), the force at fixed dies -0.7 to -3.9 %
-    (rms 2.5 %), not asserted; every row's Jacobian ratio >= 0.088, penetration <= 0.29 %
-    of h. With the new mesh carrying the increment before each remesh (22 remeshes to 70 %):
-    the force at the same die positions within -0.81 to +0.16 % (rms 0.22 %), int eqps dv
-    within 0.048 %, asserted by check_remesh_log."""
+    history's continuity (`test_shipped_forging_force_history_across_remeshes`) and
+    check_remesh_log: int eqps dv within 0.5 % and the die force at the same die positions
+    within 1 % across every remesh."""
     directory = verify_run("die_forging", "fem")
     summary, _, hist = read_run(directory)
     assert summary["status"] == "completed", summary.get("reason")
     problem = load_case("die_forging").problem()
     check_remeshed_run(problem, hist.to_dict("records"), summary, 1, force_continuity=False)
     check_remesh_log(directory, summary)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 20: the shipped forging's remesh at 35 % moves "
+                   "the force history by more than 1 %, and the remeshes before it leave no "
+                   "plain row within 5 % of reduction to show the history's own scatter")
+def test_shipped_forging_force_history_across_remeshes():
+    """The shipped forging run (from the cache): the force history continuous across each
+    remesh (`check_history_continuity`)."""
+    summary, _, hist = read_run(verify_run("die_forging", "fem"))
+    check_history_continuity(hist.to_dict("records"), summary["remesh_log"])
 
 
 @pytest.mark.slow
