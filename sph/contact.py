@@ -446,37 +446,33 @@ def select_ghosts(body, nb, spacing, found, gap, nrm, deff, curv, rigid, vdie, r
     The image is the die's reaction written as a symmetry plane, so it may only stand where
     the body touches the die: a particle gets one when it is within `reach` (2h) of the die's
     surface beyond its own contact distance and its foot point on the die lies on the contact
-    patch — some touching particle j (gap < 1.5 d_j; itself included) is within half the
+    patch — some touching particle j (gap < GHOST_APPROACH d_j; itself included; its data
+    from `contact_patch`) is within half the
     current lateral spacing of it along the die, |t . (x_i - x_j)| <= s_j / 2 with
     s_j = spacing / |F_j^T n| (the lattice spacing stretched along the die by the layer's
     thinning, J = 1). The columns above the touching particles get images (their kernel support
     is completed next to a loaded die); the particles beside the contact edge do not: an
     image there would push them off the die across an open gap, widening the contact by up
-    to 2h (on the coarse disk the force rose 8 % and the equator moved 1.7 mm out at 50 %).
-    The nearest such die wins.
+    to 2h (and the force and bulge with it). The nearest such die wins.
 
     The image's weight (its volume fraction, `gw`) follows the touching particle's approach
     and its load: `pressed_share` of its wall-normal stress (the kernel mean `sbar`, up to
     `release` Pa of compression) times 1 at gap <= d_j, 0 at gap >= GHOST_APPROACH d_j, a
     smoothstep between, so a particle
     rolling onto the die (the contact patch growing by one particle at a time) brings its
-    images in over a distance instead of at once (at once, the disk's force jumps by +-15 %
-    as each column lands). The ramp length is a regularisation: a shorter one lets the force
-    rise in steps as columns land, a longer one brings images in beside the contact edge and
-    widens the contact; 0.75 contact distances gave the disk's force and bulge closest to
-    the FEM's.
+    images in over a distance instead of at once (at once, the force jumps as each column
+    lands). The ramp length is a regularisation: a shorter one lets the force rise in steps
+    as columns land, a longer one brings images in beside the contact edge and widens the
+    contact.
 
     The weight completes the kernel support; the velocity is mirrored only on landing. Until
     a column within 2.5 lateral spacings (this one or the next two) is within GHOST_LANDING
     d_j of the die, the images move with their own particle (the image of b has b's
     velocity: no velocity gradient, no strain before touch); the mirrored normal velocity
     ramps in (smoothstep) between GHOST_LANDING d_j and d_j. Mirroring from the first weight
-    on compressed an approaching block as against a symmetry plane: dies 0.35 spacings clear
-    of a homogeneous block gave the rows next to them 57 % more eqps than exact. The
-    neighbouring columns' landing counts so that a contact patch spreading over a curved
-    body keeps the approach ramp at its edge (on the coarse disk, against the FEM: force
-    8.0 % before, 14 % mirroring on the column's own landing only, 9.5 % with the next
-    column's, 7.7 % with the next two's).
+    on compresses an approaching block as against a symmetry plane (the landing tests of
+    tests/test_sph_landing.py). The neighbouring columns' landing counts so that a contact
+    patch spreading over a curved body keeps the approach ramp at its edge.
 
     On a curved die the images of a conforming layer crowd (convex) or spread (concave):
     each image's volume is scaled by the mirror map's area ratio. On a convex die that ratio
