@@ -628,11 +628,11 @@ def check_remesh_log(directory, extras, force_jump=0.01):
 
 
 def test_coarse_disk_to_70_percent_with_remeshing(tmp_path):
-    """Disk on a 3 mm mesh to 70 % (in `make test`: the disk to 70 % that issue 20 asks it to
-    assert): at least one remesh, passing check_remeshed_run (the force history continuous
-    across it beyond its own scatter, the width, outline and area kept, no folded element)
-    and check_remesh_log (int eqps dv within 0.5 % and the die force at the same die
-    positions within 1 % across each remesh)."""
+    """Disk on a 3 mm mesh to 70 % (quick enough for `make test`, so every run of the suite
+    checks remeshing to 70 %): at least one remesh, passing check_remeshed_run (the force
+    history continuous across it beyond its own scatter, the width, outline and area kept,
+    no folded element) and check_remesh_log (int eqps dv within 0.5 % and the die force at
+    the same die positions within 1 % across each remesh)."""
     problem, writer, extras = run_case(tmp_path / "run", "disk_compression", [
         "fem.mesh_size=3e-3", "loading.reduction=0.7", "loading.snapshots=[0.35, 0.7]"])
     check_remeshed_run(problem, writer.rows, extras, 1)
