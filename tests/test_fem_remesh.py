@@ -18,6 +18,8 @@ from fem_reference.model import Model
 from fem_reference.problems import arc, perfectly_plastic
 from verification.case import load_case
 from verification.rundir import RunWriter
+from verification.runner import code_version
+from verification.shipped import SHIPPED_DIR
 
 sys.path.insert(0, str(Path(__file__).parent))
 from cached import read_run, verify_run  # noqa: E402
@@ -627,12 +629,36 @@ def check_remesh_log(directory, extras, force_jump=0.01):
     assert extras["size_fallbacks"] == 0
 
 
+# shipped FEM runs that remesh at a verify resolution: the 1 mm forging to 70 %, the 2 mm
+# disk to 80 % (the stability study's reduction_0.8)
+SHIPPED_REMESHED = [("die_forging", "default"), ("disk_compression", "stab_reduction_0.8")]
+
+
+@pytest.mark.parametrize("case, label", SHIPPED_REMESHED)
+def test_shipped_remeshed_runs_conserve_across_every_remesh(case, label):
+    """The shipped FEM runs that `make verify` compares against (verification/shipped_runs),
+    where they remesh: made by this FEM code (its code version, so an FEM change fails here
+    until its runs are remade and shipped), they pass check_remeshed_run (the force history
+    continuous beyond its own scatter, width, outline and area kept, no folded element) and
+    check_remesh_log (int eqps dv within 0.5 %, the die force at the same die positions
+    within 1 %, across every remesh). Reads data: no run is made."""
+    folders = sorted((SHIPPED_DIR / case / "fem").glob(f"{label}-*"))
+    assert len(folders) == 1, folders
+    summary, _, hist = read_run(folders[0])
+    assert summary["code_version"] == code_version("fem"), (
+        f"{folders[0]} was made by FEM code {summary['code_version']}, not this one: remake "
+        "and ship the FEM runs (make verify; python -m verification ship)")
+    problem = load_case(case, summary["overrides"]).problem()
+    check_remeshed_run(problem, hist.to_dict("records"), summary, 1)
+    check_remesh_log(folders[0], summary)
+
+
+@pytest.mark.slow
 def test_coarse_disk_to_70_percent_with_remeshing(tmp_path):
-    """Disk on a 3 mm mesh to 70 % (quick enough for `make test`, so every run of the suite
-    checks remeshing to 70 %): at least one remesh, passing check_remeshed_run (the force
-    history continuous across it beyond its own scatter, the width, outline and area kept,
-    no folded element) and check_remesh_log (int eqps dv within 0.5 % and the die force at
-    the same die positions within 1 % across each remesh)."""
+    """Disk on a 3 mm mesh to 70 %: at least one remesh, passing check_remeshed_run (the
+    force history continuous across it beyond its own scatter, the width, outline and area
+    kept, no folded element) and check_remesh_log (int eqps dv within 0.5 % and the die
+    force at the same die positions within 1 % across each remesh)."""
     problem, writer, extras = run_case(tmp_path / "run", "disk_compression", [
         "fem.mesh_size=3e-3", "loading.reduction=0.7", "loading.snapshots=[0.35, 0.7]"])
     check_remeshed_run(problem, writer.rows, extras, 1)
