@@ -156,10 +156,74 @@ def test_flat_wall_is_an_exact_equilibrium():
     assert svw[inner & (row == 0)].mean() == pytest.approx(1.0, rel=0.01)
 
 
+def die_tiling(radius, convex):
+    """The die region behind the fillet tiled by its own conforming rows: the layer of the
+    other kind flipped about y = 0 (a convex die's inner offsets are a concave layer's, arcs
+    of radius R - s turning into a sharp corner where s > R; a concave die's are arcs of
+    R + s). Returns positions and volumes."""
+    x, vol, _, _ = conforming_layer(radius, not convex)
+    return x * [1.0, -1.0], vol
+
+
+def completed_sums(x, vol, wall_x, wall_vol, which):
+    """Under uniform pressure P: the net force / (P DX) on the particles `which` from the
+    layer and wall particles that complete its supports (|2 V_i sum_j V_j grad W_ij|), and
+    their sum V W over both."""
+    pts = np.vstack([x, wall_x])
+    vols = np.concatenate([vol, wall_vol])
+    w = np.vectorize(lambda r: kernels.kernel_w(r, H, 0))
+    dw = np.vectorize(lambda r: kernels.kernel_dw(r, H, 0))
+    force, svw = [], []
+    for i in which:
+        d = x[i] - pts
+        r = np.hypot(d[:, 0], d[:, 1])
+        near = r < 2 * H
+        grad = np.where((r[near] > 0.0)[:, None],
+                        (dw(r[near]) / np.maximum(r[near], 1e-300))[:, None] * d[near], 0.0)
+        force.append(np.linalg.norm(2 * vol[i] * (vols[near, None] * grad).sum(0)) / DX)
+        svw.append((vols[near] * w(r[near])).sum())
+    return np.array(force), np.array(svw)
+
+
+def tiled_flat_value():
+    """The flat die's first-row sum V W with the die tiled by the layer's mirror."""
+    _, x, vol, row, arc = flat_layer()
+    inner = np.flatnonzero((row == 0) & (np.abs(arc) < 10 * DX))
+    return completed_sums(x, vol, x * [1.0, -1.0], vol, inner)[1].mean()
+
+
+@pytest.mark.parametrize("radius", [0.5, 1.0, 2.0, 4.0])
+@pytest.mark.parametrize("convex", [True, False], ids=["convex", "concave"])
+def test_fillet_bounds_are_met_by_a_die_tiled_with_its_own_rows(radius, convex):
+    """Calibration of `test_images_on_a_fillet` on exact completion: wall particles that tile
+    the die by its own conforming rows (a die lattice carried with the die) bring the same
+    layer's first row within its bounds at every radius (force <= 0.05 P DX, max-norm;
+    sum V W within 2 % of the flat value), so what the images miss there is theirs, not
+    the layer's nor the statistic's."""
+    x, vol, row, arc = conforming_layer(radius * DX, convex)
+    first = np.flatnonzero((row == 0) & (np.abs(arc) < LEG - 2 * H - DX))
+    force, svw = completed_sums(x, vol, *die_tiling(radius * DX, convex), first)
+    assert force.max() <= 0.05
+    assert np.abs(svw / tiled_flat_value() - 1.0).max() <= 0.02
+
+
+@pytest.mark.parametrize("convex", [True, False], ids=["convex", "concave"])
+def test_fillet_bounds_catch_a_die_tiling_short_of_volume(convex):
+    """The same statistic at R = 1 spacing with the die's rows holding 10 % too little
+    volume: the force bound and the sum V W bound both fail, so the bounds can see a tiling
+    error of that size."""
+    x, vol, row, arc = conforming_layer(DX, convex)
+    first = np.flatnonzero((row == 0) & (np.abs(arc) < LEG - 2 * H - DX))
+    wall_x, wall_vol = die_tiling(DX, convex)
+    force, svw = completed_sums(x, vol, wall_x, 0.9 * wall_vol, first)
+    assert force.max() > 0.05
+    assert np.abs(svw / tiled_flat_value() - 1.0).max() > 0.02
+
+
 UNMET = pytest.mark.xfail(strict=True, reason="mirror images (a fan of them on a concave "
                           "die) cannot tile the die region of a fillet this tight: its rows "
                           "hold no particle on the arc, whose images would fill the die "
-                          "behind it")
+                          "behind it; a die tiled by its own rows meets the bounds")
 
 
 @pytest.mark.parametrize("radius, convex", [
