@@ -440,7 +440,7 @@ def concave_spread(g, kap):
 
 @njit(cache=True, parallel=True)
 def select_ghosts(body, nb, spacing, found, gap, nrm, deff, curv, rigid, vdie, reach, im,
-                  landed_share, sbar, release, tiled):
+                  landed_share, sbar, release):
     """Which particles get a mirror image behind a die, and of which die.
 
     The image is the die's reaction written as a symmetry plane, so it may only stand where
@@ -511,9 +511,6 @@ def select_ghosts(body, nb, spacing, found, gap, nrm, deff, curv, rigid, vdie, r
         The stress the release test reads (`contact_stress`), Pa.
     release : float
         Wall-normal compression at which the images stand in full (`pressed_share`), Pa.
-    tiled : (D,) bool array
-        Dies tiled by their own wall particles (`wall_tiling.tile_images` fills the slots of
-        their particles afterwards): for these gw is the bare weight and no slot is written.
     """
     x = body.x
     v = body.v
@@ -573,10 +570,7 @@ def select_ghosts(body, nb, spacing, found, gap, nrm, deff, curv, rigid, vdie, r
             gy = F[i, 1] * gn[i, 0] + F[i, 3] * gn[i, 1]
             thin = max(math.sqrt(gx * gx + gy * gy), 1e-12)
             kap = curv[best, i]
-            if tiled[best]:
-                gw[i] = bw
-                gk[i] = 0
-            elif kap < 0.0:
+            if kap < 0.0:
                 jac = concave_spread(ggap[i], kap)
                 k = max(1, int(jac + 0.5))
                 gw[i] = bw * jac / k

@@ -415,9 +415,6 @@ class DieGeometryStep(Step):
         self.vdie = np.zeros((nd, 2))
         self.landed_share = np.zeros(n)
         self.contact_stress = np.zeros((n, 3))  # the images' release test (contact_stress)
-        # dies whose images are their own wall particles (`wall_tiling`): none yet, every
-        # die is seen through mirror images
-        self.tiled = np.zeros(nd, dtype=np.bool_)
         self.proximity = [records.proximity(self.found[k], self.gap[k], self.nrm[k],
                                             self.deff[k], self.curv[k]) for k in range(nd)]
         sim.workpiece.set_image_dies(nd)
@@ -485,8 +482,7 @@ class DieGeometryStep(Step):
             contact.select_ghosts(b.particles, b.neighbours, sim.spacing, self.found,
                                   self.gap, self.nrm, self.deff, self.curv, nr,
                                   self.vdie, 2.0 * sim.h, b.images, self.landed_share,
-                                  self.contact_stress, sim.release_stress,
-                                  self.tiled)
+                                  self.contact_stress, sim.release_stress)
             for k, d in enumerate(sim.dies):
                 if d.concave_corners:
                     contact.corner_images(b.particles, b.neighbours, sim.spacing,

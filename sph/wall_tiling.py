@@ -6,6 +6,11 @@ die's own rows do: row k is the inner offset of the die at depth (k + 1/2) dx (a
 R + s behind a concave fillet, arcs of R - s turning into a sharp corner behind a convex
 one), resampled as near dx as fits, each particle holding its share of the row's strip
 (length / n x dx, exact for arcs and corners alike). The offsets are shapely's buffers.
+
+The solver does not use them yet. Handed to the body as image slots of the particle nearest
+each one's mirror point, a wall particle is missed by a particle whose neighbour list lacks
+that owner (at convex corners the mirror of a deep row lies far from it): the passes need a
+list of wall neighbours of their own.
 """
 
 from __future__ import annotations
@@ -14,7 +19,6 @@ import math
 
 import numpy as np
 import shapely
-from numba import njit, prange
 
 from .contact import polyline_distance
 
@@ -126,122 +130,3 @@ def nearest_points(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
         out[closer] = f[closer]
     return out
 
-
-class WallTiling:
-    """A rigid die's wall particles (die frame) binned into square cells of one spacing,
-    for `tile_images`."""
-
-    def __init__(self, surface: np.ndarray, side: str, spacing: float, h: float):
-        rows = int(math.ceil(2.0 * h / spacing - 1e-9)) + 1
-        self.x, self.vol, self.depth, self.normal = die_wall_particles(surface, side, spacing,
-                                                                       rows)
-        # the mirror point of each wall particle: where the body particle that owns it sits
-        self.mirror = np.ascontiguousarray(self.x + 2.0 * self.depth[:, None] * self.normal)
-        self.cell = float(spacing)
-        self.origin = self.x.min(axis=0) - spacing
-        ij = ((self.x - self.origin) / spacing).astype(np.int64)
-        self.nx, self.ny = int(ij[:, 0].max()) + 2, int(ij[:, 1].max()) + 2
-        key = ij[:, 0] + self.nx * ij[:, 1]
-        self.items = np.argsort(key, kind="stable").astype(np.int64)
-        self.start = np.searchsorted(key[self.items], np.arange(self.nx * self.ny + 1)
-                                     ).astype(np.int64)
-
-    def arrays(self):
-        return (self.x, self.vol, self.normal, self.mirror, self.origin, self.cell, self.nx,
-                self.ny, self.start, self.items)
-
-
-@njit(cache=True, inline="always")
-def owns(x, nbr, count, j, mx, my, d2):
-    """Whether no neighbour of j is nearer than j (at squared distance d2) to (mx, my); a
-    tie goes to the lower index."""
-    for kk in range(count[j]):
-        k = nbr[j, kk]
-        ex = x[k, 0] - mx
-        ey = x[k, 1] - my
-        q2 = ex * ex + ey * ey
-        if q2 < d2 or (q2 == d2 and k < j):
-            return False
-    return True
-
-
-@njit(cache=True, parallel=True)
-def tile_images(body, nb, im, die, spacing, ux, uy, wx, wvol, wnrm, wmirror, origin, cell,
-                nx, ny, start, items):
-    """Fill the image slots of the particles imaged by a tiled die with its wall particles.
-
-    A wall particle belongs to the body particle nearest its mirror point (its reflection in
-    the die surface), so the wall seen from the body is the die's own tiling whatever the
-    die's curvature, and a particle sees it through its neighbours' slots as it sees their
-    mirror images. Slot q of particle j: the wall particle at x_j + goff, mirrored about its
-    own die normal gsn, of volume fraction gsw = gw_j V_wall / V_j (gw_j, from
-    `select_ghosts`, brings it in and out with the contact); it carries j's state mirrored.
-    Only wall particles whose mirror point is within one current lateral spacing of their
-    owner count (none stands for a particle the body does not have there).
-
-    Parameters
-    ----------
-    body : records.Particles
-    nb : records.Neighbours
-    im : records.Images, in/out
-        Reads gdie, gn, ggap, gw; writes gk, goff, gsn, gsw of the particles with gdie = die.
-    die : int
-    spacing : float
-        Initial spacing, m.
-    ux, uy : float
-        The die's displacement, m.
-    wx, wvol, wnrm, wmirror, origin, cell, nx, ny, start, items
-        `WallTiling.arrays()`.
-    """
-    x = body.x
-    m = body.m
-    rho = body.rho
-    F = body.F
-    nbr = nb.nbr
-    count = nb.count
-    gdie = im.gdie
-    gn = im.gn
-    ggap = im.ggap
-    gw = im.gw
-    gk = im.gk
-    goff = im.goff
-    gsn = im.gsn
-    gsw = im.gsw
-    slots = goff.shape[0]
-    n = x.shape[0]
-    for j in prange(n):
-        if gdie[j] != die:
-            continue
-        gx = F[j, 0] * gn[j, 0] + F[j, 2] * gn[j, 1]
-        gy = F[j, 1] * gn[j, 0] + F[j, 3] * gn[j, 1]
-        lateral = spacing / max(math.sqrt(gx * gx + gy * gy), 1e-12)
-        lim2 = lateral * lateral
-        # j's own mirror image (die frame): its wall particles lie within 2 lateral of it
-        px = x[j, 0] - ux - 2.0 * ggap[j] * gn[j, 0]
-        py = x[j, 1] - uy - 2.0 * ggap[j] * gn[j, 1]
-        reach = 2.0 * lateral + cell
-        i0 = max(int((px - reach - origin[0]) / cell), 0)
-        i1 = min(int((px + reach - origin[0]) / cell), nx - 1)
-        j0 = max(int((py - reach - origin[1]) / cell), 0)
-        j1 = min(int((py + reach - origin[1]) / cell), ny - 1)
-        vj = m[j] / rho[j]
-        used = 0
-        for cj in range(j0, j1 + 1):
-            for ci in range(i0, i1 + 1):
-                c = ci + nx * cj
-                for t in range(start[c], start[c + 1]):
-                    w = items[t]
-                    mx = wmirror[w, 0] + ux
-                    my = wmirror[w, 1] + uy
-                    ex = x[j, 0] - mx
-                    ey = x[j, 1] - my
-                    d2 = ex * ex + ey * ey
-                    if d2 > lim2 or used >= slots or not owns(x, nbr, count, j, mx, my, d2):
-                        continue
-                    goff[used, j, 0] = wx[w, 0] + ux - x[j, 0]
-                    goff[used, j, 1] = wx[w, 1] + uy - x[j, 1]
-                    gsn[used, j, 0] = wnrm[w, 0]
-                    gsn[used, j, 1] = wnrm[w, 1]
-                    gsw[used, j] = gw[j] * wvol[w] / vj
-                    used += 1
-        gk[j] = used

@@ -214,8 +214,7 @@ def test_mirror_images_only_on_the_contact_patch():
     images = records.images(gdie, gn, ggap, gvd, gw, np.zeros((n, 4)), np.zeros((1, n, 2)))
     contact.select_ghosts(body, records.neighbours(nbr, count), dx, found, gap, nrm, deff,
                           np.zeros((1, n)), 1, np.zeros((1, 2)), 3e-3, images, np.zeros(n),
-                          np.tile([-1e8, -1e8, 0.0], (n, 1)), 1e6,
-                          np.zeros(1, np.bool_))  # a pressed block
+                          np.tile([-1e8, -1e8, 0.0], (n, 1)), 1e6)  # a pressed block
     low = x[:, 1] < 3e-3 + 0.5e-3  # within reach of the die
     on_patch = np.abs(x[:, 0]) < 1.5 * dx
     assert (gdie[low & on_patch] == 0).all()
@@ -252,8 +251,7 @@ def touching_block_weights(stress_of):
     images = records.images(gdie, np.zeros((n, 2)), np.zeros(n), np.zeros((n, 2)), gw,
                             np.zeros((n, 4)), np.zeros((1, n, 2)))
     contact.select_ghosts(body, nb, dx, found, gap, nrm, deff, np.zeros((1, n)), 1,
-                          np.zeros((1, 2)), 2 * h, images, np.zeros(n), sbar, 1e6,
-                          np.zeros(1, np.bool_))
+                          np.zeros((1, 2)), 2 * h, images, np.zeros(n), sbar, 1e6)
     low = x[:, 1] < 0.4e-3 + 2 * h - 1e-9  # the rows within 2h of the touching row
     assert (gdie[low] == 0).all()
     return x, gw[low]

@@ -76,10 +76,9 @@ def flat_layer():
             np.repeat(np.arange(ROWS), 40), xs[:, 0])
 
 
-def wall_images(profile, x, vol, corners=True, tiled=False):
+def wall_images(profile, x, vol, corners=True):
     """A layer at rest under uniform pressure P against the lower die `profile`, with its
-    images (`select_ghosts`, then `corner_images` when `corners`, or the die's own wall
-    particles, `wall_tiling.tile_images`, when `tiled`). Returns the particle
+    images (`select_ghosts`, then `corner_images` when `corners`). Returns the particle
     and neighbour records, the images record and its arrays (gdie, gk, goff, gsw, fg), the
     stress, B, T and rho arrays and the accelerations."""
     n = len(x)
@@ -101,23 +100,20 @@ def wall_images(profile, x, vol, corners=True, tiled=False):
                         np.zeros((n, 4)), fg, gk, goff,
                         np.zeros((records.IMAGE_SLOTS, n, 2)), gsw)
     contact.select_ghosts(body, nb, DX, found, gap, nrm, deff, curv, 1, np.zeros((1, 2)),
-                          2 * H, im, np.zeros(n), stress[:, :3], RELEASE, np.array([tiled]))
-    if tiled:
-        walls = wall_tiling.WallTiling(profile, "below", DX, H)
-        wall_tiling.tile_images(body, nb, im, 0, DX, 0.0, 0.0, *walls.arrays())
-    elif corners:
+                          2 * H, im, np.zeros(n), stress[:, :3], RELEASE)
+    if corners:
         contact.corner_images(body, nb, DX, found[0], deff[0], grid, 0.0, 0.0, 0, 2 * H, im,
                               stress[:, :3], RELEASE)
     contact.mark_image_neighbours(nb, im)
     return body, nb, im, (gdie, gk, goff, gsw, fg), (stress, B, T, rho), acc
 
 
-def wall_state(profile, x, vol, tiled=False):
+def wall_state(profile, x, vol):
     """Images of a layer at rest under uniform pressure P against the lower die `profile`:
     each particle's net force (stress divergence plus its images' force, N/m) and its
     sum of V W over neighbours, itself and the images."""
     n = len(x)
-    body, nb, im, arrays, fields, acc = wall_images(profile, x, vol, tiled=tiled)
+    body, nb, im, arrays, fields, acc = wall_images(profile, x, vol)
     gdie, gk, goff, gsw, fg = arrays
     stress, B, T, rho = fields
     nbr, count = kernels.build_neighbours(x, 2 * H, 128)
@@ -137,14 +133,14 @@ def wall_state(profile, x, vol, tiled=False):
     return m[:, None] * acc + fg[0], svw
 
 
-def first_row(radius, convex, tiled=False):
+def first_row(radius, convex):
     """Net force / (P DX) and sum V W / its flat-die value of the first-row particles within
     LEG - 2h - DX of the bisector (beyond, the layer's own ends are in their support)."""
     profile, x, vol, row, arc = flat_layer()
     _, svw = wall_state(profile, x, vol)
     flat = svw[(row == 0) & (np.abs(arc) < 10 * DX)].mean()
     x, vol, row, arc = conforming_layer(radius, convex)
-    force, svw = wall_state(fillet_die(radius, convex), x, vol, tiled)
+    force, svw = wall_state(fillet_die(radius, convex), x, vol)
     sel = (row == 0) & (np.abs(arc) < LEG - 2 * H - DX)
     return np.linalg.norm(force[sel], axis=1) / (P * DX), svw[sel] / flat
 
@@ -238,27 +234,6 @@ def test_wall_tiling_of_the_die_profile_meets_the_fillet_bounds(radius, convex):
     assert force.max() <= 0.05
     assert np.abs(svw / tiled_flat_value() - 1.0).max() <= 0.02
     assert depth.max() < 4 * DX and np.allclose(np.hypot(*normal.T), 1.0)
-
-
-@pytest.mark.parametrize("radius", [2.0, 4.0])
-@pytest.mark.parametrize("convex", [True, False], ids=["convex", "concave"])
-def test_tile_images_give_each_wall_particle_in_reach_one_owner(radius, convex):
-    """`wall_tiling.tile_images` hands each wall particle within the first row's support to
-    exactly one imaged particle's slots (the one nearest its mirror point), at its own
-    position and volume (weight 1 under full contact)."""
-    x, vol, row, arc = conforming_layer(radius * DX, convex)
-    profile = fillet_die(radius * DX, convex)
-    im_arrays = wall_images(profile, x, vol, tiled=True)[3]
-    gdie, gk, goff, gsw, _ = im_arrays
-    held = np.array([x[j] + goff[q, j] for j in range(len(x)) for q in range(gk[j])])
-    held_vol = np.array([gsw[q, j] * vol[j] for j in range(len(x)) for q in range(gk[j])])
-    walls = wall_tiling.WallTiling(profile, "below", DX, H)
-    first = (row == 0) & (np.abs(arc) < LEG - 2 * H - DX)
-    gap = np.linalg.norm(walls.x[:, None, :] - x[first][None], axis=-1).min(axis=1)
-    in_reach = np.flatnonzero(gap < 2 * H)
-    match = np.linalg.norm(held[:, None, :] - walls.x[in_reach][None], axis=-1) < 1e-12 * DX
-    assert (match.sum(axis=0) == 1).all()  # every one, once
-    assert np.allclose(held_vol[match.argmax(axis=0)], walls.vol[in_reach], rtol=1e-12)
 
 
 UNMET = pytest.mark.xfail(strict=True, reason="mirror images (a fan of them on a concave "
