@@ -7,10 +7,15 @@ R + s behind a concave fillet, arcs of R - s turning into a sharp corner behind 
 one), resampled as near dx as fits, each particle holding its share of the row's strip
 (length / n x dx, exact for arcs and corners alike). The offsets are shapely's buffers.
 
-The solver does not use them yet. Handed to the body as image slots of the particle nearest
-each one's mirror point, a wall particle is missed by a particle whose neighbour list lacks
-that owner (at convex corners the mirror of a deep row lies far from it): the passes need a
-list of wall neighbours of their own.
+The solver does not use them. As a completion at rest they meet the curved-wall bounds the
+images miss (tests/test_sph_curved_wall.py), but in a run they fall short in two ways:
+- handed to the body as image slots of the particle nearest each one's mirror point, a wall
+  particle is missed by a particle whose neighbour list lacks that owner (at a convex
+  corner the mirror of a deep row lies far from it);
+- seen through a wall list of each particle's own, with the owner's state mirrored, rows
+  fixed in the die do not follow the contact layer as it thins and spreads: a block pressed
+  flat lets its first rows close in on them, its pressure and die force fall, and it slides
+  sideways on the die's lattice, where mirror images, which thin with the layer, are exact.
 """
 
 from __future__ import annotations
