@@ -20,8 +20,6 @@ images miss (tests/test_sph_curved_wall.py), but in a run they fall short in two
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import shapely
 
@@ -33,18 +31,13 @@ def die_polygon(surface: np.ndarray, side: str, depth: float) -> shapely.Polygon
     its lowest ("below") or highest ("above") point and widened by `depth` at both ends,
     so that no row's offset meets the closing edges within the surface's x range."""
     surface = np.asarray(surface, float)
-    x0, x1 = surface[0, 0], surface[-1, 0]
-    if side == "below":
-        far = surface[:, 1].min() - 2.0 * depth
-        ends = [[x1 + depth, surface[-1, 1]], [x1 + depth, far], [x0 - depth, far],
-                [x0 - depth, surface[0, 1]]]
-    elif side == "above":
-        far = surface[:, 1].max() + 2.0 * depth
-        ends = [[x1 + depth, surface[-1, 1]], [x1 + depth, far], [x0 - depth, far],
-                [x0 - depth, surface[0, 1]]]
-    else:
+    if side not in ("above", "below"):
         raise ValueError(f"side must be 'above' or 'below', not {side!r}")
-    ring = np.vstack([surface, ends])
+    far = (surface[:, 1].min() - 2.0 * depth if side == "below"
+           else surface[:, 1].max() + 2.0 * depth)
+    x0, x1 = surface[0, 0] - depth, surface[-1, 0] + depth
+    ring = np.vstack([surface, [[x1, surface[-1, 1]], [x1, far], [x0, far],
+                                [x0, surface[0, 1]]]])
     return shapely.make_valid(shapely.Polygon(ring)).buffer(0.0)
 
 
@@ -114,24 +107,8 @@ def die_wall_particles(surface: np.ndarray, side: str, spacing: float, rows: int
             xs.append(pts)
             vols.append(np.full(len(pts), ds * spacing))
     x = np.vstack(xs)
-    foot = nearest_points(x, surface)
+    nearest = shapely.shortest_line(shapely.points(x), shapely.LineString(surface))
+    foot = shapely.get_coordinates(nearest).reshape(-1, 2, 2)[:, 1]
     away = foot - x
     depth = np.hypot(away[:, 0], away[:, 1])
     return x, np.concatenate(vols), depth, away / np.maximum(depth, 1e-300)[:, None]
-
-
-def nearest_points(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
-    """Each point's nearest point on the polyline (numpy, O(n K))."""
-    a, b = polyline[:-1], polyline[1:]
-    ab = b - a
-    out = np.empty_like(points)
-    best = np.full(len(points), math.inf)
-    for p, q in zip(a, ab, strict=True):
-        t = np.clip(((points - p) @ q) / max(q @ q, 1e-300), 0.0, 1.0)
-        f = p + t[:, None] * q
-        d = np.hypot(*(points - f).T)
-        closer = d < best
-        best[closer] = d[closer]
-        out[closer] = f[closer]
-    return out
-

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+import shapely
 
 from sph import contact, kernels, passes, records, wall_tiling
 
@@ -234,6 +235,34 @@ def test_wall_tiling_of_the_die_profile_meets_the_fillet_bounds(radius, convex):
     assert force.max() <= 0.05
     assert np.abs(svw / tiled_flat_value() - 1.0).max() <= 0.02
     assert depth.max() < 4 * DX and np.allclose(np.hypot(*normal.T), 1.0)
+
+
+def boss_die(radius):
+    """An upper die's profile with a boss 8 spacings deep and 10 wide between flats: two
+    concave and two convex quarter fillets of `radius` (x non-decreasing)."""
+    def quarter(cx, cy, a0, a1):
+        t = np.linspace(a0, a1, 17)
+        return np.column_stack([cx + radius * np.cos(t), cy + radius * np.sin(t)])
+    half, deep, r = 5 * DX, 8 * DX, radius
+    return np.vstack([[[-20 * DX, 0.0]], quarter(-half - r, -r, 0.5 * math.pi, 0.0),
+                      quarter(-half + r, -deep + r, math.pi, 1.5 * math.pi),
+                      quarter(half - r, -deep + r, 1.5 * math.pi, 2.0 * math.pi),
+                      quarter(half + r, -r, math.pi, 0.5 * math.pi), [[20 * DX, 0.0]]])
+
+
+def test_wall_tiling_holds_the_die_band_behind_a_boss():
+    """The wall particles of an upper die with a boss (fillets of 1.5 spacings, both kinds)
+    lie inside the die, at depths (k + 1/2) spacings for k < 4, and their volumes sum to the
+    area of the die within 4 spacings of its surface over a window of 30 spacings to 1 %
+    (relative; the window's cut ends straddle particles)."""
+    profile = boss_die(1.5 * DX)
+    x, vol, depth, _ = wall_tiling.die_wall_particles(profile, "above", DX, 4)
+    die = wall_tiling.die_polygon(profile, "above", 6 * DX)
+    assert shapely.contains_xy(die, x[:, 0], x[:, 1]).all()
+    assert depth.min() > 0.49 * DX and depth.max() < 3.51 * DX
+    window = shapely.box(-15 * DX, -1.0, 15 * DX, 1.0)
+    band = die.intersection(shapely.LineString(profile).buffer(4 * DX)).intersection(window)
+    assert vol[np.abs(x[:, 0]) < 15 * DX].sum() == pytest.approx(band.area, rel=0.01)
 
 
 UNMET = pytest.mark.xfail(strict=True, reason="mirror images (a fan of them on a concave "
