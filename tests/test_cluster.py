@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import pandas as pd
+import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 CASE = "homogeneous_compression"
@@ -86,7 +87,10 @@ def run_folders(root: Path) -> list[str]:
     return sorted(str(p.relative_to(root)) for p in root.glob(f"{CASE}/*/*"))
 
 
+@pytest.mark.slow
 def test_verify_through_a_real_scheduler_equals_a_local_verify(tmp_path):
+    """Three verifies through a dask scheduler and worker processes of their own: slow
+    (`make verify` runs it), to keep `make test` within its time on two cores."""
     scheduler_file = tmp_path / "scheduler.json"
     scratch = tmp_path / "scratch"
     started = Processes()
