@@ -272,15 +272,16 @@ UNMET = pytest.mark.xfail(strict=True, reason="mirror images (a fan of them on a
 
 
 @pytest.mark.parametrize("radius, convex", [
-    (4.0, True), (2.0, True), (4.0, False), (2.0, False),
+    (4.0, True), (2.0, True), (1.75, True), (4.0, False), (2.0, False),
     pytest.param(1.0, True, marks=UNMET), pytest.param(0.5, True, marks=UNMET),
-    pytest.param(1.0, False, marks=UNMET), pytest.param(0.5, False, marks=UNMET)])
+    pytest.param(1.75, False, marks=UNMET), pytest.param(1.0, False, marks=UNMET),
+    pytest.param(0.5, False, marks=UNMET)])
 def test_images_on_a_fillet(radius, convex):
     """A layer conforming to a fillet of radius R spacings under uniform pressure: the
     spurious net force on every first-row particle <= 0.05 P DX (max-norm) and its sum V W
-    within 2 % of the flat die's. Images mirrored in each particle's tangent plane without
-    their volume change gave, at R = 1.75 (the forging's fillets at the default spacing),
-    0.45 P DX and +17 % (convex), 0.56 P DX and -16 % (concave)."""
+    within 2 % of the flat die's. R = 1.75 is the forging's 2 mm fillets at its default
+    spacing; concave, the layer's second row holds no particle over the arc there, and no
+    image fills the die beyond it."""
     force, svw = first_row(radius * DX, convex)
     assert force.max() <= 0.05
     assert np.abs(svw - 1.0).max() <= 0.02
